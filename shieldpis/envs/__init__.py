@@ -1,0 +1,1 @@
+"""Environments: the reference merge env on highway-env and its PettingZoo view."""

@@ -1,0 +1,472 @@
+"""Lane geometry of highway-env's straight and sine lanes, vectorised over points and lanes.
+
+A :class:`Road` is an ordered set of lanes (each keyed by highway-env's lane index ``(from, to, id)``) and
+the static obstacles on it. Every query takes arrays of points and answers for all of them in one call:
+
+- :meth:`Road.position` / :meth:`Road.heading_at`: lane coordinates -> world frame;
+- :meth:`Road.local_coordinates`: world frame -> ``(s, r)`` on a given lane (per point);
+- :meth:`Road.closest_lane`: highway-env's ``RoadNetwork.get_closest_lane_index`` for many points at once;
+- :meth:`Road.next_lane`, :meth:`Road.side_lanes`: the road graph, as ``RoadNetwork`` walks it.
+
+The formulas are highway-env 1.12.1's (``highway_env/road/lane.py``):
+
+    StraightLane:  p(s, r) = start + s d + r n,          d = (end - start)/|end - start|, n = (-d_y, d_x)
+                   s = (p - start) . d,  r = (p - start) . n,  heading psi = atan2(d_y, d_x)
+    SineLane:      p(s, r) = start + s d + (r + A sin(w s + phi)) n
+                   s as straight, r = r_straight - A sin(w s + phi),  psi(s) = psi + atan(A w cos(w s + phi))
+
+Lanes are stored in the iteration order of highway-env's ``RoadNetwork.graph`` (by origin node in order of
+first appearance, then destination, then id), so ties in :meth:`closest_lane` break as highway-env's
+``argmin`` breaks them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+LaneKey = tuple[str, str, int]
+
+LANE_WIDTH = 4.0  # [m] highway-env AbstractLane.DEFAULT_WIDTH
+VEHICLE_LENGTH = 5.0  # [m] highway-env AbstractLane.VEHICLE_LENGTH, used by on_lane / after_end
+OBSTACLE_SIZE = 2.0  # [m] highway-env RoadObject.LENGTH = WIDTH
+
+# highway-env LineType values
+LINE_NONE, LINE_STRIPED, LINE_CONTINUOUS, LINE_CONTINUOUS_LINE = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class Lane:
+    """One lane: a straight segment, optionally with a sinusoidal lateral offset (highway-env SineLane)."""
+
+    key: LaneKey
+    start: tuple[float, float]
+    end: tuple[float, float]
+    width: float = LANE_WIDTH
+    forbidden: bool = False
+    speed_limit: float = 20.0
+    line_types: tuple[int, int] = (LINE_STRIPED, LINE_STRIPED)
+    kind: str = "straight"  # "straight" | "sine"
+    amplitude: float = 0.0  # [m]    sine only
+    pulsation: float = 0.0  # [rad/m] sine only
+    phase: float = 0.0  # [rad]  sine only
+
+    def to_dict(self) -> dict:
+        d = {
+            "from": self.key[0],
+            "to": self.key[1],
+            "id": self.key[2],
+            "type": self.kind,
+            "start": list(self.start),
+            "end": list(self.end),
+            "width": self.width,
+            "forbidden": self.forbidden,
+            "speed_limit": self.speed_limit,
+            "line_types": list(self.line_types),
+        }
+        if self.kind == "sine":
+            d.update(amplitude=self.amplitude, pulsation=self.pulsation, phase=self.phase)
+        return d
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A static box on the road (highway-env ``Obstacle``): centre, heading, size."""
+
+    x: float
+    y: float
+    heading: float = 0.0
+    length: float = OBSTACLE_SIZE
+    width: float = OBSTACLE_SIZE
+
+    def to_dict(self) -> dict:
+        return {"x": self.x, "y": self.y, "heading": self.heading, "length": self.length, "width": self.width}
+
+
+def _wrap_to_pi(angle: np.ndarray) -> np.ndarray:
+    """highway-env ``utils.wrap_to_pi``: ((a + pi) mod 2 pi) - pi."""
+    return ((angle + np.pi) % (2 * np.pi)) - np.pi
+
+
+@dataclass(frozen=True, eq=False)
+class Road:
+    """Lanes and static obstacles, with vectorised geometry. Build with :meth:`preset`, :meth:`from_lanes`,
+    :meth:`from_dict` or :meth:`from_highway_env`."""
+
+    lanes: tuple[Lane, ...]
+    obstacles: tuple[Obstacle, ...] = ()
+    name: str | None = None  # preset name, when the road is one
+    # derived arrays, (L,) or (L, 2); filled in __post_init__
+    start: np.ndarray = field(init=False, repr=False)
+    direction: np.ndarray = field(init=False, repr=False)
+    lateral: np.ndarray = field(init=False, repr=False)
+    length: np.ndarray = field(init=False, repr=False)
+    width: np.ndarray = field(init=False, repr=False)
+    heading: np.ndarray = field(init=False, repr=False)
+    amplitude: np.ndarray = field(init=False, repr=False)
+    pulsation: np.ndarray = field(init=False, repr=False)
+    phase: np.ndarray = field(init=False, repr=False)
+    forbidden: np.ndarray = field(init=False, repr=False)
+    obstacle_boxes: np.ndarray = field(init=False, repr=False)  # (O, 5): x, y, heading, length, width
+
+    def __post_init__(self) -> None:
+        if not self.lanes:
+            raise ValueError("road.lanes: a road needs at least one lane")
+        keys = [lane.key for lane in self.lanes]
+        if len(set(keys)) != len(keys):
+            raise ValueError("road.lanes: duplicate lane index")
+        if keys != _graph_order(keys):
+            raise ValueError("road.lanes: lanes must be in road-graph order; build the road with Road.from_lanes")
+        start = np.array([lane.start for lane in self.lanes], dtype=float)
+        end = np.array([lane.end for lane in self.lanes], dtype=float)
+        length = np.linalg.norm(end - start, axis=1)
+        if np.any(length <= 0):
+            raise ValueError("road.lanes: a lane has zero length")
+        direction = (end - start) / length[:, None]
+        sine = np.array([lane.kind == "sine" for lane in self.lanes])
+        values = {
+            "start": start,
+            "direction": direction,
+            "lateral": np.stack([-direction[:, 1], direction[:, 0]], axis=1),
+            "length": length,
+            "width": np.array([lane.width for lane in self.lanes], dtype=float),
+            "heading": np.arctan2(end[:, 1] - start[:, 1], end[:, 0] - start[:, 0]),
+            "amplitude": np.where(sine, [lane.amplitude for lane in self.lanes], 0.0),
+            "pulsation": np.where(sine, [lane.pulsation for lane in self.lanes], 0.0),
+            "phase": np.where(sine, [lane.phase for lane in self.lanes], 0.0),
+            "forbidden": np.array([lane.forbidden for lane in self.lanes], dtype=bool),
+            "obstacle_boxes": np.array(
+                [[o.x, o.y, o.heading, o.length, o.width] for o in self.obstacles], dtype=float
+            ).reshape(-1, 5),
+        }
+        for name, value in values.items():
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "_index", {k: i for i, k in enumerate(keys)})
+        object.__setattr__(self, "_sine", sine)
+
+    # ---------------------------------------------------------------- construction and serialisation
+
+    @classmethod
+    def from_lanes(
+        cls, lanes: Iterable[Lane], obstacles: Iterable[Obstacle] = (), name: str | None = None
+    ) -> Road:
+        """A road from lanes in any order (they are sorted into road-graph order by first appearance)."""
+        lanes = list(lanes)
+        order = _graph_order([lane.key for lane in lanes])
+        by_key = {lane.key: lane for lane in lanes}
+        return cls(tuple(by_key[k] for k in order), tuple(obstacles), name)
+
+    @classmethod
+    def preset(cls, name: str) -> Road:
+        """A named road: ``paper-merge`` (the MAPPO-PIS merge scenario)."""
+        try:
+            return PRESETS[name]()
+        except KeyError:
+            raise ValueError(f"road: unknown road preset {name!r} (known: {sorted(PRESETS)})") from None
+
+    def to_dict(self) -> dict | str:
+        """The preset name if this road is one, else ``{"lanes": [...], "obstacles": [...]}``."""
+        if self.name is not None:
+            return self.name
+        return {
+            "lanes": [lane.to_dict() for lane in self.lanes],
+            "obstacles": [o.to_dict() for o in self.obstacles],
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict | str, field_name: str = "road") -> Road:
+        """Inverse of :meth:`to_dict`; raises ``ValueError`` naming the offending field."""
+        from shieldpis._validate import parse_road
+
+        return parse_road(data, field_name)
+
+    @classmethod
+    def from_highway_env(cls, road) -> Road:
+        """Read a highway-env ``Road`` (or ``RoadNetwork``) made of StraightLane and SineLane lanes.
+
+        The result carries the preset name when its geometry equals a preset exactly."""
+        from highway_env.road.lane import SineLane, StraightLane
+        from highway_env.vehicle.objects import Landmark
+
+        network = getattr(road, "network", road)
+        lanes = []
+        for _from, to_dict in network.graph.items():
+            for _to, lane_list in to_dict.items():
+                for _id, hl in enumerate(lane_list):
+                    key = (str(_from), str(_to), int(_id))
+                    if type(hl) not in (StraightLane, SineLane):
+                        raise ValueError(
+                            f"road: lane {key} is a {type(hl).__name__}; only StraightLane and SineLane are supported"
+                        )
+                    common = {
+                        "key": key,
+                        "start": (float(hl.start[0]), float(hl.start[1])),
+                        "end": (float(hl.end[0]), float(hl.end[1])),
+                        "width": float(hl.width),
+                        "forbidden": bool(hl.forbidden),
+                        "speed_limit": float(hl.speed_limit) if hl.speed_limit is not None else 20.0,
+                        "line_types": tuple(int(t) for t in hl.line_types),
+                    }
+                    if isinstance(hl, SineLane):
+                        lanes.append(
+                            Lane(
+                                kind="sine",
+                                amplitude=float(hl.amplitude),
+                                pulsation=float(hl.pulsation),
+                                phase=float(hl.phase),
+                                **common,
+                            )
+                        )
+                    else:
+                        lanes.append(Lane(**common))
+        obstacles = []
+        for obj in getattr(road, "objects", []):
+            if isinstance(obj, Landmark) or not getattr(obj, "collidable", True):
+                continue
+            obstacles.append(
+                Obstacle(
+                    float(obj.position[0]),
+                    float(obj.position[1]),
+                    float(obj.heading),
+                    float(obj.LENGTH),
+                    float(obj.WIDTH),
+                )
+            )
+        built = cls(tuple(lanes), tuple(obstacles))
+        for name, make in PRESETS.items():
+            if built.same_geometry(make()):
+                return make()
+        return built
+
+    def to_highway_env(self, np_random: np.random.Generator | None = None, **road_kwargs):
+        """A highway-env ``Road`` with the same lanes and obstacles (no vehicles)."""
+        from highway_env.road.lane import SineLane, StraightLane
+        from highway_env.road.road import Road as HERoad
+        from highway_env.road.road import RoadNetwork
+        from highway_env.vehicle.objects import Obstacle as HEObstacle
+
+        net = RoadNetwork()
+        for lane in self.lanes:
+            kwargs = {
+                "width": lane.width,
+                "line_types": list(lane.line_types),
+                "forbidden": lane.forbidden,
+                "speed_limit": lane.speed_limit,
+            }
+            if lane.kind == "sine":
+                hl = SineLane(lane.start, lane.end, lane.amplitude, lane.pulsation, lane.phase, **kwargs)
+            else:
+                hl = StraightLane(lane.start, lane.end, **kwargs)
+            net.add_lane(lane.key[0], lane.key[1], hl)
+        road = HERoad(network=net, np_random=np_random, **road_kwargs)
+        for o in self.obstacles:
+            obstacle = HEObstacle(road, [o.x, o.y], heading=o.heading)
+            obstacle.LENGTH, obstacle.WIDTH = o.length, o.width
+            obstacle.diagonal = math.hypot(o.length, o.width)
+            road.objects.append(obstacle)
+        return road
+
+    def same_geometry(self, other: Road) -> bool:
+        """Equal lanes and obstacles (names aside)."""
+        return self.lanes == other.lanes and self.obstacles == other.obstacles
+
+    def __eq__(self, other: object) -> bool:
+        # the name is a label: two roads with the same lanes and obstacles are the same road
+        return isinstance(other, Road) and self.same_geometry(other)
+
+    def __hash__(self) -> int:
+        return hash((self.lanes, self.obstacles))
+
+    # ---------------------------------------------------------------- lane indices
+
+    @property
+    def n_lanes(self) -> int:
+        return len(self.lanes)
+
+    @property
+    def lane_keys(self) -> tuple[LaneKey, ...]:
+        return tuple(lane.key for lane in self.lanes)
+
+    def lane_index(self, key: Sequence) -> int:
+        """Position of the lane ``(from, to, id)`` in :attr:`lanes`; ``KeyError`` if the road has none."""
+        k = (str(key[0]), str(key[1]), int(key[2]))
+        return self._index[k]
+
+    def has_lane(self, key: Sequence) -> bool:
+        try:
+            self.lane_index(key)
+        except (KeyError, TypeError, ValueError, IndexError):
+            return False
+        return True
+
+    def side_lanes(self, lane: int) -> list[int]:
+        """Lanes next to ``lane`` on the same road (id - 1, then id + 1), as highway-env's ``side_lanes``."""
+        _from, _to, _id = self.lanes[lane].key
+        out = []
+        for other in (_id - 1, _id + 1):
+            if (_from, _to, other) in self._index:
+                out.append(self._index[(_from, _to, other)])
+        return out
+
+    def next_lane(self, lane: int, position: Sequence[float]) -> int:
+        """highway-env ``RoadNetwork.next_lane`` without a route: among the roads leaving the lane's end
+        node, the lane closest (L1 lane distance) to the projection of ``position`` on the lane centre; the
+        same id when the next road has as many lanes; the lane itself at a dead end."""
+        _from, _to, _id = self.lanes[lane].key
+        s, _ = self.local_coordinates(np.array(lane), np.asarray(position, dtype=float))
+        projected = self.position(np.array(lane), s, 0.0)
+        n_current = self._road_size(_from, _to)
+        best = None  # (distance, next_to, next_id) ; first minimum wins, as python's min()
+        for next_to in self._destinations(_to):
+            n_next = self._road_size(_to, next_to)
+            if n_next == n_current:
+                next_id = _id
+            else:
+                dists = [self._l1_distance(self._index[(_to, next_to, i)], projected) for i in range(n_next)]
+                next_id = int(np.argmin(dists))
+            dist = self._l1_distance(self._index[(_to, next_to, next_id)], projected)
+            if best is None or dist < best[0]:
+                best = (dist, next_to, next_id)
+        if best is None:
+            return lane
+        return self._index[(_to, best[1], best[2])]
+
+    def _destinations(self, node: str) -> list[str]:
+        seen = []
+        for f, t, _ in self.lane_keys:
+            if f == node and t not in seen:
+                seen.append(t)
+        return seen
+
+    def _road_size(self, _from: str, _to: str) -> int:
+        return sum(1 for f, t, _ in self.lane_keys if f == _from and t == _to)
+
+    def _l1_distance(self, lane: int, point: np.ndarray) -> float:
+        s, r = self.local_coordinates(np.array(lane), point)
+        return float(abs(r) + max(s - self.length[lane], 0.0) + max(-s, 0.0))
+
+    # ---------------------------------------------------------------- vectorised geometry
+
+    def position(self, lane, s, r) -> np.ndarray:
+        """World position ``(..., 2)`` of lane coordinates ``(s, r)`` on lanes ``lane`` (broadcast)."""
+        lane, s, r = np.broadcast_arrays(np.asarray(lane), np.asarray(s, dtype=float), np.asarray(r, dtype=float))
+        r = r + self.amplitude[lane] * np.sin(self.pulsation[lane] * s + self.phase[lane])
+        return self.start[lane] + s[..., None] * self.direction[lane] + r[..., None] * self.lateral[lane]
+
+    def heading_at(self, lane, s) -> np.ndarray:
+        """Lane heading [rad] at longitudinal coordinate ``s`` (broadcast)."""
+        lane, s = np.broadcast_arrays(np.asarray(lane), np.asarray(s, dtype=float))
+        slope = self.amplitude[lane] * self.pulsation[lane] * np.cos(self.pulsation[lane] * s + self.phase[lane])
+        return np.where(self._sine[lane], self.heading[lane] + np.arctan(slope), self.heading[lane])
+
+    def local_coordinates(self, lane, points) -> tuple[np.ndarray, np.ndarray]:
+        """``(s, r)`` of ``points (..., 2)`` on lanes ``lane (...)`` (broadcast)."""
+        points = np.asarray(points, dtype=float)
+        lane = np.broadcast_to(np.asarray(lane), np.broadcast_shapes(np.shape(lane), points.shape[:-1]))
+        delta = points - self.start[lane]
+        s = delta[..., 0] * self.direction[lane][..., 0] + delta[..., 1] * self.direction[lane][..., 1]
+        r = delta[..., 0] * self.lateral[lane][..., 0] + delta[..., 1] * self.lateral[lane][..., 1]
+        r = r - self.amplitude[lane] * np.sin(self.pulsation[lane] * s + self.phase[lane])
+        return s, r
+
+    def local_coordinates_all(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """``(s, r)`` of ``points (..., 2)`` on every lane: two arrays ``(..., L)``."""
+        points = np.asarray(points, dtype=float)
+        lanes = np.arange(self.n_lanes)
+        return self.local_coordinates(lanes, points[..., None, :])
+
+    def lane_distance(self, points, headings=None, heading_weight: float = 1.0) -> np.ndarray:
+        """highway-env ``distance_with_heading`` of every point to every lane, ``(..., L)``:
+        ``|r| + max(s - length, 0) + max(-s, 0) [+ w |wrap(heading - lane heading(s))|]``."""
+        s, r = self.local_coordinates_all(points)
+        d = np.abs(r) + np.maximum(s - self.length, 0.0) + np.maximum(-s, 0.0)
+        if headings is not None:
+            lanes = np.arange(self.n_lanes)
+            angle = _wrap_to_pi(np.asarray(headings, dtype=float)[..., None] - self.heading_at(lanes, s))
+            d = d + heading_weight * np.abs(angle)
+        return d
+
+    def closest_lane(self, points, headings=None) -> np.ndarray:
+        """highway-env ``get_closest_lane_index`` for many points: lane indices ``(...)`` into :attr:`lanes`."""
+        return np.argmin(self.lane_distance(points, headings), axis=-1)
+
+    def on_lane(self, lane, points, margin: float = 0.0) -> np.ndarray:
+        """highway-env ``on_lane``: ``|r| <= width/2 + margin`` and ``-5 <= s < length + 5``."""
+        s, r = self.local_coordinates(lane, points)
+        lane = np.broadcast_to(np.asarray(lane), s.shape)
+        return (np.abs(r) <= self.width[lane] / 2 + margin) & (-VEHICLE_LENGTH <= s) & (
+            s < self.length[lane] + VEHICLE_LENGTH
+        )
+
+    def is_reachable_from(self, lane, points) -> np.ndarray:
+        """highway-env ``is_reachable_from``: not forbidden, ``|r| <= 2 width`` and ``0 <= s < length + 5``."""
+        s, r = self.local_coordinates(lane, points)
+        lane = np.broadcast_to(np.asarray(lane), s.shape)
+        close = (np.abs(r) <= 2 * self.width[lane]) & (0 <= s) & (s < self.length[lane] + VEHICLE_LENGTH)
+        return close & ~self.forbidden[lane]
+
+    def after_end(self, lane, points) -> np.ndarray:
+        """highway-env ``after_end``: ``s > length - 5/2``."""
+        s, _ = self.local_coordinates(lane, points)
+        lane = np.broadcast_to(np.asarray(lane), s.shape)
+        return s > self.length[lane] - VEHICLE_LENGTH / 2
+
+
+def _graph_order(keys: Sequence[LaneKey]) -> list[LaneKey]:
+    """Order lane keys as highway-env's nested ``graph[from][to][id]`` dict iterates them."""
+    froms: dict[str, dict[str, list[int]]] = {}
+    for f, t, i in keys:
+        froms.setdefault(f, {}).setdefault(t, []).append(i)
+    out = []
+    for f, tos in froms.items():
+        for t, ids in tos.items():
+            out.extend((f, t, i) for i in sorted(ids))
+    return out
+
+
+# -------------------------------------------------------------------- presets
+
+MERGE_ENDS = (220.0, 100.0, 100.0, 100.0)  # [m] ramp straight, converging sine, merge lane, after the merge
+RAMP_Y = 10.5  # [m] ramp centre line before the converging section (4 + 4 + 2.5)
+RAMP_AMPLITUDE = 3.25  # [m] amplitude of the converging sine lane
+
+
+def paper_merge() -> Road:
+    """The MAPPO-PIS merge road (the paper's code, upstream-code.md 1.1).
+
+    Main line ``a-b-c-d`` along y = 0 from x = 0 to 520; the ramp ``j-k`` at y = 10.5 for 0 <= x < 220, the
+    converging sine ``k-b`` down to y = 4 at x = 320, the merge lane ``("b","c",1)`` at y = 4 for
+    320 <= x < 420 (L = 100 m); a 2 x 2 m obstacle at (420, 4). Ramp, sine and merge lane are forbidden
+    (nobody may change lane *into* them), so only ramp -> main line lane changes exist.
+    """
+    c, s, n = LINE_CONTINUOUS_LINE, LINE_STRIPED, LINE_NONE
+    before, converging, merge, after = MERGE_ENDS
+    x_b, x_c = before + converging, before + converging + merge  # 320, 420
+    y_low = RAMP_Y - RAMP_AMPLITUDE  # sine centre line y = 7.25
+    lanes = [
+        Lane(("a", "b", 0), (0.0, 0.0), (x_b, 0.0), line_types=(c, c)),
+        Lane(("b", "c", 0), (x_b, 0.0), (x_c, 0.0), line_types=(c, s)),
+        Lane(("c", "d", 0), (x_c, 0.0), (x_c + after, 0.0), line_types=(c, c)),
+        Lane(("j", "k", 0), (0.0, RAMP_Y), (before, RAMP_Y), forbidden=True, line_types=(c, c)),
+        Lane(
+            ("k", "b", 0),
+            (before, y_low),
+            (x_b, y_low),
+            forbidden=True,
+            line_types=(c, c),
+            kind="sine",
+            amplitude=RAMP_AMPLITUDE,
+            pulsation=2 * np.pi / (2 * converging),
+            phase=np.pi / 2,
+        ),
+        Lane(("b", "c", 1), (x_b, LANE_WIDTH), (x_c, LANE_WIDTH), forbidden=True, line_types=(n, c)),
+    ]
+    return Road.from_lanes(lanes, [Obstacle(x_c, LANE_WIDTH)], name="paper-merge")
+
+
+PRESETS = {"paper-merge": paper_merge}
+MERGE_LANE: LaneKey = ("b", "c", 1)
