@@ -118,7 +118,7 @@ def point(value: Any, field: str) -> tuple[float, float]:
 
 def parse_road(data: Any, field: str = "road"):
     """A road from a preset name or ``{"lanes": [...], "obstacles": [...]}``."""
-    from shieldpis.road import LANE_WIDTH, PRESETS, Lane, Obstacle, Road
+    from shieldpis.road import LANE_WIDTH, PRESETS, Lane, Obstacle, Road, as_preset
 
     if isinstance(data, str):
         if data not in PRESETS:
@@ -172,8 +172,4 @@ def parse_road(data: Any, field: str = "road"):
             length=number(raw.get("length", 2.0), f"{f}.length", positive=True, hi=1e3),
             width=number(raw.get("width", 2.0), f"{f}.width", positive=True, hi=1e3),
         ))
-    road = Road.from_lanes(lanes, obstacles)
-    for name, make in PRESETS.items():  # an inline copy of a preset is that preset
-        if road.same_geometry(make()):
-            return make()
-    return road
+    return as_preset(Road.from_lanes(lanes, obstacles))  # an inline copy of a preset is that preset

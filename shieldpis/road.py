@@ -236,11 +236,7 @@ class Road:
                     float(obj.WIDTH),
                 )
             )
-        built = cls(tuple(lanes), tuple(obstacles))
-        for name, make in PRESETS.items():
-            if built.same_geometry(make()):
-                return make()
-        return built
+        return as_preset(cls(tuple(lanes), tuple(obstacles)))
 
     def to_highway_env(self, np_random: np.random.Generator | None = None, **road_kwargs):
         """A highway-env ``Road`` with the same lanes and obstacles (no vehicles)."""
@@ -433,6 +429,9 @@ def _graph_order(keys: Sequence[LaneKey]) -> list[LaneKey]:
 MERGE_ENDS = (220.0, 100.0, 100.0, 100.0)  # [m] ramp straight, converging sine, merge lane, after the merge
 RAMP_Y = 10.5  # [m] ramp centre line before the converging section (4 + 4 + 2.5)
 RAMP_AMPLITUDE = 3.25  # [m] amplitude of the converging sine lane
+# [m/s] lane speed limit. highway-env 1.12.1's IDM clips an HV's target speed to its lane's limit (default
+# 20 m/s); the 2021 code the paper ran had no such clip, and its HVs keep their 25-27 m/s: 30 never binds.
+PAPER_SPEED_LIMIT = 30.0
 
 
 def paper_merge() -> Road:
@@ -441,32 +440,43 @@ def paper_merge() -> Road:
     Main line ``a-b-c-d`` along y = 0 from x = 0 to 520; the ramp ``j-k`` at y = 10.5 for 0 <= x < 220, the
     converging sine ``k-b`` down to y = 4 at x = 320, the merge lane ``("b","c",1)`` at y = 4 for
     320 <= x < 420 (L = 100 m); a 2 x 2 m obstacle at (420, 4). Ramp, sine and merge lane are forbidden
-    (nobody may change lane *into* them), so only ramp -> main line lane changes exist.
+    (nobody may change lane *into* them), so only ramp -> main line lane changes exist. Speed limit 30 m/s.
     """
     c, s, n = LINE_CONTINUOUS_LINE, LINE_STRIPED, LINE_NONE
+    v = PAPER_SPEED_LIMIT
     before, converging, merge, after = MERGE_ENDS
     x_b, x_c = before + converging, before + converging + merge  # 320, 420
     y_low = RAMP_Y - RAMP_AMPLITUDE  # sine centre line y = 7.25
     lanes = [
-        Lane(("a", "b", 0), (0.0, 0.0), (x_b, 0.0), line_types=(c, c)),
-        Lane(("b", "c", 0), (x_b, 0.0), (x_c, 0.0), line_types=(c, s)),
-        Lane(("c", "d", 0), (x_c, 0.0), (x_c + after, 0.0), line_types=(c, c)),
-        Lane(("j", "k", 0), (0.0, RAMP_Y), (before, RAMP_Y), forbidden=True, line_types=(c, c)),
+        Lane(("a", "b", 0), (0.0, 0.0), (x_b, 0.0), line_types=(c, c), speed_limit=v),
+        Lane(("b", "c", 0), (x_b, 0.0), (x_c, 0.0), line_types=(c, s), speed_limit=v),
+        Lane(("c", "d", 0), (x_c, 0.0), (x_c + after, 0.0), line_types=(c, c), speed_limit=v),
+        Lane(("j", "k", 0), (0.0, RAMP_Y), (before, RAMP_Y), forbidden=True, line_types=(c, c), speed_limit=v),
         Lane(
             ("k", "b", 0),
             (before, y_low),
             (x_b, y_low),
             forbidden=True,
             line_types=(c, c),
+            speed_limit=v,
             kind="sine",
             amplitude=RAMP_AMPLITUDE,
             pulsation=2 * np.pi / (2 * converging),
             phase=np.pi / 2,
         ),
-        Lane(("b", "c", 1), (x_b, LANE_WIDTH), (x_c, LANE_WIDTH), forbidden=True, line_types=(n, c)),
+        Lane(("b", "c", 1), (x_b, LANE_WIDTH), (x_c, LANE_WIDTH), forbidden=True, line_types=(n, c), speed_limit=v),
     ]
     return Road.from_lanes(lanes, [Obstacle(x_c, LANE_WIDTH)], name="paper-merge")
 
 
 PRESETS = {"paper-merge": paper_merge}
+
+
+def as_preset(road: Road) -> Road:
+    """The named preset when ``road`` has exactly its geometry, else ``road`` itself."""
+    for make in PRESETS.values():
+        preset = make()
+        if road.same_geometry(preset):
+            return preset
+    return road
 MERGE_LANE: LaneKey = ("b", "c", 1)

@@ -255,9 +255,7 @@ class Scene:
             except UnicodeDecodeError:
                 raise SceneError("scene", f"{source} is not UTF-8 text") from None
         try:
-            data = json.loads(text, parse_constant=_refuse_constant)
-        except SceneError:
-            raise
+            data = json.loads(text)  # NaN / Infinity parse to floats, refused below by the field they are in
         except json.JSONDecodeError as err:
             raise SceneError("scene", f"invalid JSON in {where} (line {err.lineno}, column {err.colno})") from None
         except RecursionError:
@@ -356,10 +354,6 @@ _RANGES = {
     "lane_change_timer": {"lo": 0.0, "hi": 1e3},
     "delta": {"positive": True, "hi": 20.0},
 }
-
-
-def _refuse_constant(name: str):
-    raise SceneError("scene", f"{name} is not a valid number in a scene file")
 
 
 def _parse_vehicle(raw: Mapping, f: str, road: Road, cav_speeds: tuple[float, ...]) -> dict:

@@ -1,0 +1,35 @@
+# `make demo` and `make test` set everything up on a fresh machine (virtual environment, installs) and run.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-stamp
+# torch first, pinned: pip then takes the CPU build; a looser requirement can pull a multi-GB CUDA build.
+TORCH  := torch==2.13.0
+EXTRAS := train,ray,dev
+PYTEST_WORKERS ?= 2
+
+.PHONY: demo test proofs lint install clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet $(TORCH)
+	$(BIN)/python -m pip install --quiet -e ".[$(EXTRAS)]"
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/shieldpis demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) proofs_tests
+
+# the property tests with 10,000 examples each
+proofs: $(STAMP)
+	HYPOTHESIS_PROFILE=thorough $(BIN)/python -m pytest -n $(PYTEST_WORKERS) proofs_tests
+
+lint: $(STAMP)
+	$(BIN)/ruff check shieldpis trainers proofs_tests examples
+
+clean:
+	rm -rf $(VENV) .pytest_cache .hypothesis .ruff_cache *.egg-info

@@ -1,0 +1,18 @@
+"""Hypothesis profiles: ``ci`` (fast, the default, used by ``make test``) and ``thorough`` (``make proofs``).
+
+Select with ``HYPOTHESIS_PROFILE=thorough``. On failure Hypothesis prints the falsifying example and a
+``@reproduce_failure`` blob; the example database lives in ``.hypothesis/`` so a rerun replays it first.
+"""
+
+import os
+
+from hypothesis import HealthCheck, Verbosity, settings
+
+settings.register_profile(
+    "ci", max_examples=60, deadline=None, print_blob=True, suppress_health_check=[HealthCheck.too_slow]
+)
+settings.register_profile(
+    "thorough", max_examples=10_000, deadline=None, print_blob=True, verbosity=Verbosity.normal,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))

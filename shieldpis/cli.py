@@ -1,0 +1,157 @@
+"""The ``shieldpis`` command.
+
+    shieldpis demo [--mode hard] [--traffic homogeneous ...] [--episodes 50] [--seed 0]
+    shieldpis scene --mode hard --seed 3 -o scene.json
+    shieldpis validate scene.json
+
+Exit status: 0 on success, 2 on bad input (one line on stderr naming the offending field), 1 on an
+internal error (one line; set ``SHIELDPIS_DEBUG=1`` for the traceback). Never a traceback by default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+MODES = ("easy", "hard")
+TRAFFIC = ("homogeneous", "heterogeneous", "released")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with usage errors as one line and exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+class BadInput(ValueError):
+    """Bad command-line input that is not a scene field."""
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}")
+    return value
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="shieldpis", description="Formal safety shields for multi-agent driving policies.")
+    from shieldpis import __version__
+
+    parser.add_argument("--version", action="version", version=f"shieldpis {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    demo = sub.add_parser("demo", help="run a seeded episode batch of the paper scenario and print a table")
+    demo.add_argument("--mode", choices=MODES, default="hard", help="traffic density (default: hard)")
+    demo.add_argument("--traffic", choices=TRAFFIC, action="append",
+                      help="HV styles: all normal, random per HV, or the released code's fixed mix; repeat for "
+                           "several rows (default: homogeneous and heterogeneous)")
+    demo.add_argument("--episodes", type=_positive, default=50, help="episodes per row (default: 50)")
+    demo.add_argument("--seed", type=_seed, default=0, help="first episode seed (default: 0)")
+    demo.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    scene = sub.add_parser("scene", help="write the reset scene of the reference env as a scene file")
+    scene.add_argument("--mode", choices=MODES, default="easy", help="traffic density (default: easy)")
+    scene.add_argument("--traffic", choices=TRAFFIC, default="homogeneous", help="HV styles")
+    scene.add_argument("--seed", type=_seed, default=0, help="reset seed (default: 0)")
+    scene.add_argument("-o", "--output", metavar="FILE", help="output file (default: standard output)")
+
+    validate = sub.add_parser("validate", help="check a scene file and print a summary")
+    validate.add_argument("scene", metavar="SCENE.json", help="a shieldpis.scene/1 file")
+    return parser
+
+
+def _cmd_demo(args) -> int:
+    from shieldpis.demo import main as demo_main
+
+    traffic = tuple(args.traffic or ("homogeneous", "heterogeneous"))
+    print(demo_main(args.mode, traffic, args.episodes, args.seed, progress=not args.no_progress))
+    return 0
+
+
+def _cmd_scene(args) -> int:
+    import gymnasium as gym
+
+    from shieldpis import ENV_ID, Scene
+
+    env = gym.make(ENV_ID, config={"mode": args.mode, "traffic": args.traffic})
+    env.reset(seed=args.seed)
+    scene = Scene.from_highway_env(env)
+    env.close()
+    scene = Scene.from_dict({**scene.to_dict(), "meta": {"env": ENV_ID, "mode": args.mode,
+                                                         "traffic": args.traffic, "seed": args.seed}})
+    if args.output:
+        try:
+            scene.to_json(args.output)
+        except OSError as err:
+            raise BadInput(f"output: cannot write {args.output}: {err.strerror or err}") from None
+        print(f"wrote {args.output}: {scene.n_cavs} CAVs, {scene.n_vehicles - scene.n_cavs} HVs", file=sys.stderr)
+    else:
+        print(scene.to_json())
+    return 0
+
+
+def _cmd_validate(args) -> int:
+    from shieldpis import Scene
+
+    scene = Scene.from_json(args.scene)
+    summary = {
+        "valid": True,
+        "road": scene.road.name or "inline",
+        "cavs": list(scene.cav_ids),
+        "hvs": [scene.ids[i] for i in scene.hv_indices],
+        "actions": {k: int(a) for k, a in zip(scene.cav_ids, scene.action_array())},
+    }
+    print(json.dumps(summary))
+    return 0
+
+
+COMMANDS = {"demo": _cmd_demo, "scene": _cmd_scene, "validate": _cmd_validate}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    from shieldpis import SceneError
+
+    try:
+        return COMMANDS[args.command](args)
+    except (SceneError, BadInput) as err:  # bad input: one line naming the field
+        print(f"shieldpis: error: {_one_line(err)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("shieldpis: interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:  # never a traceback, unless asked for
+        if os.environ.get("SHIELDPIS_DEBUG"):
+            raise
+        print(f"shieldpis: internal error: {type(err).__name__}: {_one_line(err)} "
+              "(set SHIELDPIS_DEBUG=1 for the traceback)", file=sys.stderr)
+        return 1
+
+
+def _one_line(err: BaseException) -> str:
+    return " ".join(str(err).split())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
