@@ -19,6 +19,8 @@ Per-vehicle arrays, all of shape ``(V,)`` in the scene's vehicle order:
 ``crashed``               highway-env's ``crashed`` flag
 ``lane_change_timer``     HVs: MOBIL timer [s] (highway-env ``timer``); NaN for CAVs
 ``delta``                 HVs: IDM acceleration exponent (highway-env ``DELTA``); NaN for CAVs
+``impact_x, impact_y``    a collision displacement highway-env has computed but not yet applied (it is
+                          applied, and the vehicle marked crashed, at its next step); NaN when none
 ========================  ===========================================================================
 """
 
@@ -49,9 +51,10 @@ LANE_CHANGE_DELAY = 1.0  # [s] highway-env IDMVehicle.LANE_CHANGE_DELAY
 SPEED_LIMIT = 50.0  # [m/s] largest |speed| accepted in a file (highway-env clips at 40)
 
 _VEHICLE_KEYS = {"id", "kind", "style", "x", "y", "heading", "speed", "length", "width", "lane", "target_lane",
-                 "target_speed", "crashed", "lane_change_timer", "delta"}
+                 "target_speed", "crashed", "lane_change_timer", "delta", "impact"}
 _SCENE_KEYS = {"schema", "road", "vehicles", "actions", "cav_target_speeds", "meta"}
-_FLOAT_FIELDS = ("x", "y", "heading", "speed", "length", "width", "target_speed", "lane_change_timer", "delta")
+_FLOAT_FIELDS = ("x", "y", "heading", "speed", "length", "width", "target_speed", "lane_change_timer", "delta",
+                 "impact_x", "impact_y")
 
 
 def default_lane_change_timer(x: float, y: float) -> float:
@@ -89,6 +92,8 @@ class Scene:
     crashed: np.ndarray
     lane_change_timer: np.ndarray
     delta: np.ndarray
+    impact_x: np.ndarray
+    impact_y: np.ndarray
     actions: Mapping[str, int] = field(default_factory=dict)
     cav_target_speeds: tuple[float, ...] = CAV_TARGET_SPEEDS
     meta: Mapping[str, Any] = field(default_factory=dict)
@@ -121,6 +126,11 @@ class Scene:
                 value = float(getattr(self, name)[i])
                 if name in ("lane_change_timer", "delta") and self.is_cav[i]:
                     continue
+                if name in ("impact_x", "impact_y"):
+                    if math.isnan(self.impact_x[i]) != math.isnan(self.impact_y[i]):
+                        raise SceneError(f"{f}.impact", "both components or none")
+                    if math.isnan(value):
+                        continue
                 v.number(value, f"{f}.{name}", **_RANGES[name])
             for name in ("lane", "target_lane"):
                 if not 0 <= getattr(self, name)[i] < self.road.n_lanes:
@@ -226,6 +236,8 @@ class Scene:
             if not self.is_cav[i]:
                 d["lane_change_timer"] = float(self.lane_change_timer[i])
                 d["delta"] = float(self.delta[i])
+            if not math.isnan(self.impact_x[i]):
+                d["impact"] = [float(self.impact_x[i]), float(self.impact_y[i])]
             vehicles.append(d)
         out = {"schema": SCHEMA, "road": self.road.to_dict(), "vehicles": vehicles,
                "actions": {k: int(a) for k, a in self.actions.items()}}
@@ -339,6 +351,9 @@ class Scene:
             columns["crashed"].append(bool(veh.crashed))
             columns["lane_change_timer"].append(math.nan if cav else float(veh.timer))
             columns["delta"].append(math.nan if cav else float(veh.DELTA))
+            impact = getattr(veh, "impact", None)
+            columns["impact_x"].append(math.nan if impact is None else float(impact[0]))
+            columns["impact_y"].append(math.nan if impact is None else float(impact[1]))
         return cls(road=road, actions=dict(actions or {}), cav_target_speeds=cav_speeds or CAV_TARGET_SPEEDS,
                    **columns)
 
@@ -353,6 +368,8 @@ _RANGES = {
     "width": {"positive": True, "hi": 50.0},
     "lane_change_timer": {"lo": 0.0, "hi": 1e3},
     "delta": {"positive": True, "hi": 20.0},
+    "impact_x": {"lo": -100.0, "hi": 100.0},
+    "impact_y": {"lo": -100.0, "hi": 100.0},
 }
 
 
@@ -387,6 +404,11 @@ def _parse_vehicle(raw: Mapping, f: str, road: Road, cav_speeds: tuple[float, ..
         timer = raw.get("lane_change_timer", default_lane_change_timer(row["x"], row["y"]))
         row["lane_change_timer"] = v.number(timer, f"{f}.lane_change_timer", **_RANGES["lane_change_timer"])
         row["delta"] = v.number(raw.get("delta", IDM_DELTA), f"{f}.delta", **_RANGES["delta"])
+    row["impact_x"] = row["impact_y"] = math.nan
+    if raw.get("impact") is not None:
+        impact = v.sequence(raw["impact"], f"{f}.impact", length=2)
+        row["impact_x"] = v.number(impact[0], f"{f}.impact[0]", **_RANGES["impact_x"])
+        row["impact_y"] = v.number(impact[1], f"{f}.impact[1]", **_RANGES["impact_y"])
     return row
 
 

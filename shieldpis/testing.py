@@ -50,6 +50,8 @@ def vehicle_dicts(draw, road: Road, vehicle_id: str, kind: str, speeds: tuple[fl
         "target_lane": list(road.lane_keys[target_lane]),
         "crashed": draw(st.booleans()),
     }
+    if draw(st.integers(0, 9)) == 0:  # now and then, a collision displacement still to be applied
+        d["impact"] = [draw(_finite(-2.0, 2.0)), draw(_finite(-2.0, 2.0))]
     if kind == "cav":
         d["target_speed"] = draw(st.sampled_from(CAV_TARGET_SPEEDS))
     else:
