@@ -115,6 +115,27 @@ def test_road_graph_matches_highway_env(roads):
             assert ours.lane_keys[ours.next_lane(j, p)] == he.network.next_lane(key, position=p)
 
 
+def test_vectorised_graph_tables_match_highway_env(roads):
+    _, he, ours = roads
+    rng = np.random.default_rng(6)
+    lanes, points = [], []
+    for j, key in enumerate(ours.lane_keys):
+        lane = he.network.get_lane(key)
+        for s in rng.uniform(lane.length - 10, lane.length + 5, 20):
+            lanes.append(j)
+            points.append(lane.position(s, rng.uniform(-3, 3)))
+    many = ours.next_lane_many(np.array(lanes), np.array(points))
+    for j, p, got in zip(lanes, points, many):
+        assert ours.lane_keys[got] == he.network.next_lane(ours.lane_keys[j], position=p)
+    for j, (f, t, i) in enumerate(ours.lane_keys):
+        n = len(he.network.graph[f][t])
+        assert ours.lane_keys[ours.command_left[j]] == (f, t, int(np.clip(i - 1, 0, n - 1)))
+        assert ours.lane_keys[ours.command_right[j]] == (f, t, int(np.clip(i + 1, 0, n - 1)))
+        sides = [ours.lane_keys[k] for k in (ours.side_left[j], ours.side_right[j]) if k >= 0]
+        assert sides == he.network.side_lanes((f, t, i))
+        assert ours.speed_limit[j] == he.network.get_lane((f, t, i)).speed_limit
+
+
 def test_round_trip_through_highway_env_and_dict(roads):
     name, he, ours = roads
     again = Road.from_highway_env(ours.to_highway_env())

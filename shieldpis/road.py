@@ -111,6 +111,16 @@ class Road:
     phase: np.ndarray = field(init=False, repr=False)
     forbidden: np.ndarray = field(init=False, repr=False)
     obstacle_boxes: np.ndarray = field(init=False, repr=False)  # (O, 5): x, y, heading, length, width
+    speed_limit: np.ndarray = field(init=False, repr=False)
+    # graph tables, (L,) lane indices: the lane a LANE_LEFT / LANE_RIGHT command aims at (id -/+ 1 clipped to
+    # the road, so the lane itself at the edge); the MOBIL side lanes (id -/+ 1, or -1 when there is none)
+    command_left: np.ndarray = field(init=False, repr=False)
+    command_right: np.ndarray = field(init=False, repr=False)
+    side_left: np.ndarray = field(init=False, repr=False)
+    side_right: np.ndarray = field(init=False, repr=False)
+    # next-lane candidates (L, K), in the order highway-env's next_lane considers them; -1 pads
+    next_candidates: np.ndarray = field(init=False, repr=False)
+    road_group: np.ndarray = field(init=False, repr=False)  # (L,) one id per road (from, to)
 
     def __post_init__(self) -> None:
         if not self.lanes:
@@ -145,8 +155,19 @@ class Road:
         for name, value in values.items():
             value.setflags(write=False)
             object.__setattr__(self, name, value)
-        object.__setattr__(self, "_index", {k: i for i, k in enumerate(keys)})
+        index = {k: i for i, k in enumerate(keys)}
+        object.__setattr__(self, "_index", index)
         object.__setattr__(self, "_sine", sine)
+        object.__setattr__(self, "_any_sine", bool(sine.any()))
+        object.__setattr__(self, "_all_lanes", np.arange(len(self.lanes)))
+        for name, value in (("_sx", start[:, 0]), ("_sy", start[:, 1]), ("_dx", direction[:, 0]),
+                            ("_dy", direction[:, 1]), ("_nx", -direction[:, 1]), ("_ny", direction[:, 0])):
+            object.__setattr__(self, name, value.copy())
+        tables = _graph_tables(keys, index)
+        tables["speed_limit"] = np.array([lane.speed_limit for lane in self.lanes], dtype=float)
+        for name, value in tables.items():
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
 
     # ---------------------------------------------------------------- construction and serialisation
 
@@ -331,6 +352,26 @@ class Road:
             return lane
         return self._index[(_to, best[1], best[2])]
 
+    def next_lane_many(self, lane, points) -> np.ndarray:
+        """:meth:`next_lane` for many (lane, position) pairs at once: ``lane (...)``, ``points (..., 2)``.
+
+        highway-env picks, among the roads leaving the lane's end node (in graph order), the one whose
+        candidate lane is closest to the projected position, the first on ties; a road with as many lanes as
+        the current one offers only the same id, another road its closest lane (first on ties). Both
+        first-on-ties rules together are the first minimum over the candidates in that order."""
+        lane = np.asarray(lane)
+        points = np.asarray(points, dtype=float)
+        s, _ = self.local_coordinates(lane, points)
+        projected = self.position(lane, s, 0.0)  # (..., 2)
+        cands = self.next_candidates[lane]  # (..., K)
+        valid = cands >= 0
+        safe = np.where(valid, cands, 0)
+        cs, cr = self.local_coordinates(safe, projected[..., None, :])
+        dist = np.abs(cr) + np.maximum(cs - self.length[safe], 0.0) + np.maximum(-cs, 0.0)
+        dist = np.where(valid, dist, np.inf)
+        best = np.take_along_axis(safe, np.argmin(dist, axis=-1)[..., None], axis=-1)[..., 0]
+        return np.where(valid.any(axis=-1), best, lane)
+
     def _destinations(self, node: str) -> list[str]:
         seen = []
         for f, t, _ in self.lane_keys:
@@ -349,31 +390,40 @@ class Road:
 
     def position(self, lane, s, r) -> np.ndarray:
         """World position ``(..., 2)`` of lane coordinates ``(s, r)`` on lanes ``lane`` (broadcast)."""
-        lane, s, r = np.broadcast_arrays(np.asarray(lane), np.asarray(s, dtype=float), np.asarray(r, dtype=float))
+        lane = np.asarray(lane)
+        s, r = np.asarray(s, dtype=float), np.asarray(r, dtype=float)
         r = r + self.amplitude[lane] * np.sin(self.pulsation[lane] * s + self.phase[lane])
-        return self.start[lane] + s[..., None] * self.direction[lane] + r[..., None] * self.lateral[lane]
+        x = self._sx[lane] + s * self._dx[lane] + r * self._nx[lane]
+        y = self._sy[lane] + s * self._dy[lane] + r * self._ny[lane]
+        return np.stack(np.broadcast_arrays(x, y), axis=-1)
 
     def heading_at(self, lane, s) -> np.ndarray:
         """Lane heading [rad] at longitudinal coordinate ``s`` (broadcast)."""
-        lane, s = np.broadcast_arrays(np.asarray(lane), np.asarray(s, dtype=float))
+        lane = np.asarray(lane)
+        s = np.asarray(s, dtype=float)
         slope = self.amplitude[lane] * self.pulsation[lane] * np.cos(self.pulsation[lane] * s + self.phase[lane])
         return np.where(self._sine[lane], self.heading[lane] + np.arctan(slope), self.heading[lane])
+
+    def lane_coordinates(self, lane, x, y) -> tuple[np.ndarray, np.ndarray]:
+        """``(s, r)`` of points with coordinates ``x, y`` on lanes ``lane`` (all broadcast together)."""
+        lane = np.asarray(lane)
+        ex = x - self._sx[lane]
+        ey = y - self._sy[lane]
+        s = ex * self._dx[lane] + ey * self._dy[lane]
+        r = ex * self._nx[lane] + ey * self._ny[lane]
+        if self._any_sine:
+            r = r - self.amplitude[lane] * np.sin(self.pulsation[lane] * s + self.phase[lane])
+        return s, r
 
     def local_coordinates(self, lane, points) -> tuple[np.ndarray, np.ndarray]:
         """``(s, r)`` of ``points (..., 2)`` on lanes ``lane (...)`` (broadcast)."""
         points = np.asarray(points, dtype=float)
-        lane = np.broadcast_to(np.asarray(lane), np.broadcast_shapes(np.shape(lane), points.shape[:-1]))
-        delta = points - self.start[lane]
-        s = delta[..., 0] * self.direction[lane][..., 0] + delta[..., 1] * self.direction[lane][..., 1]
-        r = delta[..., 0] * self.lateral[lane][..., 0] + delta[..., 1] * self.lateral[lane][..., 1]
-        r = r - self.amplitude[lane] * np.sin(self.pulsation[lane] * s + self.phase[lane])
-        return s, r
+        return self.lane_coordinates(lane, points[..., 0], points[..., 1])
 
     def local_coordinates_all(self, points) -> tuple[np.ndarray, np.ndarray]:
         """``(s, r)`` of ``points (..., 2)`` on every lane: two arrays ``(..., L)``."""
         points = np.asarray(points, dtype=float)
-        lanes = np.arange(self.n_lanes)
-        return self.local_coordinates(lanes, points[..., None, :])
+        return self.lane_coordinates(self._all_lanes, points[..., 0, None], points[..., 1, None])
 
     def lane_distance(self, points, headings=None, heading_weight: float = 1.0) -> np.ndarray:
         """highway-env ``distance_with_heading`` of every point to every lane, ``(..., L)``:
@@ -381,8 +431,7 @@ class Road:
         s, r = self.local_coordinates_all(points)
         d = np.abs(r) + np.maximum(s - self.length, 0.0) + np.maximum(-s, 0.0)
         if headings is not None:
-            lanes = np.arange(self.n_lanes)
-            angle = _wrap_to_pi(np.asarray(headings, dtype=float)[..., None] - self.heading_at(lanes, s))
+            angle = _wrap_to_pi(np.asarray(headings, dtype=float)[..., None] - self.heading_at(self._all_lanes, s))
             d = d + heading_weight * np.abs(angle)
         return d
 
@@ -393,7 +442,7 @@ class Road:
     def on_lane(self, lane, points, margin: float = 0.0) -> np.ndarray:
         """highway-env ``on_lane``: ``|r| <= width/2 + margin`` and ``-5 <= s < length + 5``."""
         s, r = self.local_coordinates(lane, points)
-        lane = np.broadcast_to(np.asarray(lane), s.shape)
+        lane = np.asarray(lane)
         return (np.abs(r) <= self.width[lane] / 2 + margin) & (-VEHICLE_LENGTH <= s) & (
             s < self.length[lane] + VEHICLE_LENGTH
         )
@@ -401,15 +450,46 @@ class Road:
     def is_reachable_from(self, lane, points) -> np.ndarray:
         """highway-env ``is_reachable_from``: not forbidden, ``|r| <= 2 width`` and ``0 <= s < length + 5``."""
         s, r = self.local_coordinates(lane, points)
-        lane = np.broadcast_to(np.asarray(lane), s.shape)
+        lane = np.asarray(lane)
         close = (np.abs(r) <= 2 * self.width[lane]) & (0 <= s) & (s < self.length[lane] + VEHICLE_LENGTH)
         return close & ~self.forbidden[lane]
 
     def after_end(self, lane, points) -> np.ndarray:
         """highway-env ``after_end``: ``s > length - 5/2``."""
         s, _ = self.local_coordinates(lane, points)
-        lane = np.broadcast_to(np.asarray(lane), s.shape)
-        return s > self.length[lane] - VEHICLE_LENGTH / 2
+        return s > self.length[np.asarray(lane)] - VEHICLE_LENGTH / 2
+
+
+def _graph_tables(keys: list[LaneKey], index: dict) -> dict[str, np.ndarray]:
+    """Lane-change and next-lane lookup tables of a road graph (see the ``Road`` fields)."""
+    size = {}
+    for f, t, _ in keys:
+        size[(f, t)] = size.get((f, t), 0) + 1
+    destinations: dict[str, list[str]] = {}
+    for f, t, _ in keys:
+        if t not in destinations.setdefault(f, []):
+            destinations[f].append(t)
+    groups = {ft: g for g, ft in enumerate(dict.fromkeys((f, t) for f, t, _ in keys))}
+    left, right, side_left, side_right, nexts = [], [], [], [], []
+    for f, t, i in keys:
+        n = size[(f, t)]
+        left.append(index[(f, t, min(max(i - 1, 0), n - 1))])
+        right.append(index[(f, t, min(max(i + 1, 0), n - 1))])
+        side_left.append(index[(f, t, i - 1)] if i > 0 else -1)
+        side_right.append(index[(f, t, i + 1)] if i < n - 1 else -1)
+        cands = []
+        for nt in destinations.get(t, []):
+            m = size[(t, nt)]
+            cands += [index[(t, nt, i)]] if m == n else [index[(t, nt, j)] for j in range(m)]
+        nexts.append(cands)
+    width = max(1, max(len(c) for c in nexts))
+    table = np.full((len(keys), width), -1, dtype=np.int64)
+    for row, cands in enumerate(nexts):
+        table[row, : len(cands)] = cands
+    as_int = lambda values: np.array(values, dtype=np.int64)  # noqa: E731
+    return {"command_left": as_int(left), "command_right": as_int(right), "side_left": as_int(side_left),
+            "side_right": as_int(side_right), "next_candidates": table,
+            "road_group": as_int([groups[(f, t)] for f, t, _ in keys])}
 
 
 def _graph_order(keys: Sequence[LaneKey]) -> list[LaneKey]:

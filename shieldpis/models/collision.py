@@ -1,0 +1,135 @@
+"""highway-env's collision rule (``RoadObject.handle_collisions``, ``utils.are_polygons_intersecting``), vectorised.
+
+After every simulation step, each pair (i, j > i) of vehicles and then each (vehicle, obstacle) pair, in road
+order, is checked. For boxes A (the earlier object) and B, with displacements u_A = v_A dt and u_B = v_B dt
+(velocity along the heading, no slip):
+
+- pre-check: no contact when |p_B - p_A| > (diag_A + diag_B) / 2 + v_A dt;
+- separating axes: the 4 edge normals of A, then the 4 of B; on each axis n, with projections [a-, a+] and
+  [b-, b+], ``interval_distance`` = b- - a+ if a- < b- else a- - b+;
+  *intersecting* unless some axis has a positive interval distance; A's projection is then swept by
+  n . (u_A - u_B) and *will intersect* unless some axis has a positive swept distance;
+- translation: the axis of smallest |swept distance| (first on ties), oriented from B towards A, times that
+  distance.
+
+Effects: intersecting boxes are both marked crashed; boxes that will intersect get an impact, applied to the
+position (and marking the vehicle crashed) at its next step: t/2 and -t/2 for two vehicles, t for a vehicle
+against an obstacle. A later pair overwrites an earlier impact of the same vehicle.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+@lru_cache(maxsize=64)
+def pair_order(n_vehicles: int, n_obstacles: int) -> tuple[np.ndarray, np.ndarray]:
+    """(first, second) object indices of every checked pair, in highway-env's order (obstacles after V)."""
+    first, second = [], []
+    for i in range(n_vehicles):
+        for j in range(i + 1, n_vehicles):
+            first.append(i)
+            second.append(j)
+        for o in range(n_obstacles):
+            first.append(i)
+            second.append(n_vehicles + o)
+    return np.array(first, dtype=np.int64), np.array(second, dtype=np.int64)
+
+
+def polygons(x, y, heading, length, width) -> np.ndarray:
+    """Box corners ``(P, 4, 2)`` in highway-env's order, computed as ``RoadObject.polygon`` does (a rotation
+    matrix product, whose rounding differs from the expanded sum: it matters for exactly touching boxes)."""
+    c, s = np.cos(heading), np.sin(heading)
+    rotation = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)  # (P, 2, 2)
+    local = np.stack([np.stack([-length / 2, -length / 2, length / 2, length / 2], axis=-1),
+                      np.stack([-width / 2, width / 2, width / 2, -width / 2], axis=-1)], axis=-2)  # (P, 2, 4)
+    return np.swapaxes(rotation @ local, -1, -2) + np.stack([x, y], axis=-1)[:, None, :]
+
+
+def _interval_distance(min_a, max_a, min_b, max_b):
+    return np.where(min_a < min_b, min_b - max_a, min_a - max_b)
+
+
+def sat_with_lookahead(poly_a, poly_b, disp_a, disp_b):
+    """``are_polygons_intersecting`` for arrays of pairs: poly (P, 4, 2), disp (P, 2).
+
+    Returns (intersecting (P,), will_intersect (P,), translation (P, 2); zero where not will_intersect)."""
+    edges = []
+    for poly in (poly_a, poly_b):
+        p1, p2 = poly, np.roll(poly, -1, axis=1)
+        normal = np.stack([-p2[..., 1] + p1[..., 1], p2[..., 0] - p1[..., 0]], axis=-1)  # (P, 4, 2)
+        edges.append(normal / np.sqrt(normal[..., 0] ** 2 + normal[..., 1] ** 2)[..., None])
+    normals = np.concatenate(edges, axis=1)  # (P, 8, 2)
+    proj_a = np.einsum("pkd,pcd->pkc", normals, poly_a)  # (P, 8, 4)
+    proj_b = np.einsum("pkd,pcd->pkc", normals, poly_b)
+    min_a, max_a = proj_a.min(axis=-1), proj_a.max(axis=-1)
+    min_b, max_b = proj_b.min(axis=-1), proj_b.max(axis=-1)
+    intersecting = ~(_interval_distance(min_a, max_a, min_b, max_b) > 0).any(axis=-1)
+    rel = disp_a - disp_b
+    vp = normals[..., 0] * rel[:, None, 0] + normals[..., 1] * rel[:, None, 1]  # (P, 8)
+    min_a = np.where(vp < 0, min_a + vp, min_a)
+    max_a = np.where(vp < 0, max_a, max_a + vp)
+    distance = _interval_distance(min_a, max_a, min_b, max_b)
+    will = ~(distance > 0).any(axis=-1)
+    k = np.argmin(np.abs(distance), axis=-1)  # first smallest |distance|
+    axis = normals[np.arange(len(k)), k]  # (P, 2)
+    centre = poly_a.mean(axis=1) - poly_b.mean(axis=1)
+    sign = np.where((centre * axis).sum(axis=-1) > 0, 1.0, -1.0)
+    min_distance = np.abs(distance[np.arange(len(k)), k])
+    translation = np.where(will[:, None], min_distance[:, None] * (sign[:, None] * axis), 0.0)
+    return intersecting, will, translation
+
+
+def handle_collisions(objects, n_vehicles: int, dt: float):
+    """One collision pass after a step. ``objects`` as :class:`~shieldpis.models.neighbours.Objects`.
+
+    Returns (newly crashed (E, V) bool, impact_x, impact_y (E, V), NaN where no impact)."""
+    e, n = objects.x.shape
+    first, second = pair_order(n_vehicles, n - n_vehicles)
+    crashed = np.zeros((e, n_vehicles), dtype=bool)
+    impact_x = np.full((e, n_vehicles), np.nan)
+    impact_y = np.full((e, n_vehicles), np.nan)
+    if len(first) == 0:
+        return crashed, impact_x, impact_y
+    x, y = objects.x, objects.y
+    dist = np.hypot(x[:, second] - x[:, first], y[:, second] - y[:, first])
+    diag = np.sqrt(objects.length**2 + objects.width**2)
+    reach = (diag[:, first] + diag[:, second]) / 2 + objects.speed[:, first] * dt
+    close = (dist <= reach) & objects.present[:, first] & objects.present[:, second]
+    if not close.any():
+        return crashed, impact_x, impact_y
+    ee, pp = np.nonzero(close)  # (K,) the candidate pairs, in (scene, pair) order
+    a, b = first[pp], second[pp]
+    poly_a = polygons(x[ee, a], y[ee, a], objects.heading[ee, a], objects.length[ee, a], objects.width[ee, a])
+    poly_b = polygons(x[ee, b], y[ee, b], objects.heading[ee, b], objects.length[ee, b], objects.width[ee, b])
+
+    def displacement(idx):
+        v, h = objects.speed[ee, idx], objects.heading[ee, idx]
+        return np.stack([v * np.cos(h) * dt, v * np.sin(h) * dt], axis=-1)
+
+    intersecting, will, translation = sat_with_lookahead(poly_a, poly_b, displacement(a), displacement(b))
+    b_is_vehicle = b < n_vehicles
+    hit = intersecting
+    crashed[ee[hit], a[hit]] = True
+    crashed[ee[hit & b_is_vehicle], b[hit & b_is_vehicle]] = True
+    # impacts: a later pair overwrites an earlier impact of the same vehicle
+    share = np.where(b_is_vehicle, 0.5, 1.0)
+    writes = [(a, will, share), (b, will & b_is_vehicle, -0.5 * np.ones_like(share))]
+    rows = np.concatenate([ee[m] for _, m, _ in writes])
+    if rows.size == 0:
+        return crashed, impact_x, impact_y
+    cols = np.concatenate([who[m] for who, m, _ in writes])
+    rank = np.concatenate([pp[m] for _, m, _ in writes])
+    value = np.concatenate([translation[m] * f[m][:, None] for _, m, f in writes])
+    last = _last_per_cell(rows * n_vehicles + cols, rank)
+    impact_x[rows[last], cols[last]] = value[last, 0]
+    impact_y[rows[last], cols[last]] = value[last, 1]
+    return crashed, impact_x, impact_y
+
+
+def _last_per_cell(cells: np.ndarray, rank: np.ndarray) -> np.ndarray:
+    """Indices of the entry of largest rank for each distinct cell."""
+    order = np.argsort(rank, kind="stable")[::-1]
+    _, first = np.unique(cells[order], return_index=True)
+    return order[first]

@@ -1,0 +1,121 @@
+"""Low-level controllers of highway-env's ``ControlledVehicle`` and ``MDPVehicle`` (``vehicle/controller.py``).
+
+Lateral (``steering_control``), towards the centre line of the target lane, with (s, r) the vehicle's lane
+coordinates on it:
+
+    psi_f   = lane heading at s + v TAU_PURSUIT                    look-ahead heading
+    v_lat   = -KP_LATERAL r                                         lateral speed command
+    psi_ref = psi_f + clip(arcsin(clip(v_lat / v, -1, 1)), -pi/4, pi/4)
+    omega   = KP_HEADING wrap(psi_ref - psi)                        heading-rate command
+    delta   = arctan(2 tan(arcsin(clip(L / 2 / v omega, -1, 1))))   clipped to +-MAX_STEERING_ANGLE
+
+(v passed through ``not_zero``). Longitudinal (``speed_control``): a = KP_A (v_target - v).
+
+Meta-actions (``MDPVehicle.act``): FASTER / SLOWER set the target speed to the grid speed one index above /
+below the index *of the current speed*, ``round((v - v_0) / (v_N - v_0) N)`` clipped; LANE_LEFT / LANE_RIGHT
+aim at the lane id -/+ 1 of the target lane's road (clipped), taken only if ``is_reachable_from`` the
+position; IDLE keeps the targets. Every ``act`` first calls ``follow_road``: past the end of its target
+lane (``after_end``), a vehicle targets the next lane.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shieldpis.road import Road
+
+TAU_ACC = 0.6  # [s]
+TAU_HEADING = 0.2  # [s]
+TAU_LATERAL = 0.6  # [s]
+TAU_PURSUIT = 0.5 * TAU_HEADING  # [s]
+KP_A = 1 / TAU_ACC  # [1/s]
+KP_HEADING = 1 / TAU_HEADING  # [1/s]
+KP_LATERAL = 1 / TAU_LATERAL  # [1/s]
+MAX_STEERING_ANGLE = np.pi / 3  # [rad]
+NOT_ZERO_EPS = 1e-2  # highway-env utils.not_zero
+
+LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = 0, 1, 2, 3, 4
+NO_ACTION = -1
+
+
+def not_zero(x: np.ndarray, eps: float = NOT_ZERO_EPS) -> np.ndarray:
+    """highway-env ``utils.not_zero``: x if |x| > eps, else +eps (x >= 0) or -eps."""
+    return np.where(np.abs(x) > eps, x, np.where(x >= 0, eps, -eps))
+
+
+def wrap_to_pi(angle: np.ndarray) -> np.ndarray:
+    return ((angle + np.pi) % (2 * np.pi)) - np.pi
+
+
+def lane_tracking(road: Road, lane: np.ndarray, x, y, heading, speed):
+    """Shared first steps of both steering laws: (r, psi_f - psi wrapped, speed guarded by not_zero)."""
+    pts = np.stack([x, y], axis=-1)
+    s, r = road.local_coordinates(lane, pts)
+    future_heading = road.heading_at(lane, s + speed * TAU_PURSUIT)
+    return r, future_heading, not_zero(speed)
+
+
+def steering_control(road: Road, lane: np.ndarray, x, y, heading, speed, length) -> np.ndarray:
+    """ControlledVehicle.steering_control towards ``lane`` (indices), clipped to the steering limit."""
+    r, future_heading, v = lane_tracking(road, lane, x, y, heading, speed)
+    lateral_speed_command = -KP_LATERAL * r
+    heading_command = np.arcsin(np.clip(lateral_speed_command / v, -1, 1))
+    heading_ref = future_heading + np.clip(heading_command, -np.pi / 4, np.pi / 4)
+    heading_rate_command = KP_HEADING * wrap_to_pi(heading_ref - heading)
+    slip_angle = np.arcsin(np.clip(length / 2 / v * heading_rate_command, -1, 1))
+    steering = np.arctan(2 * np.tan(slip_angle))
+    return np.clip(steering, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
+
+
+def linear_steering_control(road: Road, lane, x, y, heading, speed, length, k_heading, k_lateral) -> np.ndarray:
+    """LinearVehicle.steering_control: theta . [wrap(psi_f - psi) L / v, -r L / v^2] (not clipped here)."""
+    r, future_heading, v = lane_tracking(road, lane, x, y, heading, speed)
+    f_heading = wrap_to_pi(future_heading - heading) * length / v
+    f_lateral = -r * length / (v**2)
+    return k_heading * f_heading + k_lateral * f_lateral
+
+
+def speed_control(target_speed: np.ndarray, speed: np.ndarray) -> np.ndarray:
+    """ControlledVehicle.speed_control: a = KP_A (v_target - v)."""
+    return KP_A * (target_speed - speed)
+
+
+def follow_road(road: Road, target_lane: np.ndarray, x, y, mask=None) -> np.ndarray:
+    """ControlledVehicle.follow_road: the next lane for vehicles past the end of their target lane."""
+    pts = np.stack([x, y], axis=-1)
+    past = road.after_end(target_lane, pts)
+    if mask is not None:
+        past = past & mask
+    if not past.any():
+        return target_lane
+    nxt = road.next_lane_many(target_lane[past], pts[past])
+    out = target_lane.copy()
+    out[past] = nxt
+    return out
+
+
+def speed_to_index(speed: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """MDPVehicle.speed_to_index for a uniform grid: clip(round((v - v_0) / (v_N - v_0) N), 0, N)."""
+    x = (speed - grid[0]) / (grid[-1] - grid[0])
+    return np.clip(np.round(x * (grid.size - 1)), 0, grid.size - 1).astype(np.int64)
+
+
+def apply_meta_actions(road: Road, action: np.ndarray, target_lane, target_speed, x, y, speed, grid: np.ndarray):
+    """MDPVehicle.act(action) for every vehicle with ``action >= 0``; returns (target_lane, target_speed).
+
+    ``action`` uses the DiscreteMetaAction codes; NO_ACTION (-1) leaves a vehicle alone (HVs, or CAVs
+    without a decision at this frame)."""
+    acting = action >= 0
+    target_lane = follow_road(road, target_lane, x, y, acting)
+    index = speed_to_index(speed, grid)
+    faster, slower = acting & (action == FASTER), acting & (action == SLOWER)
+    new_index = np.clip(np.where(faster, index + 1, index - 1), 0, grid.size - 1)
+    target_speed = np.where(faster | slower, grid[new_index], target_speed)
+    pts = np.stack([x, y], axis=-1)
+    for code, table in ((LANE_LEFT, road.command_left), (LANE_RIGHT, road.command_right)):
+        turning = acting & (action == code)
+        if turning.any():
+            candidate = table[target_lane]
+            ok = turning & road.is_reachable_from(candidate, pts)
+            target_lane = np.where(ok, candidate, target_lane)
+    return target_lane, target_speed

@@ -1,0 +1,110 @@
+"""Leader / follower search of highway-env's ``Road.neighbour_vehicles`` (legacy same-lane rule), vectorised.
+
+For a vehicle i and a lane l, with s_n the longitudinal coordinate of road object n on l:
+
+    candidates  = {n != i : n is on l, i.e. |r_n| <= width/2 + 1 m and -5 m <= s_n < length + 5 m}
+    front(i, l) = argmin {s_n : s_n >= s_i}     (the last such object in road order on ties)
+    rear(i, l)  = argmax {s_n : s_n <  s_i}     (the first on ties)
+
+Road objects are the vehicles then the road's obstacles (which count as leaders: a ramp vehicle brakes for
+the end of the merge lane). A vehicle on the next lane segment is invisible until it is within 5 m past the
+end of l, exactly as in highway-env 1.12.1 with ``neighbour_vehicles_connected_lanes=False``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shieldpis.road import VEHICLE_LENGTH, Road
+
+ON_LANE_MARGIN = 1.0  # [m] margin of highway-env's neighbour search around the lane width
+NONE = -1
+
+
+@dataclass(frozen=True)
+class Objects:
+    """Vehicles and obstacles of a batch as one axis ``N = V + O``, arrays ``(E, N)``."""
+
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    lane: np.ndarray
+    target_speed: np.ndarray
+    is_vehicle: np.ndarray
+    present: np.ndarray
+    s: np.ndarray  # (E, N, L) longitudinal coordinate of every object on every lane
+    on: np.ndarray  # (E, N, L) object counts as on the lane for the neighbour search
+
+    @classmethod
+    def gather(cls, road: Road, state, obstacle_lane: np.ndarray, lanes: bool = True) -> Objects:
+        """All objects of ``state``; ``lanes=False`` skips the lane coordinates (``s``, ``on`` are None)."""
+        e = state.shape[0]
+        block = _obstacle_block(road, obstacle_lane, e)
+
+        def cat(name, vehicle_values):
+            return np.concatenate([vehicle_values, block[name]], axis=1) if block else vehicle_values
+
+        x, y = cat("x", state.x), cat("y", state.y)
+        present = cat("present", state.active)
+        s = on = None
+        if lanes:
+            s, r = road.lane_coordinates(road._all_lanes, x[..., None], y[..., None])  # (E, N, L)
+            on = (np.abs(r) <= road.width / 2 + ON_LANE_MARGIN) & (-VEHICLE_LENGTH <= s) & (
+                s < road.length + VEHICLE_LENGTH)
+            on &= present[..., None]
+        return cls(
+            x=x, y=y, heading=cat("heading", state.heading), speed=cat("speed", state.speed),
+            length=cat("length", state.length), width=cat("width", state.width), lane=cat("lane", state.lane),
+            target_speed=cat("target_speed", state.target_speed),
+            is_vehicle=cat("is_vehicle", np.ones(state.shape, dtype=bool)), present=present, s=s, on=on,
+        )
+
+
+_BLOCKS: dict = {}
+
+
+def _obstacle_block(road: Road, obstacle_lane: np.ndarray, e: int) -> dict:
+    """The obstacles' columns of :class:`Objects`, (E, O) each, cached per road and batch size."""
+    key = (id(road), e)
+    hit = _BLOCKS.get(key)
+    if hit is not None and hit[0] is road:
+        return hit[1]
+    boxes = road.obstacle_boxes
+    o = len(boxes)
+    block = {}
+    if o:
+        rep = lambda values: np.ascontiguousarray(np.broadcast_to(values, (e, o)))  # noqa: E731
+        block = {"x": rep(boxes[:, 0]), "y": rep(boxes[:, 1]), "heading": rep(boxes[:, 2]),
+                 "speed": rep(np.zeros(o)), "length": rep(boxes[:, 3]), "width": rep(boxes[:, 4]),
+                 "lane": rep(obstacle_lane), "target_speed": rep(np.full(o, np.nan)),
+                 "is_vehicle": rep(np.zeros(o, dtype=bool)), "present": rep(np.ones(o, dtype=bool))}
+    if len(_BLOCKS) > 256:
+        _BLOCKS.clear()
+    _BLOCKS[key] = (road, block)
+    return block
+
+
+def neighbours_all_lanes(objects: Objects, n_vehicles: int) -> tuple[np.ndarray, np.ndarray]:
+    """front, rear ``(E, V, L)``: object indices (into N) of every vehicle's leader and follower on every lane,
+    NONE where there is none."""
+    s = objects.s  # (E, N, L)
+    n = s.shape[1]
+    s_ego = s[:, :n_vehicles, None, :]  # (E, V, 1, L)
+    s_obj = s[:, None, :, :]  # (E, 1, N, L)
+    candidate = objects.on[:, None, :, :] & ~np.eye(n_vehicles, n, dtype=bool)[None, :, :, None]  # (E, V, N, L)
+    ahead = candidate & (s_ego <= s_obj)
+    behind = candidate & (s_obj < s_ego)
+    front_s = np.where(ahead, s_obj, np.inf)
+    best = front_s.min(axis=2, keepdims=True)
+    is_best = ahead & (front_s == best)
+    front = n - 1 - np.argmax(is_best[:, :, ::-1, :], axis=2)  # last on ties
+    front = np.where(is_best.any(axis=2), front, NONE)
+    rear_s = np.where(behind, s_obj, -np.inf)
+    rear = np.argmax(rear_s, axis=2)  # first on ties
+    rear = np.where(behind.any(axis=2), rear, NONE)
+    return front, rear

@@ -1,0 +1,102 @@
+"""One simulation frame of a whole road, in highway-env 1.12.1's order (``AbstractEnv._simulate``).
+
+    1. at a decision frame, each CAV takes its meta-action (``MDPVehicle.act(action)``): target speed/lane;
+    2. ``road.act()``: every vehicle in road order computes its controls
+       - CAVs: follow_road, steering towards the target lane, a = KP_A (v_target - v)
+         (or the given acceleration override);
+       - HVs not crashed: follow_road, MOBIL (or the lane-change abort rule), steering (IDM HVs: the
+         ControlledVehicle law; linear HVs: their linear law) clipped to +-pi/3, and the model acceleration
+         on the current lane, the minimum with the target lane's during a lane change, clipped to +-ACC_MAX;
+       - crashed HVs keep their previous command, which step 3 overrides anyway;
+    3. ``road.step(dt)``: HV timers += dt; clip_actions (a crashed vehicle steers 0, brakes with -v); the
+       bicycle step, with any pending impact (the vehicle is then crashed); the lane becomes the closest
+       lane to the new position and heading; then the collision pass sets crashes and new impacts.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shieldpis.models import collision, control, kinematics, mobil
+from shieldpis.models.idm import acceleration
+from shieldpis.models.neighbours import Objects, neighbours_all_lanes
+from shieldpis.models.state import ACC_MAX, Behaviour, TrafficState, obstacle_lanes
+from shieldpis.road import Road
+
+
+class Simulator:
+    """Steps :class:`TrafficState` batches on one road. Holds what does not change between frames."""
+
+    def __init__(self, road: Road, cav_target_speeds=(10.0, 15.0, 20.0, 25.0, 30.0), dt: float = 1 / 15):
+        self.road = road
+        self.grid = np.asarray(cav_target_speeds, dtype=float)
+        self.dt = float(dt)
+        self.obstacle_lane = obstacle_lanes(road)
+
+    def frame(self, state: TrafficState, cav_actions: np.ndarray | None = None,
+              acceleration_override: np.ndarray | None = None, behaviour: Behaviour | None = None) -> TrafficState:
+        """The state after one frame. ``cav_actions`` (E, V): meta-action codes for the vehicles that decide
+        at this frame (CAVs), -1 elsewhere; ``acceleration_override`` (E, V): a CAV acceleration [m/s2] that
+        replaces its speed controller this frame, NaN elsewhere."""
+        road, st = self.road, state.copy()
+        beh = behaviour or Behaviour.of(st)
+        cav = st.is_cav & st.active
+        hv = ~st.is_cav & st.active
+        live_hv = hv & ~st.crashed
+
+        # 1. decisions
+        if cav_actions is not None:
+            acting = np.where(cav, cav_actions, control.NO_ACTION)
+            st.target_lane, st.target_speed = control.apply_meta_actions(
+                road, acting, st.target_lane, st.target_speed, st.x, st.y, st.speed, self.grid)
+        target_before = st.target_lane
+
+        # 2. act
+        target = control.follow_road(road, target_before, st.x, st.y, cav | live_hv)
+        objects = Objects.gather(road, st, self.obstacle_lane)
+        v = st.shape[1]
+        front, rear = neighbours_all_lanes(objects, v)
+        mid = live_hv & (st.lane != target)
+        due = live_hv & ~mid & mobil.timers_due(st.timer)
+        if due.any():
+            st.timer = np.where(due, 0.0, st.timer)
+            target = mobil.mobil_targets(road, objects, front, rear, beh, st.delta, st.lane, target, st.speed, due)
+        if mid.any():
+            target = mobil.abort_lane_changes(road, objects, beh, st.lane, target_before, target, mid)
+        st.target_lane = np.where(cav | live_hv, target, st.target_lane)
+
+        steer = control.steering_control(road, st.target_lane, st.x, st.y, st.heading, st.speed, st.length)
+        if (beh.linear & hv).any():
+            k_heading, k_lateral = 1 / control.TAU_HEADING, 1 / control.TAU_HEADING * control.KP_LATERAL
+            linear_steer = control.linear_steering_control(road, st.target_lane, st.x, st.y, st.heading, st.speed,
+                                                           st.length, k_heading, k_lateral)
+            steer = np.where(beh.linear & hv, linear_steer, steer)
+        steer = np.where(hv, np.clip(steer, -control.MAX_STEERING_ANGLE, control.MAX_STEERING_ANGLE), steer)
+
+        acc = control.speed_control(st.target_speed, st.speed)
+        if acceleration_override is not None:
+            acc = np.where(cav & ~np.isnan(acceleration_override), acceleration_override, acc)
+        if hv.any():
+            ego = np.broadcast_to(np.arange(v), st.shape)
+            params = (beh.linear, st.delta, beh.time_wanted, beh.theta)
+            own_front = np.take_along_axis(front, st.lane[..., None], axis=2)[..., 0]
+            hv_acc = acceleration(road, objects, ego, own_front, *params)
+            changing = hv & (st.lane != st.target_lane)
+            if changing.any():
+                target_front = np.take_along_axis(front, st.target_lane[..., None], axis=2)[..., 0]
+                hv_acc = np.where(changing, np.minimum(hv_acc, acceleration(road, objects, ego, target_front,
+                                                                             *params)), hv_acc)
+            acc = np.where(hv, np.clip(hv_acc, -ACC_MAX, ACC_MAX), acc)
+
+        # 3. step
+        st.timer = np.where(hv, st.timer + self.dt, st.timer)
+        steer, acc = kinematics.clip_actions(steer, acc, st.speed, st.crashed)
+        has_impact = ~np.isnan(st.impact_x)
+        st.x, st.y, st.heading, st.speed = kinematics.bicycle_step(
+            st.x, st.y, st.heading, st.speed, st.length, steer, acc, self.dt, st.impact_x, st.impact_y)
+        st.crashed = st.crashed | (has_impact & st.active)
+        st.lane = np.where(st.active, road.closest_lane(np.stack([st.x, st.y], axis=-1), st.heading), st.lane)
+        objects = Objects.gather(road, st, self.obstacle_lane, lanes=False)
+        hit, st.impact_x, st.impact_y = collision.handle_collisions(objects, v, self.dt)
+        st.crashed = st.crashed | hit
+        return st
