@@ -57,9 +57,9 @@ def as_env(road, cavs) -> SimpleNamespace:
 
 
 def cavs_first(scene: Scene) -> Scene:
-    """The scene as Scene.from_highway_env names and orders it: CAVs cav0.. first, then HVs hv0.., each in
-    scene order."""
-    order = np.concatenate([scene.cav_indices, scene.hv_indices])
+    """The scene as Scene.from_highway_env names it: road order kept, CAVs renamed cav0.. and HVs hv0.., each
+    in scene order."""
+    order = np.arange(scene.n_vehicles)
     names = {scene.ids[i]: f"cav{n}" for n, i in enumerate(scene.cav_indices)}
     names.update({scene.ids[i]: f"hv{n}" for n, i in enumerate(scene.hv_indices)})
     return Scene(road=scene.road, ids=tuple(names[scene.ids[i]] for i in order),

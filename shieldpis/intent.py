@@ -10,8 +10,9 @@ the intent of candidate action a for CAV i is its own roll-out under highway-env
 - intent model ``once``: the action at the first decision, then IDLE.
 
 Collisions are not part of an intent (they are the shield's business: the joint roll-out of
-:func:`shieldpis.predict.joint_rollout` includes them). A CAV that is already crashed brakes with a = -v
-and steers 0, as highway-env makes it.
+:func:`shieldpis.predict.joint_rollout` includes them), except what the scene already holds: a CAV that is
+crashed brakes with a = -v and steers 0, and a pending collision impact is applied at the first step, as
+highway-env does.
 
 One call computes every candidate of every CAV: the (CAV, candidate) pairs are one flat batch.
 """
@@ -69,11 +70,13 @@ def action_schedule(codes: np.ndarray, horizon: int, model: str) -> np.ndarray:
 
 def rollout_cavs(road, x, y, heading, speed, length, target_lane, target_speed, crashed, grid,
                  schedule: np.ndarray, frames_per_decision: int = FRAMES_PER_DECISION, dt: float = SIM_DT,
-                 accelerations: np.ndarray | None = None):
+                 accelerations: np.ndarray | None = None, impact_x=None, impact_y=None):
     """Roll out independent CAVs (flat arrays ``(B,)``) under per-decision actions ``schedule (B, H)``.
 
-    ``accelerations (B, H * frames)`` optionally replace the speed controller (NaN: keep it). Returns
-    ``states (B, T + 1, 4)``, ``target_lane (B, T + 1)``, ``target_speed (B, T + 1)``."""
+    ``accelerations (B, H * frames)`` optionally replace the speed controller (NaN: keep it). A pending
+    collision impact (``impact_x/y``, NaN where none) is applied at the first step, which marks the CAV
+    crashed, as in highway-env. Returns ``states (B, T + 1, 4)``, ``target_lane (B, T + 1)``,
+    ``target_speed (B, T + 1)``."""
     b, horizon = schedule.shape
     n = horizon * frames_per_decision
     states = np.empty((b, n + 1, 4))
@@ -96,6 +99,11 @@ def rollout_cavs(road, x, y, heading, speed, length, target_lane, target_speed, 
         beta = np.arctan(1 / 2 * np.tan(steer))
         x = x + speed * np.cos(heading + beta) * dt
         y = y + speed * np.sin(heading + beta) * dt
+        if k == 0 and impact_x is not None and not np.all(np.isnan(impact_x)):
+            has = ~np.isnan(impact_x)
+            x = np.where(has, x + np.where(has, impact_x, 0.0), x)
+            y = np.where(has, y + np.where(has, impact_y, 0.0), y)
+            crashed = crashed | has
         heading = heading + speed * np.sin(beta) / half_length * dt
         speed = speed + acc * dt
         states[:, k + 1, 0], states[:, k + 1, 1], states[:, k + 1, 2], states[:, k + 1, 3] = x, y, heading, speed
@@ -138,6 +146,7 @@ def intents(scene: Scene, candidates: Mapping[str, Sequence[int]] | None = None,
         sched = action_schedule(cand[ci, ki], horizon, model)
         out = rollout_cavs(scene.road, scene.x[idx], scene.y[idx], scene.heading[idx], scene.speed[idx],
                            scene.length[idx], scene.target_lane[idx], scene.target_speed[idx], scene.crashed[idx],
-                           np.asarray(scene.cav_target_speeds), sched, frames_per_decision, dt)
+                           np.asarray(scene.cav_target_speeds), sched, frames_per_decision, dt,
+                           impact_x=scene.impact_x[idx], impact_y=scene.impact_y[idx])
         states[ci, ki], tl[ci, ki], ts[ci, ki] = out
     return Intents(cav_ids, cand, states, tl, ts, dt, model)

@@ -197,7 +197,7 @@ class ConstantVelocityPrediction:
                 scene.road, scene.x[idx], scene.y[idx], scene.heading[idx], scene.speed[idx], scene.length[idx],
                 scene.target_lane[idx], scene.target_speed[idx], scene.crashed[idx],
                 np.asarray(scene.cav_target_speeds), action_schedule(codes, horizon, intent_model),
-                frames_per_decision, dt)
+                frames_per_decision, dt, impact_x=scene.impact_x[idx], impact_y=scene.impact_y[idx])
             states[idx], targets[idx] = cav_states, cav_targets
             lanes[idx, 1:] = scene.road.closest_lane(cav_states[:, 1:, :2], cav_states[:, 1:, 2])
         crashed = np.repeat(scene.crashed[:, None], t + 1, axis=1)

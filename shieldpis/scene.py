@@ -309,8 +309,9 @@ class Scene:
     def from_highway_env(cls, env, actions: Mapping[str, int] | None = None) -> Scene:
         """The current state of a running highway-env env (any wrapper; lanes straight or sine).
 
-        CAVs are ``env.controlled_vehicles`` (MDPVehicles), named ``cav0, cav1, ...`` in that order; the
-        other vehicles are HVs ``hv0, hv1, ...`` in road order, of class IDMVehicle (normal),
+        Vehicles keep the road's order (highway-env acts, steps and checks collisions in that order). CAVs
+        are ``env.controlled_vehicles`` (MDPVehicles), named ``cav0, cav1, ...`` by their position in that
+        list; the other vehicles are HVs ``hv0, hv1, ...`` in road order, of class IDMVehicle (normal),
         AggressiveVehicle or DefensiveVehicle (timid). Raises ``ValueError`` for any other vehicle class."""
         from highway_env.vehicle.behavior import AggressiveVehicle, DefensiveVehicle, IDMVehicle
         from highway_env.vehicle.controller import MDPVehicle
@@ -318,17 +319,21 @@ class Scene:
         base = getattr(env, "unwrapped", env)
         road = Road.from_highway_env(base.road)
         controlled = list(base.controlled_vehicles)
-        controlled_ids = {id(c) for c in controlled}
-        others = [veh for veh in base.road.vehicles if id(veh) not in controlled_ids]
+        cav_number = {id(c): k for k, c in enumerate(controlled)}
+        missing = [k for k, c in enumerate(controlled) if not any(c is veh for veh in base.road.vehicles)]
+        if missing:
+            raise ValueError(f"controlled vehicle {missing[0]} is not on the road")
         styles = {IDMVehicle: 0, AggressiveVehicle: 1, DefensiveVehicle: 2}
         cav_speeds = None
         columns = {name: [] for name in ("ids", "is_cav", *_FLOAT_FIELDS, "lane", "target_lane", "style",
                                          "crashed")}
-        for n, veh in enumerate(controlled + others):
-            cav = n < len(controlled)
+        n_hv = 0
+        for veh in base.road.vehicles:
+            cav = id(veh) in cav_number
             if cav:
                 if not isinstance(veh, MDPVehicle):
-                    raise ValueError(f"controlled vehicle {n} is a {type(veh).__name__}; CAVs must be MDPVehicles")
+                    raise ValueError(f"controlled vehicle {cav_number[id(veh)]} is a {type(veh).__name__}; "
+                                     "CAVs must be MDPVehicles")
                 speeds = tuple(float(s) for s in veh.target_speeds)
                 if cav_speeds is not None and speeds != cav_speeds:
                     raise ValueError("controlled vehicles with different target speeds are not supported")
@@ -336,7 +341,8 @@ class Scene:
             elif type(veh) not in styles:
                 raise ValueError(f"vehicle {veh} is a {type(veh).__name__}; HVs must be IDMVehicle, "
                                  "AggressiveVehicle or DefensiveVehicle")
-            columns["ids"].append(f"cav{n}" if cav else f"hv{n - len(controlled)}")
+            columns["ids"].append(f"cav{cav_number[id(veh)]}" if cav else f"hv{n_hv}")
+            n_hv += not cav
             columns["is_cav"].append(cav)
             columns["x"].append(float(veh.position[0]))
             columns["y"].append(float(veh.position[1]))

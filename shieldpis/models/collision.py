@@ -23,6 +23,7 @@ from functools import lru_cache
 
 import numpy as np
 
+
 @lru_cache(maxsize=64)
 def pair_order(n_vehicles: int, n_obstacles: int) -> tuple[np.ndarray, np.ndarray]:
     """(first, second) object indices of every checked pair, in highway-env's order (obstacles after V)."""
