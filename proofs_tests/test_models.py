@@ -19,8 +19,10 @@ from .test_scene import EXAMPLE
 T = 8 * 3 + 1  # samples of the default horizon
 
 
-def _only(scene: Scene, keep) -> Scene:
+def _only(scene: Scene, keep, obstacles=True) -> Scene:
     d = scene.to_dict()
+    if not obstacles:
+        d["road"] = {"lanes": [lane.to_dict() for lane in scene.road.lanes], "obstacles": []}
     d["vehicles"] = [veh for veh in d["vehicles"] if veh["id"] in keep]
     d["actions"] = {k: a for k, a in d["actions"].items() if k in keep}
     return Scene.from_dict(d)
@@ -29,18 +31,17 @@ def _only(scene: Scene, keep) -> Scene:
 @settings(max_examples=80, deadline=None)
 @given(scenes(min_cavs=1, max_cavs=4, max_hvs=2), st.sampled_from(["repeat", "once"]))
 def test_intent_is_the_cav_driving_alone(scene, model):
-    """An intent is the CAV's own roll-out: equal to highway-env rolling that CAV alone on the road (until it
-    touches the road's obstacle, which an intent ignores)."""
+    """An intent is the CAV's own roll-out: equal to highway-env rolling that CAV alone on the road (without
+    the road's obstacle: an intent ignores collisions)."""
     out = intents(scene, model=model)
     assert out.states.shape == (scene.n_cavs, 5, T, 4)
     for c, cid in enumerate(scene.cav_ids):
-        alone = _only(scene, {cid})
+        alone = _only(scene, {cid}, obstacles=False)
         for k, code in enumerate(out.candidates[c]):
             schedule = np.full((8, 1), code if model == "repeat" else 1)
             schedule[0] = code
             ref = rollout_highway_env(alone, schedule)
-            free = ~ref.crashed[0] | alone.crashed[0]  # samples before any new crash
-            np.testing.assert_allclose(out.states[c, k][free], ref.states[0][free], rtol=0, atol=1e-9)
+            np.testing.assert_allclose(out.states[c, k], ref.states[0], rtol=0, atol=1e-9)
 
 
 def test_intents_sample_zero_is_the_scene_and_models_differ():

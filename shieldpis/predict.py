@@ -68,7 +68,8 @@ def cav_actions(scene: Scene, actions: Mapping[str, int] | Sequence[int] | np.nd
         names = [f"actions[{i}]" for i in range(len(ids))]
     out = np.empty(len(ids), dtype=np.int64)
     for i, (code, name) in enumerate(zip(codes, names)):
-        if isinstance(code, (bool, np.bool_)) or not isinstance(code, (int, np.integer)) or not 0 <= code < len(ACTIONS):
+        is_int = isinstance(code, (int, np.integer)) and not isinstance(code, (bool, np.bool_))
+        if not is_int or not 0 <= code < len(ACTIONS):
             raise ValueError(f"{name}: must be an action code 0-4, got {code!r}")
         out[i] = int(code)
     return out

@@ -40,7 +40,8 @@ def _take(values: np.ndarray, index: np.ndarray) -> np.ndarray:
 def desired_gap(ego_speed, ego_heading, front_speed, front_heading, time_wanted) -> np.ndarray:
     """IDMVehicle.desired_gap (projected): d_0 + v T + v dv / (2 sqrt(a_max b))."""
     c, s = np.cos(ego_heading), np.sin(ego_heading)
-    dv = (ego_speed * c - front_speed * np.cos(front_heading)) * c + (ego_speed * s - front_speed * np.sin(front_heading)) * s
+    dv = ((ego_speed * c - front_speed * np.cos(front_heading)) * c
+          + (ego_speed * s - front_speed * np.sin(front_heading)) * s)
     return DISTANCE_WANTED + ego_speed * time_wanted + ego_speed * dv / (2 * SQRT_AB)
 
 
