@@ -3,6 +3,7 @@
     shieldpis demo [--mode hard] [--traffic homogeneous ...] [--episodes 50] [--seed 0]
     shieldpis scene --mode hard --seed 3 -o scene.json
     shieldpis validate scene.json
+    shieldpis bench models | parity
 
 Exit status: 0 on success, 2 on bad input (one line on stderr naming the offending field), 1 on an
 internal error (one line; set ``SHIELDPIS_DEBUG=1`` for the traceback). Never a traceback by default.
@@ -72,6 +73,13 @@ def build_parser() -> argparse.ArgumentParser:
     scene.add_argument("--seed", type=_seed, default=0, help="reset seed (default: 0)")
     scene.add_argument("-o", "--output", metavar="FILE", help="output file (default: standard output)")
 
+    bench = sub.add_parser("bench", help="rerunnable benchmarks: models (speed vs highway-env), parity")
+    bench.add_argument("what", choices=("models", "parity"), help="which benchmark")
+    bench.add_argument("--scenes", type=_positive, default=5, help="models: hard-mode scenes (default: 5)")
+    bench.add_argument("--repeats", type=_positive, default=15, help="models: runs per scene (default: 15)")
+    bench.add_argument("--episodes", type=_positive, default=100, help="parity: episodes (default: 100)")
+    bench.add_argument("--seed", type=_seed, default=0, help="first seed (default: 0)")
+
     validate = sub.add_parser("validate", help="check a scene file and print a summary")
     validate.add_argument("scene", metavar="SCENE.json", help="a shieldpis.scene/1 file")
     return parser
@@ -122,7 +130,18 @@ def _cmd_validate(args) -> int:
     return 0
 
 
-COMMANDS = {"demo": _cmd_demo, "scene": _cmd_scene, "validate": _cmd_validate}
+def _cmd_bench(args) -> int:
+    from shieldpis import bench
+
+    if args.what == "models":
+        lines = bench.bench_models(args.scenes, args.repeats, args.seed)
+    else:
+        lines = bench.bench_parity(args.episodes, args.seed)
+    print("\n".join(lines))
+    return 0
+
+
+COMMANDS = {"demo": _cmd_demo, "scene": _cmd_scene, "validate": _cmd_validate, "bench": _cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shieldpis.models import control, kinematics
+from shieldpis.road import VEHICLE_LENGTH
 from shieldpis.scene import ACTIONS, Scene
 
 INTENT_MODELS = ("repeat", "once")
@@ -68,6 +69,46 @@ def action_schedule(codes: np.ndarray, horizon: int, model: str) -> np.ndarray:
     return sched
 
 
+class _LaneParams:
+    """The parameters of a fixed set of lanes (one per vehicle), gathered once: :meth:`Road.lane_coordinates`
+    and :meth:`Road.heading_at` without the per-sample gathers."""
+
+    def __init__(self, road, lane: np.ndarray) -> None:
+        self.sx, self.sy = road._sx[lane], road._sy[lane]
+        self.dx, self.dy, self.nx, self.ny = road._dx[lane], road._dy[lane], road._nx[lane], road._ny[lane]
+        self.sine = road._sine[lane]
+        self.any_sine = bool(self.sine.any())
+        self.amplitude, self.pulsation, self.phase = road.amplitude[lane], road.pulsation[lane], road.phase[lane]
+        self.heading = road.heading[lane]
+        self.end = road.length[lane] - VEHICLE_LENGTH / 2  # after_end beyond this s
+
+    def coordinates(self, x, y):
+        ex, ey = x - self.sx, y - self.sy
+        s = ex * self.dx + ey * self.dy
+        r = ex * self.nx + ey * self.ny
+        if self.any_sine:
+            r = r - self.amplitude * np.sin(self.pulsation * s + self.phase)
+        return s, r
+
+    def heading_at(self, s):
+        if not self.any_sine:
+            return self.heading
+        slope = self.amplitude * self.pulsation * np.cos(self.pulsation * s + self.phase)
+        return np.where(self.sine, self.heading + np.arctan(slope), self.heading)
+
+
+def _follow_road(road, target_lane, lane_params: _LaneParams, x, y):
+    """control.follow_road on cached lane parameters; returns (target_lane, params, s, r) after it."""
+    s, r = lane_params.coordinates(x, y)
+    past = s > lane_params.end
+    if past.any():
+        target_lane = target_lane.copy()
+        target_lane[past] = road.next_lane_many(target_lane[past], np.stack([x[past], y[past]], axis=-1))
+        lane_params = _LaneParams(road, target_lane)
+        s, r = lane_params.coordinates(x, y)
+    return target_lane, lane_params, s, r
+
+
 def rollout_cavs(road, x, y, heading, speed, length, target_lane, target_speed, crashed, grid,
                  schedule: np.ndarray, frames_per_decision: int = FRAMES_PER_DECISION, dt: float = SIM_DT,
                  accelerations: np.ndarray | None = None, impact_x=None, impact_y=None):
@@ -79,23 +120,42 @@ def rollout_cavs(road, x, y, heading, speed, length, target_lane, target_speed, 
     ``target_speed (B, T + 1)``."""
     b, horizon = schedule.shape
     n = horizon * frames_per_decision
-    states = np.empty((b, n + 1, 4))
-    lanes = np.empty((b, n + 1), dtype=np.int64)
-    speeds = np.empty((b, n + 1))
-    states[:, 0] = np.stack([x, y, heading, speed], axis=-1)
-    lanes[:, 0], speeds[:, 0] = target_lane, target_speed
+    xs, ys, hs, vs = (np.empty((n + 1, b)) for _ in range(4))  # rows are contiguous: cheap to fill
+    lanes = np.empty((n + 1, b), dtype=np.int64)
+    speeds = np.empty((n + 1, b))
+    xs[0], ys[0], hs[0], vs[0], lanes[0], speeds[0] = x, y, heading, speed, target_lane, target_speed
     half_length = length / 2
+    crashed_any = bool(np.any(crashed))
+    lane_params = _LaneParams(road, target_lane)
     for k in range(n):
+        limit_any = bool(np.any(np.abs(speed) > kinematics.MAX_SPEED))
+        # follow_road (first thing of every act), the decision's meta-action, then the ControlledVehicle
+        # steering law (control.steering_control), with the target lanes' parameters gathered once per lane
+        # change rather than at every sample
+        target_lane, lane_params, s, r = _follow_road(road, target_lane, lane_params, x, y)
         if k % frames_per_decision == 0:
-            target_lane, target_speed = control.apply_meta_actions(
-                road, schedule[:, k // frames_per_decision], target_lane, target_speed, x, y, speed, grid)
-        target_lane = control.follow_road(road, target_lane, x, y)
-        steer = control.steering_control(road, target_lane, x, y, heading, speed, length)
+            new_lane, target_speed = control.apply_meta_actions(
+                road, schedule[:, k // frames_per_decision], target_lane, target_speed, x, y, speed, grid,
+                followed=True)
+            if not np.array_equal(new_lane, target_lane):  # road.act() then calls follow_road again
+                target_lane, lane_params, s, r = _follow_road(road, new_lane, _LaneParams(road, new_lane), x, y)
+        future_heading = lane_params.heading_at(s + speed * control.TAU_PURSUIT)
+        v = control.not_zero(speed)
+        heading_command = np.arcsin(control.clip(-control.KP_LATERAL * r / v, -1, 1))
+        heading_ref = future_heading + control.clip(heading_command, -np.pi / 4, np.pi / 4)
+        heading_rate_command = control.KP_HEADING * control.wrap_to_pi(heading_ref - heading)
+        slip_angle = np.arcsin(control.clip(half_length / v * heading_rate_command, -1, 1))
+        steer = control.clip(np.arctan(2 * np.tan(slip_angle)), -control.MAX_STEERING_ANGLE,
+                             control.MAX_STEERING_ANGLE)
         acc = control.speed_control(target_speed, speed)
         if accelerations is not None:
             override = accelerations[:, k]
             acc = np.where(np.isnan(override), acc, override)
-        steer, acc = kinematics.clip_actions(steer, acc, speed, crashed)
+        if crashed_any:
+            steer, acc = kinematics.clip_actions(steer, acc, speed, crashed)
+        elif limit_any:
+            acc = np.where(speed > kinematics.MAX_SPEED, np.minimum(acc, kinematics.MAX_SPEED - speed),
+                           np.where(speed < kinematics.MIN_SPEED, np.maximum(acc, kinematics.MIN_SPEED - speed), acc))
         beta = np.arctan(1 / 2 * np.tan(steer))
         x = x + speed * np.cos(heading + beta) * dt
         y = y + speed * np.sin(heading + beta) * dt
@@ -104,11 +164,13 @@ def rollout_cavs(road, x, y, heading, speed, length, target_lane, target_speed, 
             x = np.where(has, x + np.where(has, impact_x, 0.0), x)
             y = np.where(has, y + np.where(has, impact_y, 0.0), y)
             crashed = crashed | has
+            crashed_any = bool(crashed.any())
         heading = heading + speed * np.sin(beta) / half_length * dt
         speed = speed + acc * dt
-        states[:, k + 1, 0], states[:, k + 1, 1], states[:, k + 1, 2], states[:, k + 1, 3] = x, y, heading, speed
-        lanes[:, k + 1], speeds[:, k + 1] = target_lane, target_speed
-    return states, lanes, speeds
+        xs[k + 1], ys[k + 1], hs[k + 1], vs[k + 1], lanes[k + 1], speeds[k + 1] = (
+            x, y, heading, speed, target_lane, target_speed)
+    states = np.stack([xs.T, ys.T, hs.T, vs.T], axis=-1)
+    return states, lanes.T.copy(), speeds.T.copy()
 
 
 def intents(scene: Scene, candidates: Mapping[str, Sequence[int]] | None = None, horizon: int = DEFAULT_HORIZON,

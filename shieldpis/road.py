@@ -163,6 +163,7 @@ class Road:
         for name, value in (("_sx", start[:, 0]), ("_sy", start[:, 1]), ("_dx", direction[:, 0]),
                             ("_dy", direction[:, 1]), ("_nx", -direction[:, 1]), ("_ny", direction[:, 0])):
             object.__setattr__(self, name, value.copy())
+
         tables = _graph_tables(keys, index)
         tables["speed_limit"] = np.array([lane.speed_limit for lane in self.lanes], dtype=float)
         for name, value in tables.items():
@@ -401,17 +402,19 @@ class Road:
         """Lane heading [rad] at longitudinal coordinate ``s`` (broadcast)."""
         lane = np.asarray(lane)
         s = np.asarray(s, dtype=float)
+        sine = self._sine[lane]
+        if not sine.any():  # straight lanes only: the constant heading (and no work for the sine)
+            return np.broadcast_to(self.heading[lane], np.broadcast_shapes(lane.shape, s.shape)).copy()
         slope = self.amplitude[lane] * self.pulsation[lane] * np.cos(self.pulsation[lane] * s + self.phase[lane])
-        return np.where(self._sine[lane], self.heading[lane] + np.arctan(slope), self.heading[lane])
+        return np.where(sine, self.heading[lane] + np.arctan(slope), self.heading[lane])
 
     def lane_coordinates(self, lane, x, y) -> tuple[np.ndarray, np.ndarray]:
         """``(s, r)`` of points with coordinates ``x, y`` on lanes ``lane`` (all broadcast together)."""
-        lane = np.asarray(lane)
         ex = x - self._sx[lane]
         ey = y - self._sy[lane]
         s = ex * self._dx[lane] + ey * self._dy[lane]
         r = ex * self._nx[lane] + ey * self._ny[lane]
-        if self._any_sine:
+        if self._any_sine and self._sine[lane].any():  # a straight lane has no sinusoidal offset
             r = r - self.amplitude[lane] * np.sin(self.pulsation[lane] * s + self.phase[lane])
         return s, r
 

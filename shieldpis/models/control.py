@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from shieldpis.road import Road
+from shieldpis.road import VEHICLE_LENGTH, Road
 
 TAU_ACC = 0.6  # [s]
 TAU_HEADING = 0.2  # [s]
@@ -40,36 +40,45 @@ NO_ACTION = -1
 
 def not_zero(x: np.ndarray, eps: float = NOT_ZERO_EPS) -> np.ndarray:
     """highway-env ``utils.not_zero``: x if |x| > eps, else +eps (x >= 0) or -eps."""
-    return np.where(np.abs(x) > eps, x, np.where(x >= 0, eps, -eps))
+    big = np.abs(x) > eps
+    if big.all():
+        return x
+    return np.where(big, x, np.where(x >= 0, eps, -eps))
+
+
+def clip(x, lo, hi):
+    """``np.clip`` for the small arrays of the hot paths (two ufuncs, no wrapper overhead)."""
+    return np.minimum(np.maximum(x, lo), hi)
 
 
 def wrap_to_pi(angle: np.ndarray) -> np.ndarray:
     return ((angle + np.pi) % (2 * np.pi)) - np.pi
 
 
-def lane_tracking(road: Road, lane: np.ndarray, x, y, heading, speed):
-    """Shared first steps of both steering laws: (r, psi_f - psi wrapped, speed guarded by not_zero)."""
-    pts = np.stack([x, y], axis=-1)
-    s, r = road.local_coordinates(lane, pts)
+def lane_tracking(road: Road, lane: np.ndarray, x, y, heading, speed, coords=None):
+    """Shared first steps of both steering laws: (r, psi_f - psi wrapped, speed guarded by not_zero).
+    ``coords``: the (s, r) of the vehicles on ``lane`` when the caller has them already."""
+    s, r = coords if coords is not None else road.lane_coordinates(lane, x, y)
     future_heading = road.heading_at(lane, s + speed * TAU_PURSUIT)
     return r, future_heading, not_zero(speed)
 
 
-def steering_control(road: Road, lane: np.ndarray, x, y, heading, speed, length) -> np.ndarray:
+def steering_control(road: Road, lane: np.ndarray, x, y, heading, speed, length, coords=None) -> np.ndarray:
     """ControlledVehicle.steering_control towards ``lane`` (indices), clipped to the steering limit."""
-    r, future_heading, v = lane_tracking(road, lane, x, y, heading, speed)
+    r, future_heading, v = lane_tracking(road, lane, x, y, heading, speed, coords)
     lateral_speed_command = -KP_LATERAL * r
-    heading_command = np.arcsin(np.clip(lateral_speed_command / v, -1, 1))
-    heading_ref = future_heading + np.clip(heading_command, -np.pi / 4, np.pi / 4)
+    heading_command = np.arcsin(clip(lateral_speed_command / v, -1, 1))
+    heading_ref = future_heading + clip(heading_command, -np.pi / 4, np.pi / 4)
     heading_rate_command = KP_HEADING * wrap_to_pi(heading_ref - heading)
-    slip_angle = np.arcsin(np.clip(length / 2 / v * heading_rate_command, -1, 1))
+    slip_angle = np.arcsin(clip(length / 2 / v * heading_rate_command, -1, 1))
     steering = np.arctan(2 * np.tan(slip_angle))
-    return np.clip(steering, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
+    return clip(steering, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
 
 
-def linear_steering_control(road: Road, lane, x, y, heading, speed, length, k_heading, k_lateral) -> np.ndarray:
+def linear_steering_control(road: Road, lane, x, y, heading, speed, length, k_heading, k_lateral,
+                            coords=None) -> np.ndarray:
     """LinearVehicle.steering_control: theta . [wrap(psi_f - psi) L / v, -r L / v^2] (not clipped here)."""
-    r, future_heading, v = lane_tracking(road, lane, x, y, heading, speed)
+    r, future_heading, v = lane_tracking(road, lane, x, y, heading, speed, coords)
     f_heading = wrap_to_pi(future_heading - heading) * length / v
     f_lateral = -r * length / (v**2)
     return k_heading * f_heading + k_lateral * f_lateral
@@ -80,42 +89,64 @@ def speed_control(target_speed: np.ndarray, speed: np.ndarray) -> np.ndarray:
     return KP_A * (target_speed - speed)
 
 
-def follow_road(road: Road, target_lane: np.ndarray, x, y, mask=None) -> np.ndarray:
-    """ControlledVehicle.follow_road: the next lane for vehicles past the end of their target lane."""
-    pts = np.stack([x, y], axis=-1)
-    past = road.after_end(target_lane, pts)
+def at_lane(values_all: np.ndarray, lane: np.ndarray) -> np.ndarray:
+    """``values_all (..., L)`` (a coordinate on every lane) taken at ``lane (...)``."""
+    return np.take_along_axis(values_all, lane[..., None], axis=-1)[..., 0]
+
+
+def coordinates(road: Road, lane, x, y, coords_all=None):
+    """(s, r) on ``lane``: gathered from ``coords_all`` ((s, r) on every lane) when given, else computed."""
+    if coords_all is None:
+        return road.lane_coordinates(lane, x, y)
+    return at_lane(coords_all[0], lane), at_lane(coords_all[1], lane)
+
+
+def follow_road(road: Road, target_lane: np.ndarray, x, y, mask=None, with_coords: bool = False, coords_all=None):
+    """ControlledVehicle.follow_road: the next lane for vehicles past the end of their target lane.
+
+    With ``with_coords``, also returns the (s, r) of the vehicles on the resulting target lanes.
+    ``coords_all``: the vehicles' (s, r) on every lane, when known."""
+    s, r = coordinates(road, target_lane, x, y, coords_all)
+    past = s > road.length[target_lane] - VEHICLE_LENGTH / 2  # after_end
     if mask is not None:
         past = past & mask
-    if not past.any():
-        return target_lane
-    nxt = road.next_lane_many(target_lane[past], pts[past])
-    out = target_lane.copy()
-    out[past] = nxt
-    return out
+    if past.any():
+        pts = np.stack([x[past], y[past]], axis=-1)
+        target_lane = target_lane.copy()
+        target_lane[past] = road.next_lane_many(target_lane[past], pts)
+        if with_coords:
+            s, r = coordinates(road, target_lane, x, y, coords_all)
+    return (target_lane, (s, r)) if with_coords else target_lane
 
 
 def speed_to_index(speed: np.ndarray, grid: np.ndarray) -> np.ndarray:
     """MDPVehicle.speed_to_index for a uniform grid: clip(round((v - v_0) / (v_N - v_0) N), 0, N)."""
     x = (speed - grid[0]) / (grid[-1] - grid[0])
-    return np.clip(np.round(x * (grid.size - 1)), 0, grid.size - 1).astype(np.int64)
+    return clip(np.round(x * (grid.size - 1)), 0, grid.size - 1).astype(np.int64)
 
 
-def apply_meta_actions(road: Road, action: np.ndarray, target_lane, target_speed, x, y, speed, grid: np.ndarray):
+def apply_meta_actions(road: Road, action: np.ndarray, target_lane, target_speed, x, y, speed, grid: np.ndarray,
+                       coords_all=None, followed: bool = False):
     """MDPVehicle.act(action) for every vehicle with ``action >= 0``; returns (target_lane, target_speed).
 
     ``action`` uses the DiscreteMetaAction codes; NO_ACTION (-1) leaves a vehicle alone (HVs, or CAVs
-    without a decision at this frame)."""
+    without a decision at this frame). ``followed``: follow_road has been applied to ``target_lane``."""
     acting = action >= 0
-    target_lane = follow_road(road, target_lane, x, y, acting)
-    index = speed_to_index(speed, grid)
+    if not acting.any():
+        return target_lane, target_speed
+    if not followed:
+        target_lane = follow_road(road, target_lane, x, y, acting, coords_all=coords_all)
     faster, slower = acting & (action == FASTER), acting & (action == SLOWER)
-    new_index = np.clip(np.where(faster, index + 1, index - 1), 0, grid.size - 1)
-    target_speed = np.where(faster | slower, grid[new_index], target_speed)
-    pts = np.stack([x, y], axis=-1)
-    for code, table in ((LANE_LEFT, road.command_left), (LANE_RIGHT, road.command_right)):
-        turning = acting & (action == code)
-        if turning.any():
-            candidate = table[target_lane]
-            ok = turning & road.is_reachable_from(candidate, pts)
-            target_lane = np.where(ok, candidate, target_lane)
+    if faster.any() or slower.any():
+        index = speed_to_index(speed, grid)
+        new_index = clip(np.where(faster, index + 1, index - 1), 0, grid.size - 1)
+        target_speed = np.where(faster | slower, grid[new_index], target_speed)
+    left, right = acting & (action == LANE_LEFT), acting & (action == LANE_RIGHT)
+    turning = left | right
+    if turning.any():
+        candidate = np.where(left, road.command_left[target_lane], road.command_right[target_lane])
+        s, r = coordinates(road, candidate, x, y, coords_all)  # is_reachable_from
+        ok = ((np.abs(r) <= 2 * road.width[candidate]) & (0 <= s) & (s < road.length[candidate] + VEHICLE_LENGTH)
+              & ~road.forbidden[candidate])
+        target_lane = np.where(turning & ok, candidate, target_lane)
     return target_lane, target_speed

@@ -30,11 +30,17 @@ from shieldpis.road import Road
 SQRT_AB = np.sqrt(-COMFORT_ACC_MAX * COMFORT_ACC_MIN)  # [m/s2] sqrt(a_max b)
 
 
-def _take(values: np.ndarray, index: np.ndarray) -> np.ndarray:
-    """values (E, N), index (E, ...) -> (E, ...) ; NONE entries give values[:, 0] (masked by the caller)."""
+def _rows(index: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
+    """The scene of each query: ``rows`` when given (flat queries), else the leading axis of ``index``."""
+    if rows is not None:
+        return rows
     e = index.shape[0]
-    rows = np.arange(e).reshape((e,) + (1,) * (index.ndim - 1))
-    return values[rows, np.where(index == NONE, 0, index)]
+    return np.arange(e).reshape((e,) + (1,) * (index.ndim - 1))
+
+
+def _take(values: np.ndarray, index: np.ndarray, rows=None) -> np.ndarray:
+    """values (E, N) at object indices ``index``; NONE entries give column 0 (masked by the caller)."""
+    return values[_rows(index, rows), np.where(index == NONE, 0, index)]
 
 
 def desired_gap(ego_speed, ego_heading, front_speed, front_heading, time_wanted) -> np.ndarray:
@@ -45,10 +51,10 @@ def desired_gap(ego_speed, ego_heading, front_speed, front_heading, time_wanted)
     return DISTANCE_WANTED + ego_speed * time_wanted + ego_speed * dv / (2 * SQRT_AB)
 
 
-def lane_distance(objects: Objects, ego: np.ndarray, other: np.ndarray) -> np.ndarray:
-    """``ego.lane_distance_to(other)``: s_other - s_ego on the ego's lane; indices (E, ...) into N."""
-    e = ego.shape[0]
-    rows = np.arange(e).reshape((e,) + (1,) * (ego.ndim - 1))
+def lane_distance(objects: Objects, ego: np.ndarray, other: np.ndarray, rows=None) -> np.ndarray:
+    """``ego.lane_distance_to(other)``: s_other - s_ego on the ego's lane; indices (E, ...) into N, or flat
+    queries with their scenes ``rows``."""
+    rows = _rows(ego, rows)
     ego_i = np.where(ego == NONE, 0, ego)
     other_i = np.where(other == NONE, 0, other)
     lane = objects.lane[rows, ego_i]
@@ -56,23 +62,25 @@ def lane_distance(objects: Objects, ego: np.ndarray, other: np.ndarray) -> np.nd
 
 
 def acceleration(road: Road, objects: Objects, ego: np.ndarray, front: np.ndarray, linear: np.ndarray,
-                 delta: np.ndarray, time_wanted: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """The evaluator's model acceleration of ``ego`` behind ``front`` (object indices (E, Q), NONE allowed).
+                 delta: np.ndarray, time_wanted: np.ndarray, theta: np.ndarray, rows=None) -> np.ndarray:
+    """The evaluator's model acceleration of ``ego`` behind ``front`` (object indices, NONE allowed).
 
-    ``linear, delta, time_wanted`` (E, Q) and ``theta`` (E, Q, 3) are the evaluating vehicles' parameters."""
+    Indices are (E, Q) grids, or flat (K,) queries whose scenes are ``rows``; ``linear, delta,
+    time_wanted`` (same shape) and ``theta`` (..., 3) are the evaluating vehicles' parameters."""
+    rows = _rows(ego, rows)
     has_ego, has_front = ego != NONE, front != NONE
-    ego_is_vehicle = has_ego & _take(objects.is_vehicle, ego)
-    v = _take(objects.speed, ego)
-    v0 = _take(objects.target_speed, ego)
-    heading = _take(objects.heading, ego)
-    lane = _take(objects.lane, ego)
-    d = lane_distance(objects, ego, front)
-    v_front = _take(objects.speed, front)
+    ego_is_vehicle = has_ego & _take(objects.is_vehicle, ego, rows)
+    v = _take(objects.speed, ego, rows)
+    v0 = _take(objects.target_speed, ego, rows)
+    heading = _take(objects.heading, ego, rows)
+    lane = _take(objects.lane, ego, rows)
+    d = lane_distance(objects, ego, front, rows)
+    v_front = _take(objects.speed, front, rows)
 
     # IDM
     v0_idm = np.clip(np.where(ego_is_vehicle, v0, 0.0), 0, road.speed_limit[lane])
     free = COMFORT_ACC_MAX * (1 - np.power(np.maximum(v, 0) / np.abs(not_zero(v0_idm)), delta))
-    gap = desired_gap(v, heading, v_front, _take(objects.heading, front), time_wanted)
+    gap = desired_gap(v, heading, v_front, _take(objects.heading, front, rows), time_wanted)
     interaction = COMFORT_ACC_MAX * np.power(gap / not_zero(d), 2)
     idm = np.where(has_front, free - interaction, free)
     idm = np.where(ego_is_vehicle, idm, 0.0)

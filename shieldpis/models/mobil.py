@@ -21,50 +21,49 @@ from __future__ import annotations
 import numpy as np
 
 from shieldpis.models.idm import acceleration, desired_gap
-from shieldpis.models.neighbours import Objects
+from shieldpis.models.neighbours import Objects, neighbours_of
 from shieldpis.models.state import LANE_CHANGE_DELAY, LANE_CHANGE_MAX_BRAKING_IMPOSED, POLITENESS, Behaviour
-from shieldpis.road import Road
+from shieldpis.road import VEHICLE_LENGTH, Road
 
 MIN_LANE_CHANGE_SPEED = 1.0  # [m/s] highway-env: "only change lane when the vehicle is moving"
 
 
-def _on_lane(table: np.ndarray, lane: np.ndarray) -> np.ndarray:
-    """table (E, V, L) gathered at lane (E, V) -> (E, V)."""
-    return np.take_along_axis(table, lane[..., None], axis=2)[..., 0]
+def mobil_targets(road: Road, objects: Objects, beh: Behaviour, delta, lane, target_lane, speed,
+                  eligible: np.ndarray) -> np.ndarray:
+    """New target lanes (E, V) of the ``eligible`` HVs (timer due, not mid lane change, not crashed).
 
-
-def mobil_targets(road: Road, objects: Objects, front, rear, beh: Behaviour, delta, lane, target_lane,
-                  speed, eligible: np.ndarray) -> np.ndarray:
-    """New target lanes (E, V) of the ``eligible`` HVs (timer due, not mid lane change, not crashed)."""
-    e, v = lane.shape
-    ego = np.broadcast_to(np.arange(v), (e, v))
-    pts = np.stack([objects.x[:, :v], objects.y[:, :v]], axis=-1)
-    p_old, f_old = _on_lane(front, lane), _on_lane(rear, lane)
-    params = (beh.linear, delta, beh.time_wanted, beh.theta)
-    self_a = acceleration(road, objects, ego, p_old, *params)
-    old_following_a = acceleration(road, objects, f_old, ego, *params)
-    old_following_pred_a = acceleration(road, objects, f_old, p_old, *params)
-    out = target_lane
-    for side in (road.side_left, road.side_right):
-        candidate = side[lane]
-        exists = candidate >= 0
-        consider = eligible & exists
+    Only the eligible vehicles are evaluated, as flat queries (few are due at any frame)."""
+    rows, ego = np.nonzero(eligible)  # (K,)
+    own = lane[rows, ego]
+    sides = [road.side_left[own], road.side_right[own]]
+    front, rear = neighbours_of(objects, rows, ego,
+                                np.stack([own] + [np.where(side >= 0, side, own) for side in sides], axis=-1))
+    params = (beh.linear[rows, ego], delta[rows, ego], beh.time_wanted[rows, ego], beh.theta[rows, ego])
+    p_old, f_old = front[:, 0], rear[:, 0]
+    self_a = acceleration(road, objects, ego, p_old, *params, rows=rows)
+    old_following_a = acceleration(road, objects, f_old, ego, *params, rows=rows)
+    old_following_pred_a = acceleration(road, objects, f_old, p_old, *params, rows=rows)
+    x, y, v = objects.x[rows, ego], objects.y[rows, ego], speed[rows, ego]
+    chosen = target_lane[rows, ego]
+    for q, candidate in enumerate(sides, start=1):
+        s, r = road.lane_coordinates(np.where(candidate >= 0, candidate, own), x, y)  # is_reachable_from
+        safe = np.where(candidate >= 0, candidate, own)
+        reachable = ((np.abs(r) <= 2 * road.width[safe]) & (0 <= s) & (s < road.length[safe] + VEHICLE_LENGTH)
+                     & ~road.forbidden[safe])
+        consider = (candidate >= 0) & reachable & (np.abs(v) >= MIN_LANE_CHANGE_SPEED)
         if not consider.any():
             continue
-        cand = np.where(exists, candidate, lane)
-        consider &= road.is_reachable_from(cand, pts) & (np.abs(speed) >= MIN_LANE_CHANGE_SPEED)
-        if not consider.any():
-            continue
-        p_new, f_new = _on_lane(front, cand), _on_lane(rear, cand)
-        new_following_a = acceleration(road, objects, f_new, p_new, *params)
-        new_following_pred_a = acceleration(road, objects, f_new, ego, *params)
-        self_pred_a = acceleration(road, objects, ego, p_new, *params)
+        p_new, f_new = front[:, q], rear[:, q]
+        new_following_a = acceleration(road, objects, f_new, p_new, *params, rows=rows)
+        new_following_pred_a = acceleration(road, objects, f_new, ego, *params, rows=rows)
+        self_pred_a = acceleration(road, objects, ego, p_new, *params, rows=rows)
         unsafe = new_following_pred_a < -LANE_CHANGE_MAX_BRAKING_IMPOSED
         jerk = self_pred_a - self_a + POLITENESS * (
             new_following_pred_a - new_following_a + old_following_pred_a - old_following_a
         )
-        change = consider & ~unsafe & ~(jerk < beh.min_acc_gain)
-        out = np.where(change, cand, out)
+        chosen = np.where(consider & ~unsafe & ~(jerk < beh.min_acc_gain[rows, ego]), safe, chosen)
+    out = target_lane.copy()
+    out[rows, ego] = chosen
     return out
 
 

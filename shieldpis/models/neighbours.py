@@ -38,11 +38,13 @@ class Objects:
     is_vehicle: np.ndarray
     present: np.ndarray
     s: np.ndarray  # (E, N, L) longitudinal coordinate of every object on every lane
+    r: np.ndarray  # (E, N, L) lateral coordinate
     on: np.ndarray  # (E, N, L) object counts as on the lane for the neighbour search
 
     @classmethod
-    def gather(cls, road: Road, state, obstacle_lane: np.ndarray, lanes: bool = True) -> Objects:
-        """All objects of ``state``; ``lanes=False`` skips the lane coordinates (``s``, ``on`` are None)."""
+    def gather(cls, road: Road, state, obstacle_lane: np.ndarray, lanes: bool = True, coords=None) -> Objects:
+        """All objects of ``state``; ``lanes=False`` skips the lane coordinates (``s``, ``r``, ``on`` None);
+        ``coords`` are (s, r) already computed for these positions."""
         e = state.shape[0]
         block = _obstacle_block(road, obstacle_lane, e)
 
@@ -51,9 +53,9 @@ class Objects:
 
         x, y = cat("x", state.x), cat("y", state.y)
         present = cat("present", state.active)
-        s = on = None
+        s = r = on = None
         if lanes:
-            s, r = road.lane_coordinates(road._all_lanes, x[..., None], y[..., None])  # (E, N, L)
+            s, r = coords or road.lane_coordinates(road._all_lanes, x[..., None], y[..., None])  # (E, N, L)
             on = (np.abs(r) <= road.width / 2 + ON_LANE_MARGIN) & (-VEHICLE_LENGTH <= s) & (
                 s < road.length + VEHICLE_LENGTH)
             on &= present[..., None]
@@ -61,7 +63,7 @@ class Objects:
             x=x, y=y, heading=cat("heading", state.heading), speed=cat("speed", state.speed),
             length=cat("length", state.length), width=cat("width", state.width), lane=cat("lane", state.lane),
             target_speed=cat("target_speed", state.target_speed),
-            is_vehicle=cat("is_vehicle", np.ones(state.shape, dtype=bool)), present=present, s=s, on=on,
+            is_vehicle=cat("is_vehicle", np.ones(state.shape, dtype=bool)), present=present, s=s, r=r, on=on,
         )
 
 
@@ -89,22 +91,44 @@ def _obstacle_block(road: Road, obstacle_lane: np.ndarray, e: int) -> dict:
     return block
 
 
-def neighbours_all_lanes(objects: Objects, n_vehicles: int) -> tuple[np.ndarray, np.ndarray]:
-    """front, rear ``(E, V, L)``: object indices (into N) of every vehicle's leader and follower on every lane,
-    NONE where there is none."""
-    s = objects.s  # (E, N, L)
-    n = s.shape[1]
-    s_ego = s[:, :n_vehicles, None, :]  # (E, V, 1, L)
-    s_obj = s[:, None, :, :]  # (E, 1, N, L)
-    candidate = objects.on[:, None, :, :] & ~np.eye(n_vehicles, n, dtype=bool)[None, :, :, None]  # (E, V, N, L)
+def neighbours(objects: Objects, lanes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """front, rear ``(E, V, Q)``: object indices (into N) of vehicle v's leader and follower on the lanes
+    ``lanes[e, v, q]`` (lane indices), NONE where there is none."""
+    e, v, q = lanes.shape
+    n = objects.s.shape[1]
+    rows = np.arange(e)[:, None, None, None]
+    cols = np.arange(n)[None, None, None, :]
+    lane_q = lanes[..., None]  # (E, V, Q, 1)
+    s_obj = objects.s[rows, cols, lane_q]  # (E, V, Q, N)
+    on = objects.on[rows, cols, lane_q]
+    s_ego = objects.s[np.arange(e)[:, None, None], np.arange(v)[None, :, None], lanes][..., None]  # (E, V, Q, 1)
+    candidate = on & (np.arange(n)[None, None, None, :] != np.arange(v)[None, :, None, None])
     ahead = candidate & (s_ego <= s_obj)
     behind = candidate & (s_obj < s_ego)
     front_s = np.where(ahead, s_obj, np.inf)
-    best = front_s.min(axis=2, keepdims=True)
-    is_best = ahead & (front_s == best)
-    front = n - 1 - np.argmax(is_best[:, :, ::-1, :], axis=2)  # last on ties
-    front = np.where(is_best.any(axis=2), front, NONE)
+    is_best = ahead & (front_s == front_s.min(axis=-1, keepdims=True))
+    front = np.where(is_best.any(axis=-1), n - 1 - np.argmax(is_best[..., ::-1], axis=-1), NONE)  # last on ties
     rear_s = np.where(behind, s_obj, -np.inf)
-    rear = np.argmax(rear_s, axis=2)  # first on ties
-    rear = np.where(behind.any(axis=2), rear, NONE)
+    rear = np.where(behind.any(axis=-1), np.argmax(rear_s, axis=-1), NONE)  # first on ties
+    return front, rear
+
+
+def neighbours_of(objects: Objects, rows: np.ndarray, ego: np.ndarray, lanes: np.ndarray):
+    """:func:`neighbours` for flat queries: vehicle ``ego[k]`` of scene ``rows[k]`` on ``lanes[k, q]``;
+    returns front, rear ``(K, Q)``."""
+    n = objects.s.shape[1]
+    r = rows[:, None, None]
+    cols = np.arange(n)[None, None, :]
+    lane_q = lanes[..., None]  # (K, Q, 1)
+    s_obj = objects.s[r, cols, lane_q]  # (K, Q, N)
+    on = objects.on[r, cols, lane_q]
+    s_ego = objects.s[rows[:, None], ego[:, None], lanes][..., None]  # (K, Q, 1)
+    candidate = on & (np.arange(n)[None, None, :] != ego[:, None, None])
+    ahead = candidate & (s_ego <= s_obj)
+    behind = candidate & (s_obj < s_ego)
+    front_s = np.where(ahead, s_obj, np.inf)
+    is_best = ahead & (front_s == front_s.min(axis=-1, keepdims=True))
+    front = np.where(is_best.any(axis=-1), n - 1 - np.argmax(is_best[..., ::-1], axis=-1), NONE)  # last on ties
+    rear_s = np.where(behind, s_obj, -np.inf)
+    rear = np.where(behind.any(axis=-1), np.argmax(rear_s, axis=-1), NONE)  # first on ties
     return front, rear

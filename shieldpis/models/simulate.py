@@ -19,7 +19,7 @@ import numpy as np
 
 from shieldpis.models import collision, control, kinematics, mobil
 from shieldpis.models.idm import acceleration
-from shieldpis.models.neighbours import Objects, neighbours_all_lanes
+from shieldpis.models.neighbours import Objects, neighbours_of
 from shieldpis.models.state import ACC_MAX, Behaviour, TrafficState, obstacle_lanes
 from shieldpis.road import Road
 
@@ -32,61 +32,72 @@ class Simulator:
         self.grid = np.asarray(cav_target_speeds, dtype=float)
         self.dt = float(dt)
         self.obstacle_lane = obstacle_lanes(road)
+        self._coords = None  # (x, y, s, r) of the positions the last frame ended with
 
     def frame(self, state: TrafficState, cav_actions: np.ndarray | None = None,
               acceleration_override: np.ndarray | None = None, behaviour: Behaviour | None = None) -> TrafficState:
         """The state after one frame. ``cav_actions`` (E, V): meta-action codes for the vehicles that decide
         at this frame (CAVs), -1 elsewhere; ``acceleration_override`` (E, V): a CAV acceleration [m/s2] that
         replaces its speed controller this frame, NaN elsewhere."""
-        road, st = self.road, state.copy()
+        road = self.road
+        cached = self._coords
+        coords = cached[2:] if cached is not None and cached[0] is state.x and cached[1] is state.y else None
+        st = state.copy()
         beh = behaviour or Behaviour.of(st)
         cav = st.is_cav & st.active
         hv = ~st.is_cav & st.active
         live_hv = hv & ~st.crashed
+        v = st.shape[1]
+        if coords is None:  # (s, r) of every object on every lane; positions do not move until step 3
+            first = Objects.gather(road, st, self.obstacle_lane)
+            coords = (first.s, first.r)
+        vehicle_coords = (coords[0][:, :v], coords[1][:, :v])
 
         # 1. decisions
         if cav_actions is not None:
             acting = np.where(cav, cav_actions, control.NO_ACTION)
             st.target_lane, st.target_speed = control.apply_meta_actions(
-                road, acting, st.target_lane, st.target_speed, st.x, st.y, st.speed, self.grid)
+                road, acting, st.target_lane, st.target_speed, st.x, st.y, st.speed, self.grid, vehicle_coords)
         target_before = st.target_lane
 
         # 2. act
-        target = control.follow_road(road, target_before, st.x, st.y, cav | live_hv)
-        objects = Objects.gather(road, st, self.obstacle_lane)
-        v = st.shape[1]
-        front, rear = neighbours_all_lanes(objects, v)
+        target = control.follow_road(road, target_before, st.x, st.y, cav | live_hv, coords_all=vehicle_coords)
+        objects = Objects.gather(road, st, self.obstacle_lane, coords=coords)
         mid = live_hv & (st.lane != target)
         due = live_hv & ~mid & mobil.timers_due(st.timer)
         if due.any():
             st.timer = np.where(due, 0.0, st.timer)
-            target = mobil.mobil_targets(road, objects, front, rear, beh, st.delta, st.lane, target, st.speed, due)
+            target = mobil.mobil_targets(road, objects, beh, st.delta, st.lane, target, st.speed, due)
         if mid.any():
             target = mobil.abort_lane_changes(road, objects, beh, st.lane, target_before, target, mid)
         st.target_lane = np.where(cav | live_hv, target, st.target_lane)
 
-        steer = control.steering_control(road, st.target_lane, st.x, st.y, st.heading, st.speed, st.length)
+        target_coords = control.coordinates(road, st.target_lane, st.x, st.y, vehicle_coords)
+        steer = control.steering_control(road, st.target_lane, st.x, st.y, st.heading, st.speed, st.length,
+                                         target_coords)
         if (beh.linear & hv).any():
             k_heading, k_lateral = 1 / control.TAU_HEADING, 1 / control.TAU_HEADING * control.KP_LATERAL
             linear_steer = control.linear_steering_control(road, st.target_lane, st.x, st.y, st.heading, st.speed,
-                                                           st.length, k_heading, k_lateral)
+                                                           st.length, k_heading, k_lateral, target_coords)
             steer = np.where(beh.linear & hv, linear_steer, steer)
         steer = np.where(hv, np.clip(steer, -control.MAX_STEERING_ANGLE, control.MAX_STEERING_ANGLE), steer)
 
         acc = control.speed_control(st.target_speed, st.speed)
         if acceleration_override is not None:
             acc = np.where(cav & ~np.isnan(acceleration_override), acceleration_override, acc)
-        if hv.any():
-            ego = np.broadcast_to(np.arange(v), st.shape)
-            params = (beh.linear, st.delta, beh.time_wanted, beh.theta)
-            own_front = np.take_along_axis(front, st.lane[..., None], axis=2)[..., 0]
-            hv_acc = acceleration(road, objects, ego, own_front, *params)
-            changing = hv & (st.lane != st.target_lane)
+        if hv.any():  # flat queries over the HVs only
+            rows, ego = np.nonzero(hv)
+            params = (beh.linear[rows, ego], st.delta[rows, ego], beh.time_wanted[rows, ego], beh.theta[rows, ego])
+            own, tgt = st.lane[rows, ego], st.target_lane[rows, ego]
+            changing = own != tgt
+            lanes = np.stack([own, tgt], axis=-1) if changing.any() else own[:, None]
+            front, _ = neighbours_of(objects, rows, ego, lanes)
+            hv_acc = acceleration(road, objects, ego, front[:, 0], *params, rows=rows)
             if changing.any():
-                target_front = np.take_along_axis(front, st.target_lane[..., None], axis=2)[..., 0]
-                hv_acc = np.where(changing, np.minimum(hv_acc, acceleration(road, objects, ego, target_front,
-                                                                             *params)), hv_acc)
-            acc = np.where(hv, np.clip(hv_acc, -ACC_MAX, ACC_MAX), acc)
+                target_acc = acceleration(road, objects, ego, front[:, 1], *params, rows=rows)
+                hv_acc = np.where(changing, np.minimum(hv_acc, target_acc), hv_acc)
+            acc = acc.copy()
+            acc[rows, ego] = control.clip(hv_acc, -ACC_MAX, ACC_MAX)
 
         # 3. step
         st.timer = np.where(hv, st.timer + self.dt, st.timer)
@@ -95,8 +106,12 @@ class Simulator:
         st.x, st.y, st.heading, st.speed = kinematics.bicycle_step(
             st.x, st.y, st.heading, st.speed, st.length, steer, acc, self.dt, st.impact_x, st.impact_y)
         st.crashed = st.crashed | (has_impact & st.active)
-        st.lane = np.where(st.active, road.closest_lane(np.stack([st.x, st.y], axis=-1), st.heading), st.lane)
-        objects = Objects.gather(road, st, self.obstacle_lane, lanes=False)
+        objects = Objects.gather(road, st, self.obstacle_lane)
+        s, r = objects.s[:, :v], objects.r[:, :v]  # on_state_update: the closest lane, heading included
+        distance = np.abs(r) + np.maximum(s - road.length, 0.0) + np.maximum(-s, 0.0) + np.abs(
+            control.wrap_to_pi(st.heading[..., None] - road.heading_at(road._all_lanes, s)))
+        st.lane = np.where(st.active, np.argmin(distance, axis=-1), st.lane)
         hit, st.impact_x, st.impact_y = collision.handle_collisions(objects, v, self.dt)
         st.crashed = st.crashed | hit
+        self._coords = (st.x, st.y, objects.s, objects.r)
         return st
