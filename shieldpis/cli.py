@@ -3,6 +3,7 @@
     shieldpis demo [--mode hard] [--traffic homogeneous ...] [--episodes 50] [--seed 0]
     shieldpis scene --mode hard --seed 3 -o scene.json
     shieldpis validate scene.json
+    shieldpis certify --shield sem scene.json
     shieldpis bench models | parity
 
 Exit status: 0 on success, 2 on bad input (one line on stderr naming the offending field), 1 on an
@@ -80,6 +81,13 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--episodes", type=_positive, default=100, help="parity: episodes (default: 100)")
     bench.add_argument("--seed", type=_seed, default=0, help="first seed (default: 0)")
 
+    certify = sub.add_parser("certify", help="correct a scene's proposed actions with a shield; print the result")
+    certify.add_argument("scene", metavar="SCENE.json", help="a shieldpis.scene/1 file")
+    certify.add_argument("--shield", default="sem", help="registered shield name (default: sem)")
+    certify.add_argument("--config", metavar="JSON", default="{}",
+                         help='shield config as a JSON object, e.g. \'{"horizon": 8, "safety_distance": 0.5}\'')
+    certify.add_argument("--compact", action="store_true", help="one-line JSON")
+
     validate = sub.add_parser("validate", help="check a scene file and print a summary")
     validate.add_argument("scene", metavar="SCENE.json", help="a shieldpis.scene/1 file")
     return parser
@@ -130,6 +138,27 @@ def _cmd_validate(args) -> int:
     return 0
 
 
+def _cmd_certify(args) -> int:
+    from shieldpis import Scene, make_shield
+
+    scene = Scene.from_json(args.scene)
+    try:
+        config = json.loads(args.config)
+    except json.JSONDecodeError:
+        raise BadInput("config: not valid JSON") from None
+    if not isinstance(config, dict):
+        raise BadInput("config: must be a JSON object")
+    try:
+        shield = make_shield(args.shield, **config)
+    except ValueError as err:
+        raise BadInput(str(err)) from None
+    except TypeError as err:
+        raise BadInput(f"config: {err}") from None
+    result = shield.correct(scene, scene.actions)
+    print(json.dumps(result.to_dict(), indent=None if args.compact else 2, allow_nan=False))
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from shieldpis import bench
 
@@ -141,7 +170,8 @@ def _cmd_bench(args) -> int:
     return 0
 
 
-COMMANDS = {"demo": _cmd_demo, "scene": _cmd_scene, "validate": _cmd_validate, "bench": _cmd_bench}
+COMMANDS = {"demo": _cmd_demo, "scene": _cmd_scene, "validate": _cmd_validate, "bench": _cmd_bench,
+            "certify": _cmd_certify}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -212,3 +212,25 @@ def intents(scene: Scene, candidates: Mapping[str, Sequence[int]] | None = None,
                            impact_x=scene.impact_x[idx], impact_y=scene.impact_y[idx])
         states[ci, ki], tl[ci, ki], ts[ci, ki] = out
     return Intents(cav_ids, cand, states, tl, ts, dt, model)
+
+
+def available_actions(scene: Scene) -> np.ndarray:
+    """``DiscreteMetaAction.get_available_actions`` of every CAV, as a mask ``(C, 5)``.
+
+    IDLE always; LANE_LEFT / LANE_RIGHT when the lane id -/+ 1 of the CAV's current road exists and
+    ``is_reachable_from`` its position; FASTER / SLOWER unless its set-point is the top / bottom target speed."""
+    idx = scene.cav_indices
+    mask = np.zeros((len(idx), len(ACTIONS)), dtype=bool)
+    if not len(idx):
+        return mask
+    road, lane = scene.road, scene.lane[idx]
+    mask[:, control.IDLE] = True
+    pts = np.stack([scene.x[idx], scene.y[idx]], axis=-1)
+    for code, side in ((control.LANE_LEFT, road.side_left[lane]), (control.LANE_RIGHT, road.side_right[lane])):
+        exists = side >= 0
+        mask[:, code] = exists & road.is_reachable_from(np.where(exists, side, lane), pts)
+    grid = np.asarray(scene.cav_target_speeds)
+    index = control.speed_to_index(scene.target_speed[idx], grid)
+    mask[:, control.FASTER] = index < grid.size - 1
+    mask[:, control.SLOWER] = index > 0
+    return mask

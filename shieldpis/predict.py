@@ -214,3 +214,44 @@ def make_prediction_model(name: str = "idm-mobil") -> PredictionModel:
         return PREDICTION_MODELS[name]()
     except KeyError:
         raise ValueError(f"prediction_model: must be one of {sorted(PREDICTION_MODELS)}, got {name!r}") from None
+
+
+def rollout_action_sets(scene: Scene, action_sets: np.ndarray, model: str = "idm-mobil",
+                        horizon: int = DEFAULT_HORIZON, intent_model: str = "repeat",
+                        frames_per_decision: int = FRAMES_PER_DECISION, dt: float = SIM_DT,
+                        simulator: Simulator | None = None):
+    """Trajectories of the scene under each of ``action_sets (E, C)`` (one action per CAV), in one batch.
+
+    Returns states ``(E, V, T + 1, 4)``, crashed ``(E, V, T + 1)`` and target lanes ``(E, V, T + 1)``:
+    ``idm-mobil`` is the batched joint roll-out; ``constant-velocity`` the CAV intents with HVs at constant
+    velocity (crash flags then stay as in the scene: nothing is simulated)."""
+    action_sets = np.asarray(action_sets, dtype=np.int64)
+    e, c = action_sets.shape
+    v, t = scene.n_vehicles, horizon * frames_per_decision
+    cav = scene.cav_indices
+    if model == "idm-mobil":
+        sim = simulator or Simulator(scene.road, scene.cav_target_speeds, dt)
+        schedule = np.full((e, horizon, v), -1, dtype=np.int64)
+        schedule[:, :, cav] = np.swapaxes(action_schedule(action_sets, horizon, intent_model), 1, 2)
+        states, crashed, _, targets, _ = joint_rollout_state(sim, TrafficState.from_scenes([scene] * e), schedule,
+                                                             frames_per_decision)
+        return states, crashed, targets
+    if model != "constant-velocity":
+        raise ValueError(f"prediction_model: must be one of {sorted(PREDICTION_MODELS)}, got {model!r}")
+    base = ConstantVelocityPrediction().predict(scene, None, horizon, intent_model, frames_per_decision, dt)
+    states = np.repeat(base.states[None], e, axis=0)
+    targets = np.repeat(base.target_lane[None], e, axis=0)
+    if c:
+        flat = action_sets.reshape(-1)
+        rep = np.tile(cav, e)
+        cav_states, cav_targets, _ = rollout_cavs(
+            scene.road, scene.x[rep], scene.y[rep], scene.heading[rep], scene.speed[rep], scene.length[rep],
+            scene.target_lane[rep], scene.target_speed[rep], scene.crashed[rep], np.asarray(scene.cav_target_speeds),
+            action_schedule(flat, horizon, intent_model), frames_per_decision, dt,
+            impact_x=scene.impact_x[rep], impact_y=scene.impact_y[rep])
+        states[:, cav] = cav_states.reshape(e, c, t + 1, 4)
+        targets[:, cav] = cav_targets.reshape(e, c, t + 1)
+    crashed = np.repeat(base.crashed[None], e, axis=0)
+    if c:
+        crashed[:, cav] |= ~np.isnan(scene.impact_x[cav])[None, :, None] & (np.arange(t + 1) > 0)
+    return states, crashed, targets

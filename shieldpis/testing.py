@@ -89,3 +89,29 @@ def scenes(**kwargs) -> st.SearchStrategy[Scene]:
 def lane_change_free(scene: Scene) -> bool:
     """True when no vehicle of ``scene`` is mid lane change (``lane == target_lane``)."""
     return bool(np.all(scene.lane == scene.target_lane))
+
+
+@st.composite
+def env_scenes(draw, modes=("easy", "hard"), traffic=("homogeneous", "heterogeneous", "released"),
+               max_decisions: int = 40, idle_bias: float = 0.7) -> Scene:
+    """Scenes of the reference env (``shieldpis/Merge-v0``): a seeded reset, then a few decisions of a random
+    policy (IDLE with probability ``idle_bias``), snapshotted; realistic traffic, mid lane changes included."""
+    import gymnasium as gym
+
+    import shieldpis
+
+    mode, kind = draw(st.sampled_from(modes)), draw(st.sampled_from(traffic))
+    seed, decisions = draw(st.integers(0, 2**20)), draw(st.integers(0, max_decisions))
+    env = gym.make(shieldpis.ENV_ID, config={"mode": mode, "traffic": kind})
+    _, info = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    scene = Scene.from_highway_env(env)
+    for _ in range(decisions):
+        action = tuple(1 if rng.random() < idle_bias else int(rng.choice(np.flatnonzero(m)))
+                       for m in info["action_mask"])
+        _, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+        scene = Scene.from_highway_env(env)
+    env.close()
+    return scene

@@ -1,0 +1,243 @@
+"""The shield API and the SEM: soundness checked by an independent kernel (python-fcl), and the SEM's rules."""
+
+import copy
+import json
+
+import gymnasium as gym
+import highway_env  # noqa: F401
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+import shieldpis
+from shieldpis import Scene, make_shield
+from shieldpis.geometry import fcl as gfcl
+from shieldpis.geometry.sat import boxes_from_states
+from shieldpis.predict import joint_rollout
+from shieldpis.shields.base import RESULT_SCHEMA, registered_shields
+from shieldpis.shields.sem import SEMShield, merge_lanes
+from shieldpis.testing import env_scenes, scenes
+from shieldpis.wrappers import ShieldWrapper
+
+from .test_scene import EXAMPLE
+
+
+def proposals():
+    return st.lists(st.integers(0, 4), min_size=6, max_size=6)
+
+
+def _fcl_conflicts(scene: Scene, states: np.ndarray, crashed: np.ndarray, cav_index: int) -> bool:
+    """Independent check with python-fcl: does CAV ``cav_index`` touch any other box at any sample, or crash?"""
+    boxes = boxes_from_states(states, scene.length[:, None], scene.width[:, None])
+    others = [boxes[j] for j in range(scene.n_vehicles) if j != cav_index]
+    others += [np.repeat(o[None], boxes.shape[1], axis=0) for o in scene.road.obstacle_boxes]
+    return bool(crashed[cav_index].any()) or any(gfcl.trajectories_collide(boxes[cav_index], o).any() for o in others)
+
+
+def _proposal(scene, codes):
+    return {cid: codes[k] for k, cid in enumerate(scene.cav_ids)}
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.one_of(env_scenes(), scenes(min_cavs=1, max_cavs=5, max_hvs=5)), proposals())
+def test_certified_intents_never_overlap_by_fcl(scene, codes):
+    result = make_shield("sem").correct(scene, _proposal(scene, codes))
+    traj = result.trajectories
+    for i, cid in zip(scene.cav_indices, scene.cav_ids):
+        if result.certificates[cid].certified:
+            assert not _fcl_conflicts(scene, traj.states, traj.crashed, i), cid
+            assert result.certificates[cid].min_margin > 0
+    # the certificate is about the final actions' own joint roll-out
+    np.testing.assert_array_equal(traj.states, joint_rollout(scene, result.actions).states)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.one_of(env_scenes(), scenes(min_cavs=1, max_cavs=3, max_hvs=2)), proposals())
+def test_safe_proposal_comes_back_unchanged(scene, codes):
+    proposal = _proposal(scene, codes)
+    traj = joint_rollout(scene, proposal)
+    assume(not any(_fcl_conflicts(scene, traj.states, traj.crashed, i) for i in scene.cav_indices))
+    result = make_shield("sem").correct(scene, proposal)
+    assert result.actions == proposal and result.intervened == [] and result.certified
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.one_of(env_scenes(), scenes(min_cavs=1, max_cavs=3, max_hvs=2)), proposals())
+def test_correcting_a_certified_correction_changes_nothing(scene, codes):
+    first = make_shield("sem").correct(scene, _proposal(scene, codes))
+    assume(first.certified)
+    again = make_shield("sem").correct(scene, first.actions)
+    assert again.actions == first.actions and again.intervened == []
+
+
+@settings(max_examples=40, deadline=None)
+@given(scenes(min_cavs=1, max_cavs=4, max_hvs=4), proposals(), st.data())
+def test_overlap_at_sample_zero_is_never_certified(scene, codes, data):
+    d = scene.to_dict()
+    cav = data.draw(st.sampled_from([v for v in d["vehicles"] if v["kind"] == "cav"]))
+    twin = {**copy.deepcopy(cav), "id": "twin", "kind": "hv", "style": "normal", "target_speed": cav["speed"]}
+    twin["x"] += data.draw(st.floats(-2.0, 2.0))
+    twin.pop("impact", None)
+    d["vehicles"].append(twin)
+    scene = Scene.from_dict(d)
+    result = make_shield("sem").correct(scene, _proposal(scene, codes))
+    assert not result.certificates[cav["id"]].certified
+    assert not result.certified
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.one_of(env_scenes(), scenes(min_cavs=2, max_cavs=5, max_hvs=5)), proposals())
+def test_lower_priority_corrections_never_change_higher_priority_actions(scene, codes):
+    shield = make_shield("sem")
+    result = shield.correct(scene, _proposal(scene, codes))
+    order = [scene.cav_ids.index(cid) for cid in result.extra["priority_order"]]
+    trace = np.array(result.extra["trace"])
+    for step, c in enumerate(order):  # once CAV c is decided, no later step changes its action
+        assert np.all(trace[step:, c] == trace[step, c])
+    assert [result.actions[scene.cav_ids[c]] for c in order] == [trace[-1][c] for c in order]
+
+
+def test_priority_follows_the_paper():
+    """Near the end of the merge lane ranks first; a short headway raises the priority; a merge-lane CAV at
+    its start with no close leader ranks above a main-line CAV with no close leader (paper eq. 2-5)."""
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"] = [
+        {"id": "cav0", "kind": "cav", "x": 405.0, "y": 4.0, "heading": 0.0, "speed": 20.0, "lane": ["b", "c", 1]},
+        {"id": "cav1", "kind": "cav", "x": 330.0, "y": 4.0, "heading": 0.0, "speed": 20.0, "lane": ["b", "c", 1]},
+        {"id": "cav2", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0, "speed": 20.0, "lane": ["a", "b", 0]},
+        {"id": "cav3", "kind": "cav", "x": 200.0, "y": 0.0, "heading": 0.0, "speed": 20.0, "lane": ["a", "b", 0]},
+        {"id": "hv0", "kind": "hv", "x": 212.0, "y": 0.0, "heading": 0.0, "speed": 20.0, "lane": ["a", "b", 0]},
+    ]
+    d["actions"] = {}
+    scene = Scene.from_dict(d)
+    p = SEMShield(noise_std=0.0).priorities(scene)
+    assert p[0] > p[3] > p[1] > p[2]
+    no_leader = 0.5 * -np.log(60.0 / (1.2 * 20.0))  # headway 60 m: nobody within 60 m ahead (obstacles aside)
+    assert p[0] == pytest.approx(0.5 + 85 / 100 + no_leader)
+    assert p[1] == pytest.approx(0.5 + 10 / 100 + no_leader)
+    assert p[3] == pytest.approx(0.5 * -np.log(12.0 / 24.0))
+    assert p[2] == pytest.approx(no_leader)
+    assert merge_lanes(scene.road).tolist() == [k == ("b", "c", 1) for k in scene.road.lane_keys]
+
+
+def test_seeded_noise_is_reproducible():
+    scene = Scene.from_dict(EXAMPLE)
+    a = [SEMShield(seed=3).priorities(scene) for _ in range(2)]
+    s = SEMShield(seed=3)
+    assert np.array_equal(a[0], a[1]) and np.array_equal(s.priorities(scene), a[0])
+    assert not np.array_equal(s.priorities(scene), a[0])
+
+
+def test_unsafe_merge_is_replaced_and_reverified():
+    """A CAV at the end of the merge lane proposing IDLE drives into the obstacle; the SEM replaces it."""
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"] = [{"id": "cav0", "kind": "cav", "x": 395.0, "y": 4.0, "heading": 0.0, "speed": 25.0,
+                      "lane": ["b", "c", 1]}]
+    d["actions"] = {"cav0": 1}
+    scene = Scene.from_dict(d)
+    result = make_shield("sem").correct(scene)
+    assert result.intervened == ["cav0"] and result.actions["cav0"] in (0, 4)
+    assert result.certified == result.certificates["cav0"].certified
+    if not result.certified:
+        assert result.certificates["cav0"].fallback.startswith("brake")
+
+
+def test_no_action_is_safe_so_the_fallback_brakes_and_says_so():
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"] = [
+        {"id": "cav0", "kind": "cav", "x": 300.0, "y": 0.0, "heading": 0.0, "speed": 30.0, "lane": ["a", "b", 0],
+         "target_speed": 30.0},
+        {"id": "hv0", "kind": "hv", "x": 309.0, "y": 0.0, "heading": 0.0, "speed": 0.0, "lane": ["a", "b", 0],
+         "target_speed": 0.0, "crashed": True},
+    ]
+    d["actions"] = {"cav0": 3}
+    scene = Scene.from_dict(d)
+    brake = make_shield("sem").correct(scene)
+    assert not brake.certified and brake.actions["cav0"] == 4
+    assert brake.certificates["cav0"].fallback == "brake: SLOWER"
+    assert brake.certificates["cav0"].first_conflict is not None
+    paper = make_shield("sem", fallback="max-margin").correct(scene)
+    assert paper.certificates["cav0"].fallback.startswith("max-margin")
+
+
+def test_result_format():
+    result = make_shield("sem").correct(Scene.from_dict(EXAMPLE))
+    d = json.loads(json.dumps(result.to_dict(), allow_nan=False))
+    assert d["schema"] == RESULT_SCHEMA and d["shield"] == "sem"
+    assert set(d["trajectories"]) == {"cav0", "hv0"} and len(d["trajectories"]["cav0"]) == 25
+    assert d["obstacles"] == [{"x": 420.0, "y": 4.0, "heading": 0.0, "length": 2.0, "width": 2.0}]
+    assert set(d["agents"]["cav0"]) >= {"certified", "min_margin", "fallback"}
+    assert d["dt"] == pytest.approx(1 / 15)
+
+
+def test_none_shield_changes_and_certifies_nothing():
+    scene = Scene.from_dict(EXAMPLE)
+    for config in ({}, {"rollout": False}):
+        result = make_shield("none", **config).correct(scene, {"cav0": 2})
+        assert result.actions == {"cav0": 2} and result.intervened == [] and not result.certified
+        json.dumps(result.to_dict(), allow_nan=False)
+
+
+def test_registry_and_config_errors_name_the_key():
+    assert {"none", "sem"} <= set(registered_shields())
+    with pytest.raises(ValueError, match="shield: unknown shield"):
+        make_shield("telepathy")
+    for config, key in (({"horizon": 0}, "horizon"), ({"safety_distance": -1}, "safety_distance"),
+                        ({"fallback": "pray"}, "fallback"), ({"prediction_model": "x"}, "prediction_model"),
+                        ({"intent_model": "x"}, "intent_model"), ({"alpha": (1, 2)}, "alpha"),
+                        ({"horizn": 8}, "horizn"), ({"seed": 1.5}, "seed")):
+        with pytest.raises(ValueError, match=f"^{key}:"):
+            make_shield("sem", **config)
+
+
+def test_constant_velocity_prediction_is_declared_and_used():
+    scene = Scene.from_dict(EXAMPLE)
+    result = make_shield("sem", prediction_model="constant-velocity").correct(scene)
+    assert result.prediction_model == "constant-velocity"
+    hv = result.trajectories.states[1]
+    np.testing.assert_allclose(hv[:, 3], 26.0)
+
+
+# ------------------------------------------------------------------ the wrapper
+
+ENVS = [
+    ("shieldpis/Merge-v0", {"mode": "hard"}),
+    ("merge-v0", {}),
+    ("highway-v0", {"lanes_count": 3, "vehicles_count": 10}),
+    ("highway-v0", {"lanes_count": 3, "vehicles_count": 10, "controlled_vehicles": 2,
+                    "action": {"type": "MultiAgentAction", "action_config": {"type": "DiscreteMetaAction"}},
+                    "observation": {"type": "MultiAgentObservation", "observation_config": {"type": "Kinematics"}}}),
+]
+
+
+@pytest.mark.parametrize("env_id, config", ENVS, ids=["ours-hard", "merge-v0", "highway-v0", "highway-v0-ma"])
+def test_wrapper_corrects_and_reports(env_id, config):
+    env = ShieldWrapper(gym.make(env_id, config=config), make_shield("sem"))
+    _, _ = env.reset(seed=2)
+    base = env.unwrapped
+    assert env.shield.frames_per_decision == base.config["simulation_frequency"] // base.config["policy_frequency"]
+    rng = np.random.default_rng(0)
+    multi = isinstance(env.action_space, gym.spaces.Tuple)
+    for _ in range(4):
+        action = tuple(int(a) for a in rng.integers(0, 5, len(env.action_space))) if multi else int(rng.integers(5))
+        expected = env.correct(action)
+        _, _, terminated, truncated, info = env.step(action)
+        report = info["shield"]
+        assert report["proposed"] == (action if multi else (action,))
+        assert report["executed"] == (expected if multi else (expected,))
+        assert set(report) >= {"intervened", "certified", "min_margins", "time_ms", "fallbacks"}
+        if terminated or truncated:
+            break
+
+
+def test_wrapper_refuses_bad_actions_and_envs():
+    env = ShieldWrapper(gym.make(shieldpis.ENV_ID, config={"n_cavs": 2}), "sem")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action: expected 2"):
+        env.step((1,))
+    with pytest.raises(ValueError, match=r"action\[1\]"):
+        env.step((1, 7))
+    continuous = gym.make("highway-v0", config={"action": {"type": "ContinuousAction"}})
+    with pytest.raises(ValueError, match="env: the shield needs DiscreteMetaAction"):
+        ShieldWrapper(continuous, "sem")

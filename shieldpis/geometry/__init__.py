@@ -1,0 +1,1 @@
+"""Overlap and margin kernels for oriented boxes: ``sat`` (numpy, vectorised) and ``fcl`` (python-fcl)."""

@@ -1,0 +1,5 @@
+"""Shields: the pluggable API (:mod:`.base`), ``none`` and the paper's SEM (``sem``)."""
+
+from shieldpis.shields.base import Certificate, Shield, ShieldResult, make_shield, register_shield, registered_shields
+
+__all__ = ["Certificate", "Shield", "ShieldResult", "make_shield", "register_shield", "registered_shields"]

@@ -1,0 +1,261 @@
+"""The pluggable shield API: the ``Shield`` protocol, results with certificates, and the registry.
+
+A shield is anything with ``correct(scene, actions) -> ShieldResult``. ``make_shield(name, **config)`` builds
+a registered one; ``register_shield(name)`` registers a class (config keyword arguments must be checked by
+its constructor, each error naming the key).
+
+The soundness property (DESIGN.md) that a certificate states, for a certified CAV i, at every sample k of
+the horizon of the final joint trajectories: i's box, inflated by the shield's safety distance, overlaps no
+other vehicle's box and no obstacle (SAT separation > safety distance), and i is never crashed under the
+simulator's own collision rule (highway-env anticipates contact one step ahead). ``certified`` for the
+scene holds only when every CAV is certified. :func:`certify_trajectories` computes exactly that from a set
+of trajectories; every shield's final certificate comes from it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from shieldpis.geometry.sat import boxes_from_states, separation
+from shieldpis.predict import Trajectories, cav_actions, make_prediction_model
+from shieldpis.scene import Scene
+
+RESULT_SCHEMA = "shieldpis.result/1"
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """One CAV's certificate. ``min_margin``: the smallest SAT separation [m] to any other box over the
+    horizon, minus the safety distance (> 0 when certified); ``first_conflict``: (sample, other id) of the
+    first sample where the margin is not positive or the CAV is crashed, else None; ``fallback``: the
+    fallback applied when no available action was conflict-free (None otherwise); ``reason``: why the
+    CAV is uncertified, in words."""
+
+    certified: bool
+    min_margin: float
+    first_conflict: tuple[int, str] | None = None
+    fallback: str | None = None
+    reason: str | None = None
+
+    def to_dict(self) -> dict:
+        d = {"certified": self.certified, "min_margin": _finite_or_none(self.min_margin),
+             "first_conflict": None if self.first_conflict is None else
+             {"sample": self.first_conflict[0], "other": self.first_conflict[1]},
+             "fallback": self.fallback}
+        if self.reason:
+            d["reason"] = self.reason
+        return d
+
+
+@dataclass(frozen=True)
+class ShieldResult:
+    """What a shield returns. ``actions``: the final action of every CAV; ``proposed``: what was proposed;
+    ``accelerations``: optional per-sample CAV acceleration overrides; ``trajectories``: every vehicle in
+    the final joint roll-out (the CAVs' final intents, the HVs' predictions); ``intervened``: CAVs whose
+    action was changed; ``certificates`` per CAV; ``timing_ms``: the time ``correct`` took."""
+
+    shield: str
+    actions: dict[str, int]
+    proposed: dict[str, int]
+    trajectories: Trajectories
+    certificates: dict[str, Certificate]
+    obstacles: np.ndarray  # (O, 5)
+    prediction_model: str
+    intent_model: str
+    horizon: int
+    safety_distance: float
+    timing_ms: float
+    accelerations: dict[str, list[float]] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def certified(self) -> bool:
+        """Every CAV certified (vacuously true without CAVs)."""
+        return all(c.certified for c in self.certificates.values())
+
+    @property
+    def intervened(self) -> list[str]:
+        return [cid for cid in self.actions if self.actions[cid] != self.proposed[cid]
+                or (self.accelerations is not None and cid in self.accelerations)]
+
+    @property
+    def certificate(self) -> dict[str, Certificate]:
+        return self.certificates
+
+    def action_tuple(self, order: list[str] | tuple[str, ...]) -> tuple[int, ...]:
+        return tuple(int(self.actions[cid]) for cid in order)
+
+    def to_dict(self) -> dict:
+        """The ``shieldpis.result/1`` JSON object (DESIGN.md)."""
+        d = {
+            "schema": RESULT_SCHEMA,
+            "shield": self.shield,
+            "certified": self.certified,
+            "actions": {k: int(a) for k, a in self.actions.items()},
+            "proposed": {k: int(a) for k, a in self.proposed.items()},
+            "intervened": self.intervened,
+            "dt": self.trajectories.dt,
+            "horizon": self.horizon,
+            "prediction_model": self.prediction_model,
+            "intent_model": self.intent_model,
+            "safety_distance": self.safety_distance,
+            "trajectories": self.trajectories.to_dict(),
+            "obstacles": [{"x": float(o[0]), "y": float(o[1]), "heading": float(o[2]), "length": float(o[3]),
+                           "width": float(o[4])} for o in self.obstacles],
+            "agents": {k: c.to_dict() for k, c in self.certificates.items()},
+            "timing_ms": self.timing_ms,
+        }
+        if self.accelerations is not None:
+            d["accelerations"] = {k: [float(a) for a in v] for k, v in self.accelerations.items()}
+        return d
+
+
+@runtime_checkable
+class Shield(Protocol):
+    """Anything that corrects proposed CAV actions of a scene and says what it certifies."""
+
+    name: str
+
+    def correct(self, scene: Scene, actions: Mapping[str, int] | None = None) -> ShieldResult: ...
+
+
+_REGISTRY: dict[str, Callable[..., Shield]] = {}
+
+
+def register_shield(name: str):
+    """Class decorator: make ``make_shield(name, **config)`` build this shield."""
+
+    def deco(cls):
+        if name in _REGISTRY and _REGISTRY[name] is not cls:
+            raise ValueError(f"shield {name!r} is already registered")
+        _REGISTRY[name] = cls
+        cls.name = name
+        return cls
+
+    return deco
+
+
+def registered_shields() -> list[str]:
+    _load_builtins()
+    return sorted(_REGISTRY)
+
+
+def make_shield(name: str, **config) -> Shield:
+    """A registered shield by name (``none``, ``sem``, ...), configured by keyword arguments."""
+    _load_builtins()
+    try:
+        cls = _REGISTRY[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"shield: unknown shield {name!r} (known: {sorted(_REGISTRY)})") from None
+    import inspect
+
+    params = inspect.signature(cls).parameters
+    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        for key in config:
+            if key not in params:
+                raise ValueError(f"{key}: unknown config key of shield {name!r} (known: {sorted(params)})")
+    return cls(**config)
+
+
+def _load_builtins() -> None:
+    import shieldpis.shields.none  # noqa: F401
+    import shieldpis.shields.sem  # noqa: F401
+
+
+def _finite_or_none(x: float):
+    return float(x) if np.isfinite(x) else None
+
+
+# ------------------------------------------------------------------------------ the certificate
+
+
+def pairwise_separation(scene: Scene, traj: Trajectories) -> tuple[np.ndarray, np.ndarray]:
+    """SAT separation ``(C, V + O, T + 1)`` of every CAV's box from every vehicle's and obstacle's box at
+    every sample (+inf against itself), and the ids of the V + O others (obstacles named ``obstacle<k>``)."""
+    cav = scene.cav_indices
+    boxes = boxes_from_states(traj.states, scene.length[:, None], scene.width[:, None])  # (V, T+1, 5)
+    t = traj.states.shape[1]
+    obst = np.broadcast_to(scene.road.obstacle_boxes[:, None, :], (len(scene.road.obstacle_boxes), t, 5))
+    others = np.concatenate([boxes, obst], axis=0)  # (V + O, T + 1, 5)
+    sep = separation(boxes[cav][:, None], others[None])  # (C, V + O, T + 1)
+    sep[np.arange(len(cav)), cav] = np.inf
+    ids = list(scene.ids) + [f"obstacle{k}" for k in range(len(scene.road.obstacle_boxes))]
+    return sep, np.array(ids, dtype=object)
+
+
+def certify_trajectories(scene: Scene, traj: Trajectories, safety_distance: float,
+                         fallbacks: Mapping[str, str] | None = None) -> dict[str, Certificate]:
+    """The certificate of every CAV on final trajectories ``traj`` (see the module docstring)."""
+    fallbacks = fallbacks or {}
+    sep, ids = pairwise_separation(scene, traj)
+    margin = sep - safety_distance  # (C, V + O, T + 1)
+    out = {}
+    for c, i in enumerate(scene.cav_indices):
+        cid = scene.ids[i]
+        m = margin[c]
+        bad = (m <= 0).any(axis=0) | traj.crashed[i]  # (T + 1,) samples with a conflict
+        min_margin = float(m.min()) if m.size else float("inf")
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            other = str(ids[int(np.argmin(m[:, k]))]) if m.shape[0] else ""
+            reason = ("crashed under the simulator's collision rule" if traj.crashed[i, k] and m[:, k].min() > 0
+                      else f"box within {safety_distance} m of {other}")
+            out[cid] = Certificate(False, min_margin, (k, other), fallbacks.get(cid), reason)
+        else:
+            out[cid] = Certificate(True, min_margin, None, fallbacks.get(cid))
+    return out
+
+
+class Timer:
+    def __enter__(self):
+        self.start = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        self.ms = 1000 * (time.perf_counter() - self.start)
+
+
+def base_result(shield: str, scene: Scene, proposed: np.ndarray, final: np.ndarray, traj: Trajectories,
+                safety_distance: float, intent_model: str, prediction_model: str, horizon: int, timing_ms: float,
+                fallbacks=None, accelerations=None, extra=None) -> ShieldResult:
+    ids = scene.cav_ids
+    return ShieldResult(
+        shield=shield,
+        actions={cid: int(a) for cid, a in zip(ids, final)},
+        proposed={cid: int(a) for cid, a in zip(ids, proposed)},
+        trajectories=traj,
+        certificates=certify_trajectories(scene, traj, safety_distance, fallbacks),
+        obstacles=scene.road.obstacle_boxes,
+        prediction_model=prediction_model,
+        intent_model=intent_model,
+        horizon=horizon,
+        safety_distance=safety_distance,
+        timing_ms=timing_ms,
+        accelerations=accelerations,
+        extra=dict(extra or {}),
+    )
+
+
+def check_common_config(horizon, safety_distance, intent_model, prediction_model) -> None:
+    """Shared config checks, each error naming the key."""
+    from shieldpis.intent import INTENT_MODELS
+    from shieldpis.predict import PREDICTION_MODELS
+
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or not 1 <= horizon <= 100:
+        raise ValueError(f"horizon: must be an integer number of decisions in 1-100, got {horizon!r}")
+    if isinstance(safety_distance, bool) or not isinstance(safety_distance, (int, float)) or not (
+            np.isfinite(safety_distance) and 0 <= safety_distance <= 50):
+        raise ValueError(f"safety_distance: must be a number in [0, 50] m, got {safety_distance!r}")
+    if intent_model not in INTENT_MODELS:
+        raise ValueError(f"intent_model: must be one of {list(INTENT_MODELS)}, got {intent_model!r}")
+    if prediction_model not in PREDICTION_MODELS:
+        raise ValueError(f"prediction_model: must be one of {sorted(PREDICTION_MODELS)}, got {prediction_model!r}")
+
+
+__all__ = ["Certificate", "Shield", "ShieldResult", "certify_trajectories", "make_shield", "register_shield",
+           "registered_shields", "cav_actions", "make_prediction_model"]

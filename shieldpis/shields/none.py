@@ -1,0 +1,43 @@
+"""The ``none`` shield: changes nothing and certifies nothing (the baseline)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from shieldpis.intent import DEFAULT_HORIZON
+from shieldpis.predict import Trajectories, cav_actions, joint_rollout
+from shieldpis.scene import Scene
+from shieldpis.shields.base import Certificate, ShieldResult, Timer, base_result, register_shield
+
+
+@register_shield("none")
+class NoShield:
+    """Passes the proposal through. ``rollout=True`` still predicts the joint trajectories (and reports the
+    margins they have); ``rollout=False`` skips that (trajectories hold sample 0 only), for cheap baselines.
+    Every CAV is reported uncertified: this shield checks nothing it could vouch for."""
+
+    name = "none"
+
+    def __init__(self, rollout: bool = True, horizon: int = DEFAULT_HORIZON) -> None:
+        if not isinstance(rollout, bool):
+            raise ValueError(f"rollout: must be true or false, got {rollout!r}")
+        self.rollout = rollout
+        self.horizon = horizon
+
+    def correct(self, scene: Scene, actions=None) -> ShieldResult:
+        with Timer() as timer:
+            proposed = cav_actions(scene, actions)
+            if self.rollout:
+                traj = joint_rollout(scene, proposed, self.horizon)
+            else:
+                traj = Trajectories(scene.ids, np.stack([scene.x, scene.y, scene.heading, scene.speed], -1)[:, None],
+                                    scene.crashed[:, None], scene.lane[:, None], scene.target_lane[:, None],
+                                    1 / 15, "none")
+        result = base_result(self.name, scene, proposed, proposed, traj, 0.0, "repeat",
+                             traj.model, self.horizon, timer.ms)
+        certs = {cid: Certificate(False, c.min_margin if self.rollout else float("nan"), None, None,
+                                  "the none shield certifies nothing")
+                 for cid, c in result.certificates.items()}
+        return replace(result, certificates=certs)

@@ -1,0 +1,267 @@
+"""The paper's Safety Enhanced Module (SEM), done as the paper describes it, with certificates.
+
+For every decision:
+
+1. **Priority** (paper eq. 2-5): p_i = a_1 p_m + a_2 p_e + a_3 p_h + sigma_i with (a_1, a_2, a_3) = (1, 1, 0.5);
+   p_m = 0.5 on a merge lane, p_e = x'/L there (x' the distance travelled along the merge lane, L its length),
+   p_h = -ln(d / (t_h v)) (d the reward's headway distance, t_h = 1.2 s; 0 when v <= 0); sigma_i ~ N(0, s)
+   with s = 0.001 from the shield's own seeded generator. A merge lane is a lane whose end carries one of
+   the road's obstacles (the paper road's ``("b","c",1)``; merge-v0's ``("b","c",2)``).
+2. **Checking, in descending priority.** Everything is checked on the joint prediction: CAVs follow their
+   intents (the IGM; the decided action for CAVs before, the proposal for CAVs after), HVs move by the
+   declared prediction model (``idm-mobil``: IDM/MOBIL re-evaluated at every sample, reacting to the CAVs'
+   intents; exactly the simulator). A CAV is in conflict when, at any sample of the horizon, its box comes
+   within the safety distance of another vehicle's box or an obstacle (SAT), or it crashes under the
+   simulator's own collision rule.
+3. **Correction** (paper eq. 6-7): a CAV in conflict takes, among its available actions whose prediction
+   leaves it conflict-free and keeps every higher-priority CAV that was conflict-free so, the one of largest
+   safety margin min_k d_sm,k: for a lane change the smallest |longitudinal gap| to the leaders and followers
+   on the current and target lanes, otherwise the gap to the leader (both along the CAV's current lane; 100 m
+   when there is no such vehicle). Ties go to the first action in [IDLE, LEFT, RIGHT, FASTER, SLOWER] order.
+   When no available action is conflict-free, the fallback applies: ``brake`` (default; the available
+   action that brakes hardest, i.e. gives the lowest speed set-point: SLOWER unless at the lowest target
+   speed) or ``max-margin`` (the paper's argmax
+   over all available actions); the CAV is then uncertified and says which fallback was applied.
+4. **Certificate**: computed on the joint prediction of the final actions, which is the roll-out the last
+   correction was chosen on, so a replacement is always verified.
+
+Differences from the released code (upstream-code.md section 3) are listed in docs/divergences.md.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shieldpis.intent import DEFAULT_HORIZON, FRAMES_PER_DECISION, SIM_DT, available_actions
+from shieldpis.models import Simulator
+from shieldpis.models.control import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER
+from shieldpis.models.neighbours import NONE, Objects, neighbours_of
+from shieldpis.models.state import TrafficState, obstacle_lanes
+from shieldpis.predict import Trajectories, cav_actions, rollout_action_sets
+from shieldpis.scene import ACTIONS, Scene
+from shieldpis.shields.base import (
+    ShieldResult,
+    Timer,
+    base_result,
+    check_common_config,
+    pairwise_separation,
+    register_shield,
+)
+
+FALLBACKS = ("brake", "max-margin")
+CANDIDATE_ORDER = (IDLE, LANE_LEFT, LANE_RIGHT, FASTER, SLOWER)  # the released code's available-action order
+MARGIN_CAP = 100.0  # [m] safety margin when no neighbour bounds it (the released code's initial "room")
+HEADWAY_DEFAULT = 60.0  # [m] headway distance with no vehicle ahead (the reward's)
+MERGE_END_TOLERANCE = 1.0  # [m] an obstacle this close to a lane's end makes it a merge lane
+
+
+@register_shield("sem")
+class SEMShield:
+    """The paper's SEM with a certificate; see the module docstring. Config keys:
+
+    ``horizon`` (decisions, 8), ``safety_distance`` (m, 0), ``intent_model`` ("repeat" | "once"),
+    ``prediction_model`` ("idm-mobil" | "constant-velocity"), ``fallback`` ("brake" | "max-margin"),
+    ``alpha`` (1, 1, 0.5), ``noise_std`` (0.001), ``headway_time`` (1.2 s), ``seed`` (0), and the timing
+    ``frames_per_decision`` (3) and ``dt`` (1/15 s), which :class:`~shieldpis.wrappers.ShieldWrapper` sets
+    from the env's simulation and policy frequencies."""
+
+    name = "sem"
+
+    def __init__(self, horizon: int = DEFAULT_HORIZON, safety_distance: float = 0.0, intent_model: str = "repeat",
+                 prediction_model: str = "idm-mobil", fallback: str = "brake", alpha=(1.0, 1.0, 0.5),
+                 noise_std: float = 0.001, headway_time: float = 1.2, seed: int = 0,
+                 frames_per_decision: int = FRAMES_PER_DECISION, dt: float = SIM_DT) -> None:
+        check_common_config(horizon, safety_distance, intent_model, prediction_model)
+        if isinstance(frames_per_decision, bool) or not isinstance(frames_per_decision, (int, np.integer)) or not (
+                1 <= frames_per_decision <= 100):
+            raise ValueError(f"frames_per_decision: must be an integer in 1-100, got {frames_per_decision!r}")
+        if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (np.isfinite(dt) and 0 < dt <= 1):
+            raise ValueError(f"dt: must be a simulation step in (0, 1] s, got {dt!r}")
+        self.frames_per_decision, self.dt = int(frames_per_decision), float(dt)
+        if fallback not in FALLBACKS:
+            raise ValueError(f"fallback: must be one of {list(FALLBACKS)}, got {fallback!r}")
+        alpha = tuple(alpha) if isinstance(alpha, (list, tuple)) else alpha
+        if not isinstance(alpha, tuple) or len(alpha) != 3 or not all(
+                isinstance(a, (int, float)) and not isinstance(a, bool) and np.isfinite(a) and a >= 0 for a in alpha):
+            raise ValueError(f"alpha: must be three non-negative weights, got {alpha!r}")
+        for key, value in (("noise_std", noise_std), ("headway_time", headway_time)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+                raise ValueError(f"{key}: must be a non-negative number, got {value!r}")
+        if headway_time == 0:
+            raise ValueError("headway_time: must be positive")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+            raise ValueError(f"seed: must be an integer, got {seed!r}")
+        self.horizon, self.safety_distance = int(horizon), float(safety_distance)
+        self.intent_model, self.prediction_model, self.fallback = intent_model, prediction_model, fallback
+        self.alpha, self.noise_std, self.headway_time = tuple(float(a) for a in alpha), float(noise_std), float(
+            headway_time)
+        self.seed = int(seed)
+        self.rng = np.random.default_rng(self.seed)
+        self._simulators: dict[int, Simulator] = {}
+
+    # ------------------------------------------------------------------ priority
+
+    def priorities(self, scene: Scene) -> np.ndarray:
+        """p_i of every CAV ``(C,)`` (draws the tie noise from the shield's generator)."""
+        idx = scene.cav_indices
+        road = scene.road
+        lane = scene.lane[idx]
+        merge = merge_lanes(road)[lane]
+        s, _ = road.lane_coordinates(lane, scene.x[idx], scene.y[idx])
+        p_m = np.where(merge, 0.5, 0.0)
+        p_e = np.where(merge, s / road.length[lane], 0.0)
+        d = headway_distances(scene)
+        v = scene.speed[idx]
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            p_h = np.where(v > 0, -np.log(d / (self.headway_time * np.where(v > 0, v, 1.0))), 0.0)
+        a1, a2, a3 = self.alpha
+        return a1 * p_m + a2 * p_e + a3 * p_h + self.rng.normal(0.0, self.noise_std, size=len(idx))
+
+    # ------------------------------------------------------------------ correction
+
+    def correct(self, scene: Scene, actions=None) -> ShieldResult:
+        with Timer() as timer:
+            proposed = cav_actions(scene, actions)
+            final, states, crashed, targets, fallbacks, order, n_rollouts = self._correct(scene, proposed)
+            traj = Trajectories(scene.ids, states, crashed, np.full(crashed.shape, -1), targets, self.dt,
+                                self.prediction_model)
+        return base_result(self.name, scene, proposed, final, traj, self.safety_distance, self.intent_model,
+                           self.prediction_model, self.horizon, timer.ms, fallbacks,
+                           extra={"priority_order": [scene.cav_ids[c] for c in order], "rollouts": n_rollouts,
+                                  "trace": [t.tolist() for t in getattr(self, "last_trace", [])]})
+
+    def _rollouts(self, scene: Scene, sets: np.ndarray):
+        sim = None
+        if self.prediction_model == "idm-mobil":
+            sim = self._simulators.get(id(scene.road))
+            if sim is None or sim.road is not scene.road or sim.dt != self.dt or tuple(sim.grid) != tuple(
+                    scene.cav_target_speeds):
+                sim = Simulator(scene.road, scene.cav_target_speeds, self.dt)
+                self._simulators = {id(scene.road): sim}
+        return rollout_action_sets(scene, sets, self.prediction_model, self.horizon, self.intent_model,
+                                   self.frames_per_decision, self.dt, sim)
+
+    def _conflicts(self, scene: Scene, states: np.ndarray, crashed: np.ndarray) -> np.ndarray:
+        """Per roll-out and CAV ``(E, C)``: in conflict anywhere over the horizon."""
+        out = np.empty((states.shape[0], scene.n_cavs), dtype=bool)
+        for e in range(states.shape[0]):
+            traj = Trajectories(scene.ids, states[e], crashed[e], crashed[e], crashed[e], self.dt, "")
+            sep, _ = pairwise_separation(scene, traj)
+            out[e] = ((sep <= self.safety_distance).any(axis=(1, 2)) | crashed[e][scene.cav_indices].any(axis=1))
+        return out
+
+    def _correct(self, scene: Scene, proposed: np.ndarray):
+        c_count = scene.n_cavs
+        current = proposed.copy()
+        states, crashed, targets = self._rollouts(scene, current[None])
+        state, crash, target = states[0], crashed[0], targets[0]
+        n_rollouts = 1
+        fallbacks: dict[str, str] = {}
+        if c_count == 0:
+            self.last_trace = []
+            return current, state, crash, target, fallbacks, [], n_rollouts
+        order = list(np.argsort(-self.priorities(scene), kind="stable"))
+        conflict = self._conflicts(scene, states, crashed)[0]
+        available = available_actions(scene)
+        decided: list[int] = []
+        self.last_trace = []  # the actions after each CAV was decided, in priority order
+        for c in order:
+            if conflict[c]:
+                cands = np.array([a for a in CANDIDATE_ORDER if available[c, a]], dtype=np.int64)
+                sets = np.repeat(current[None], len(cands), axis=0)
+                sets[:, c] = cands
+                b_states, b_crashed, b_targets = self._rollouts(scene, sets)
+                n_rollouts += len(cands)
+                b_conflict = self._conflicts(scene, b_states, b_crashed)
+                keep = [h for h in decided if not conflict[h]]
+                acceptable = ~b_conflict[:, c] & ~b_conflict[:, keep].any(axis=1)
+                margins = safety_margins(scene, c, cands, b_states, b_targets)
+                if acceptable.any():
+                    pick = int(np.flatnonzero(acceptable)[np.argmax(margins[acceptable])])
+                else:
+                    if self.fallback == "max-margin":
+                        pick = int(np.argmax(margins))
+                    else:
+                        pick = int(np.argmin(set_points(scene, c, cands)))
+                    fallbacks[scene.cav_ids[c]] = f"{self.fallback}: {ACTIONS[cands[pick]]}"
+                current[c] = cands[pick]
+                state, crash, target = b_states[pick], b_crashed[pick], b_targets[pick]
+                conflict = b_conflict[pick]
+            decided.append(c)
+            self.last_trace.append(current.copy())
+        return current, state, crash, target, fallbacks, order, n_rollouts
+
+
+# ---------------------------------------------------------------------------------- helpers
+
+
+def set_points(scene: Scene, c: int, cands: np.ndarray) -> np.ndarray:
+    """The speed set-point each candidate gives CAV ``c`` (MDPVehicle: FASTER / SLOWER step the index of the
+    current speed, the others keep the set-point): the ``brake`` fallback takes the lowest (first on ties)."""
+    from shieldpis.models.control import speed_to_index
+
+    i = scene.cav_indices[c]
+    grid = np.asarray(scene.cav_target_speeds)
+    index = int(speed_to_index(np.array(scene.speed[i]), grid))
+    up, down = grid[min(index + 1, grid.size - 1)], grid[max(index - 1, 0)]
+    return np.array([up if a == FASTER else down if a == SLOWER else scene.target_speed[i] for a in cands])
+
+
+def merge_lanes(road) -> np.ndarray:
+    """``(L,)`` True for lanes whose end carries an obstacle (the end of a merge lane)."""
+    boxes = road.obstacle_boxes
+    if len(boxes) == 0:
+        return np.zeros(road.n_lanes, dtype=bool)
+    ends = road.position(np.arange(road.n_lanes), road.length, 0.0)  # (L, 2)
+    d = np.linalg.norm(ends[:, None, :] - boxes[None, :, :2], axis=-1)
+    return (d <= MERGE_END_TOLERANCE).any(axis=1)
+
+
+def headway_distances(scene: Scene) -> np.ndarray:
+    """The reward's headway distance of every CAV ``(C,)``: the x gap to the nearest vehicle ahead on its
+    lane or on the lane after it, at most 60 m."""
+    idx = scene.cav_indices
+    road = scene.road
+    nxt = road.next_lane_many(scene.lane[idx], np.stack([scene.x[idx], scene.y[idx]], -1))
+    ahead = scene.x[None, :] > scene.x[idx, None]
+    same = (scene.lane[None, :] == scene.lane[idx, None]) | (scene.lane[None, :] == nxt[:, None])
+    gap = np.where(ahead & same, scene.x[None, :] - scene.x[idx, None], np.inf)
+    return np.minimum(gap.min(axis=1, initial=np.inf), HEADWAY_DEFAULT)
+
+
+def safety_margins(scene: Scene, c: int, cands: np.ndarray, states: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """The paper's margin min_k d_sm,k (eq. 7) of CAV ``c`` for each candidate roll-out ``(K,)``.
+
+    Longitudinal coordinates are along the CAV's current lane; neighbours (leader / follower on the current
+    lane and, for a lane change, on the target lane) are taken at sample 0, the road's obstacles included."""
+    road = scene.road
+    i = scene.cav_indices[c]
+    lane0 = scene.lane[i]
+    k = len(cands)
+    target_lane = targets[:, i, -1]  # where each candidate's intent ends up heading
+    lanes = np.stack([np.full(k, lane0), target_lane], axis=-1)  # (K, 2)
+    st = TrafficState.from_scene(scene)
+    objects = Objects.gather(road, st, obstacle_lanes(road))
+    front, rear = neighbours_of(objects, np.zeros(k, dtype=np.int64), np.full(k, i), lanes)
+    v = scene.n_vehicles
+    obst = road.obstacle_boxes
+    # longitudinal coordinate along lane0 of every object at every sample: (K, V + O, T + 1)
+    t = states.shape[2]
+    xs = np.concatenate([states[..., 0], np.broadcast_to(obst[None, :, None, 0], (k, len(obst), t))], axis=1)
+    ys = np.concatenate([states[..., 1], np.broadcast_to(obst[None, :, None, 1], (k, len(obst), t))], axis=1)
+    s, _ = road.lane_coordinates(lane0, xs, ys)
+    s_ego = s[:, i]  # (K, T + 1)
+    rows = np.arange(k)
+
+    def gap(idx, signed):
+        present = idx != NONE
+        g = s[rows, np.where(present, idx, 0)] - s_ego  # (K, T + 1)
+        g = g if signed else np.abs(g)
+        return np.where(present[:, None], g, np.inf)
+
+    change = np.isin(cands, (LANE_LEFT, LANE_RIGHT)) & (target_lane != lane0)
+    lane_change = np.minimum.reduce([gap(front[:, 0], False), gap(rear[:, 0], False),
+                                     gap(front[:, 1], False), gap(rear[:, 1], False)])
+    keep = gap(front[:, 0], True)
+    d = np.where(change[:, None], lane_change, keep)
+    return np.minimum(d, MARGIN_CAP).min(axis=1)
