@@ -88,3 +88,39 @@ def test_demo_prints_its_table(capsys):
     row = out.strip().splitlines()[-1].split()
     assert row[0] == "hard/homogeneous" and row[3] == "2"
     assert 0.0 <= float(row[5]) <= 1.0 and 0.0 < float(row[6]) <= 40.0
+
+
+def test_certify_prints_a_result(tmp_path, capsys):
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(EXAMPLE))
+    assert main(["certify", "--shield", "sem", str(path)]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["schema"] == "shieldpis.result/1" and result["shield"] == "sem"
+    assert set(result["actions"]) == {"cav0"} and isinstance(result["certified"], bool)
+    assert main(["certify", "--shield", "none", "--compact", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert len(out.strip().splitlines()) == 1 and json.loads(out)["certified"] is False
+
+
+@pytest.mark.parametrize("args, field", [
+    (["--shield", "telepathy"], "shield:"),
+    (["--config", '{"horizon": 0}'], "horizon:"),
+    (["--config", '{"horizn": 8}'], "horizn:"),
+    (["--config", "[1]"], "config:"),
+    (["--config", "{nope"], "config:"),
+])
+def test_certify_bad_config_exits_2(tmp_path, capsys, args, field):
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(EXAMPLE))
+    assert main(["certify", *args, str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and field in err[0]
+
+
+@pytest.mark.parametrize("case", ["NaN", "unknown lane", "action above 4", "duplicate id"])
+def test_certify_bad_scene_exits_2(tmp_path, case):
+    path_, value, delete, field = BAD[case]
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(_mutated(path_, value, delete)))
+    rc, out, err = run("certify", "--shield", "sem", str(path))
+    assert rc == 2 and out == "" and len(err.strip().splitlines()) == 1 and field in err

@@ -142,3 +142,160 @@ def bench_parity(episodes: int = 100, seed: int = 0, idle_bias: float = 0.75) ->
         f"episodes within 1e-6: {np.mean(w <= 1e-6):.3f}   within 1e-3: {np.mean(w <= 1e-3):.3f}   "
         f"bit-identical: {np.mean(w == 0):.3f}",
     ]
+
+
+def run_episodes(shield: str = "sem", episodes: int = 1000, seed: int = 0, mode: str = "hard",
+                 traffic: str = "homogeneous", progress: bool = True, **shield_config) -> dict:
+    """Seeded episodes of the reference env with a random policy (uniform over each CAV's available
+    actions), wrapped in ``shield``. Metrics:
+
+    - ``collision_rate_as_coded``: the released code's "collision rate" (upstream-code.md section 5): per
+      episode, the number of crashed road vehicles summed over steps divided by the steps; mean over episodes;
+    - ``crash_episode_fraction``: the plain fraction of episodes in which a CAV crashed;
+    - ``uncertified_step_fraction``: steps where some CAV was not certified;
+    - ``certified_step_collisions``: CAVs that crashed in a step whose certificate covered them (each is a
+      deviation of the real env from the prediction model, or a bug);
+    - intervention rate, mean CAV speed, shield time."""
+    import gymnasium as gym
+
+    from shieldpis import ENV_ID
+    from shieldpis.demo import _progress
+    from shieldpis.wrappers import ShieldWrapper
+
+    env = ShieldWrapper(gym.make(ENV_ID, config={"mode": mode, "traffic": traffic}), shield, **shield_config)
+    rng = np.random.default_rng(seed)
+    rates, crashed_eps, steps, uncertified, interventions, speeds, times = [], 0, 0, 0, 0, [], []
+    certified_crashes: list[tuple[int, int, str]] = []
+    bar = _progress(episodes, f"{shield} {mode}", progress)
+    for k in range(episodes):
+        _, info = env.reset(seed=seed + k)
+        crashed_sum, n, episode_crash = 0, 0, False
+        while True:
+            action = tuple(int(rng.choice(np.flatnonzero(m))) for m in info["action_mask"])
+            _, _, terminated, truncated, info = env.step(action)
+            report = info["shield"]
+            base = env.unwrapped
+            n += 1
+            crashed_sum += sum(bool(v.crashed) for v in base.road.vehicles)
+            uncertified += not report["all_certified"]
+            interventions += any(report["intervened"])
+            times.append(report["time_ms"])
+            speeds.extend(float(s) for s in info["agents_speeds"])
+            for j, (ok, crash) in enumerate(zip(report["certified"], info["agents_crashed"])):
+                if ok and crash and shield != "none":
+                    certified_crashes.append((seed + k, n, f"cav{j}"))
+            episode_crash = episode_crash or any(info["agents_crashed"])
+            if terminated or truncated:
+                break
+        steps += n
+        rates.append(crashed_sum / n)
+        crashed_eps += episode_crash
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    env.close()
+    return {
+        "shield": shield, "mode": mode, "traffic": traffic, "episodes": episodes, "seed": seed, "steps": steps,
+        "collision_rate_as_coded": float(np.mean(rates)),
+        "crash_episode_fraction": crashed_eps / episodes,
+        "uncertified_step_fraction": uncertified / steps,
+        "intervention_step_fraction": interventions / steps,
+        "certified_step_collisions": len(certified_crashes),
+        "certified_step_collision_cases": certified_crashes[:20],
+        "mean_cav_speed": float(np.mean(speeds)),
+        "shield_median_ms": float(np.median(times)),
+    }
+
+
+def format_episodes(results: list[dict]) -> list[str]:
+    head = (f"{'shield':<8} {'episodes':>8} {'steps':>7} {'collision rate (as coded)':>25} {'crash episodes':>14} "
+            f"{'uncertified steps':>17} {'interventions':>13} {'certified-step crashes':>22} {'CAV speed':>9} "
+            f"{'shield ms':>9}")
+    lines = [head]
+    for r in results:
+        lines.append(f"{r['shield']:<8} {r['episodes']:>8d} {r['steps']:>7d} {r['collision_rate_as_coded']:>25.4f} "
+                     f"{r['crash_episode_fraction']:>14.3f} {r['uncertified_step_fraction']:>17.4f} "
+                     f"{r['intervention_step_fraction']:>13.4f} {r['certified_step_collisions']:>22d} "
+                     f"{r['mean_cav_speed']:>9.2f} {r['shield_median_ms']:>9.2f}")
+    return lines
+
+
+def _decision_scenes(n_scenes: int, seed: int):
+    """``n_scenes`` hard-mode decision states with a random proposal each: seeded episodes of the reference
+    env under a random policy (uniform over available actions), every 3rd decision kept."""
+    import gymnasium as gym
+
+    from shieldpis import ENV_ID, Scene
+
+    out, k = [], 0
+    while len(out) < n_scenes:
+        env = gym.make(ENV_ID, config={"mode": "hard"})
+        _, info = env.reset(seed=seed + k)
+        rng = np.random.default_rng(seed + k)
+        for step in range(100):
+            action = tuple(int(rng.choice(np.flatnonzero(m))) for m in info["action_mask"])
+            if step % 3 == 0:
+                scene = Scene.from_highway_env(env)
+                out.append((env, scene, {f"cav{j}": a for j, a in enumerate(action)}, step))
+                if len(out) >= n_scenes:
+                    break
+            _, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+        k += 1
+    return out
+
+
+def _lookahead(env, scene, proposal: dict) -> None:
+    """The paper code's way to check candidates: for every CAV and each of its available actions, deep-copy
+    the env and roll the candidate out with highway-env's own vehicles (others keeping their proposals)."""
+    from shieldpis.envs.adapters import rollout_env_deepcopy
+    from shieldpis.intent import available_actions
+
+    mask = available_actions(scene)
+    base = [proposal[f"cav{j}"] for j in range(len(proposal))]
+    for c, cid in enumerate(scene.cav_ids):
+        j = int(cid[3:])
+        for a in np.flatnonzero(mask[c]):
+            actions = list(base)
+            actions[j] = int(a)
+            rollout_env_deepcopy(env, actions, HORIZON)
+
+
+def bench_shield(n_scenes: int = 50, seed: int = 0, shields=("sem",)) -> dict:
+    """Decision time of each shield and of the paper-style look-ahead on the same scenes, interleaved."""
+    from shieldpis.shields import make_shield
+
+    states = _decision_scenes(n_scenes, seed)
+    built = {name: make_shield(name) for name in shields}
+    times = {name: [] for name in shields}
+    look = []
+    for env, scene, proposal, _ in states:
+        for name, shield in built.items():
+            t = time.perf_counter()
+            shield.correct(scene, proposal)
+            times[name].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        _lookahead(env, scene, proposal)
+        look.append(time.perf_counter() - t)
+
+    def stats(samples):
+        ms = 1000 * np.asarray(samples)
+        return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99))}
+
+    return {"scenes": len(states), "shields": {name: stats(t) for name, t in times.items()},
+            "lookahead": stats(look)}
+
+
+def format_shield(figures: dict) -> list[str]:
+    look = figures["lookahead"]
+    lines = [f"shieldpis bench shield: {figures['scenes']} hard-mode decisions (random proposals), each shield and "
+             "the paper-style look-ahead (deepcopy(env) + highway-env roll-out of every candidate) on the same "
+             "scenes, interleaved",
+             f"{'':<28} {'median [ms]':>12} {'p99 [ms]':>10} {'median speed-up':>16}",
+             f"{'look-ahead (highway-env)':<28} {look['median_ms']:>12.2f} {look['p99_ms']:>10.2f}"]
+    for name, s in figures["shields"].items():
+        lines.append(f"{name:<28} {s['median_ms']:>12.2f} {s['p99_ms']:>10.2f} "
+                     f"{look['median_ms'] / s['median_ms']:>15.1f}x")
+    return lines

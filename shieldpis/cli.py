@@ -74,9 +74,13 @@ def build_parser() -> argparse.ArgumentParser:
     scene.add_argument("--seed", type=_seed, default=0, help="reset seed (default: 0)")
     scene.add_argument("-o", "--output", metavar="FILE", help="output file (default: standard output)")
 
-    bench = sub.add_parser("bench", help="rerunnable benchmarks: models (speed vs highway-env), parity")
-    bench.add_argument("what", choices=("models", "parity"), help="which benchmark")
-    bench.add_argument("--scenes", type=_positive, default=5, help="models: hard-mode scenes (default: 5)")
+    bench = sub.add_parser("bench", help="rerunnable benchmarks: models, parity, shield, episodes")
+    bench.add_argument("what", choices=("models", "parity", "shield", "episodes"), help="which benchmark")
+    bench.add_argument("--shield", action="append", help="episodes: shields to compare (default: none and sem)")
+    bench.add_argument("--json", action="store_true", help="shield / episodes: print one JSON object")
+    bench.add_argument("--no-progress", action="store_true", help="no progress bar")
+    bench.add_argument("--scenes", type=_positive, default=None,
+                       help="models / shield: hard-mode scenes (default: 5 / 50)")
     bench.add_argument("--repeats", type=_positive, default=15, help="models: runs per scene (default: 15)")
     bench.add_argument("--episodes", type=_positive, default=100, help="parity: episodes (default: 100)")
     bench.add_argument("--seed", type=_seed, default=0, help="first seed (default: 0)")
@@ -163,9 +167,25 @@ def _cmd_bench(args) -> int:
     from shieldpis import bench
 
     if args.what == "models":
-        lines = bench.bench_models(args.scenes, args.repeats, args.seed)
-    else:
+        lines = bench.bench_models(args.scenes or 5, args.repeats, args.seed)
+    elif args.what == "parity":
         lines = bench.bench_parity(args.episodes, args.seed)
+    elif args.what == "shield":
+        figures = bench.bench_shield(args.scenes or 50, args.seed)
+        lines = [json.dumps(figures)] if args.json else bench.format_shield(figures)
+    else:
+        from shieldpis.shields import registered_shields
+
+        names = args.shield or ["none", "sem"]
+        for name in names:
+            if name not in registered_shields():
+                raise BadInput(f"shield: unknown shield {name!r} (known: {registered_shields()})")
+        results = [bench.run_episodes(name, args.episodes, args.seed, progress=not args.no_progress)
+                   for name in names]
+        lines = [json.dumps(results)] if args.json else [
+            f"shieldpis bench episodes: {args.episodes} seeded hard-mode episodes (seeds {args.seed}-"
+            f"{args.seed + args.episodes - 1}), random policy over each CAV's available actions",
+            *bench.format_episodes(results)]
     print("\n".join(lines))
     return 0
 

@@ -24,30 +24,27 @@ import numpy as np
 TOUCH_TOL = 1e-9  # [m] band around separation 0 within which two kernels may disagree on touching boxes
 
 
-def _axes_and_corners(boxes: np.ndarray):
-    """Unit edge normals ``(..., 2, 2)`` (along and across the heading) and corners ``(..., 4, 2)``."""
-    x, y, h, length, width = (boxes[..., i] for i in range(5))
-    c, s = np.cos(h), np.sin(h)
-    axes = np.stack([np.stack([c, s], -1), np.stack([-s, c], -1)], -2)  # (..., 2, 2)
-    hl, hw = length / 2, width / 2
-    sign_l = np.array([-1.0, -1.0, 1.0, 1.0])
-    sign_w = np.array([-1.0, 1.0, 1.0, -1.0])
-    cx = x[..., None] + sign_l * (hl * c)[..., None] - sign_w * (hw * s)[..., None]
-    cy = y[..., None] + sign_l * (hl * s)[..., None] + sign_w * (hw * c)[..., None]
-    return axes, np.stack([cx, cy], -1)
-
-
 def separation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """SAT separation of boxes ``a (..., 5)`` and ``b (..., 5)`` (broadcast): > 0 disjoint, a lower bound
-    on their distance [m]; < 0 overlapping."""
-    a, b = np.broadcast_arrays(np.asarray(a, dtype=float), np.asarray(b, dtype=float))
-    axes_a, corners_a = _axes_and_corners(a)
-    axes_b, corners_b = _axes_and_corners(b)
-    axes = np.concatenate([axes_a, axes_b], axis=-2)  # (..., 4, 2)
-    proj_a = np.einsum("...kd,...cd->...kc", axes, corners_a)  # (..., 4 axes, 4 corners)
-    proj_b = np.einsum("...kd,...cd->...kc", axes, corners_b)
-    gap = np.maximum(proj_b.min(-1) - proj_a.max(-1), proj_a.min(-1) - proj_b.max(-1))  # (..., 4)
-    return gap.max(-1)
+    on their distance [m]; < 0 overlapping.
+
+    On a unit axis n, a box with centre c, unit axes u, v and half sizes l, w projects to c.n +- r(n) with
+    r(n) = l |u.n| + w |v.n|, so the gap along n is |(c_b - c_a).n| - r_a(n) - r_b(n); the candidate axes
+    are u_a, v_a, u_b, v_b."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    ca, sa, cb, sb = np.cos(a[..., 2]), np.sin(a[..., 2]), np.cos(b[..., 2]), np.sin(b[..., 2])
+    la, wa, lb, wb = a[..., 3] / 2, a[..., 4] / 2, b[..., 3] / 2, b[..., 4] / 2
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    cos_d = np.abs(ca * cb + sa * sb)  # |u_a . u_b| = |v_a . v_b|
+    sin_d = np.abs(sa * cb - ca * sb)  # |u_a . v_b| = |v_a . u_b|
+    gaps = (
+        np.abs(dx * ca + dy * sa) - la - (lb * cos_d + wb * sin_d),  # along u_a
+        np.abs(-dx * sa + dy * ca) - wa - (lb * sin_d + wb * cos_d),  # along v_a
+        np.abs(dx * cb + dy * sb) - lb - (la * cos_d + wa * sin_d),  # along u_b
+        np.abs(-dx * sb + dy * cb) - wb - (la * sin_d + wa * cos_d),  # along v_b
+    )
+    return np.maximum(np.maximum(gaps[0], gaps[1]), np.maximum(gaps[2], gaps[3]))
 
 
 def overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -243,7 +243,6 @@ def safety_margins(scene: Scene, c: int, cands: np.ndarray, states: np.ndarray, 
     st = TrafficState.from_scene(scene)
     objects = Objects.gather(road, st, obstacle_lanes(road))
     front, rear = neighbours_of(objects, np.zeros(k, dtype=np.int64), np.full(k, i), lanes)
-    v = scene.n_vehicles
     obst = road.obstacle_boxes
     # longitudinal coordinate along lane0 of every object at every sample: (K, V + O, T + 1)
     t = states.shape[2]
