@@ -85,9 +85,12 @@ def test_demo_prints_its_table(capsys):
     assert main(["demo", "--episodes", "2", "--seed", "1", "--traffic", "homogeneous", "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "collision rate" in out and "mean CAV speed" in out and "steps/s" in out
-    row = out.strip().splitlines()[-1].split()
-    assert row[0] == "hard/homogeneous" and row[3] == "2"
-    assert 0.0 <= float(row[5]) <= 1.0 and 0.0 < float(row[6]) <= 40.0
+    rows = [line.split() for line in out.strip().splitlines()[-2:]]
+    assert [r[2] for r in rows] == ["none", "sem"]
+    for row in rows:
+        assert row[0] == "hard/homogeneous" and row[3] == "2"
+        assert 0.0 <= float(row[5]) <= 1.0 and 0.0 < float(row[6]) <= 40.0
+    assert 0.0 <= float(rows[1][7]) <= 1.0 and rows[0][7] == "-"
 
 
 def test_certify_prints_a_result(tmp_path, capsys):

@@ -1,6 +1,6 @@
 """The ``shieldpis`` command.
 
-    shieldpis demo [--mode hard] [--traffic homogeneous ...] [--episodes 50] [--seed 0]
+    shieldpis demo [--mode hard] [--traffic homogeneous ...] [--shield sem ...] [--episodes 20] [--seed 0]
     shieldpis scene --mode hard --seed 3 -o scene.json
     shieldpis validate scene.json
     shieldpis certify --shield sem scene.json
@@ -64,7 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--traffic", choices=TRAFFIC, action="append",
                       help="HV styles: all normal, random per HV, or the released code's fixed mix; repeat for "
                            "several rows (default: homogeneous and heterogeneous)")
-    demo.add_argument("--episodes", type=_positive, default=50, help="episodes per row (default: 50)")
+    demo.add_argument("--episodes", type=_positive, default=20, help="episodes per row (default: 20)")
+    demo.add_argument("--shield", action="append", help="shields to compare, repeat for several (default: none, sem)")
     demo.add_argument("--seed", type=_seed, default=0, help="first episode seed (default: 0)")
     demo.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -100,8 +101,14 @@ def build_parser() -> argparse.ArgumentParser:
 def _cmd_demo(args) -> int:
     from shieldpis.demo import main as demo_main
 
+    from shieldpis.shields import registered_shields
+
     traffic = tuple(args.traffic or ("homogeneous", "heterogeneous"))
-    print(demo_main(args.mode, traffic, args.episodes, args.seed, progress=not args.no_progress))
+    shields = tuple(args.shield or ("none", "sem"))
+    for name in shields:
+        if name not in registered_shields():
+            raise BadInput(f"shield: unknown shield {name!r} (known: {registered_shields()})")
+    print(demo_main(args.mode, traffic, args.episodes, args.seed, progress=not args.no_progress, shields=shields))
     return 0
 
 

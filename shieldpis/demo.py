@@ -1,7 +1,8 @@
-"""The main job of ``make demo``: seeded episode batches of the paper scenario, with a table of results.
+"""The main job of ``make demo``: the paper scenario with and without a shield, as a table.
 
 Each CAV picks, at every decision, a uniformly random action among those available to it (its own action
-mask), from a generator seeded with the batch seed; episode ``k`` is ``reset(seed=seed + k)``.
+mask), from a generator seeded with the batch seed; episode ``k`` is ``reset(seed=seed + k)``. Every row
+runs the same seeds, with the env wrapped in the row's shield (``none``: unwrapped).
 """
 
 from __future__ import annotations
@@ -21,6 +22,9 @@ class BatchResult:
     crashed_episodes: int
     mean_cav_speed: float  # [m/s] over every CAV at every decision
     seconds: float  # env.reset + env.step wall time
+    shield: str = "none"
+    interventions: int = 0  # decisions where the shield changed some action
+    uncertified: int = 0  # decisions where some CAV was not certified
 
     @property
     def collision_rate(self) -> float:
@@ -43,17 +47,20 @@ def _progress(total: int, desc: str, enabled: bool):
 
 
 def run_random_batch(mode: str = "hard", traffic: str = "homogeneous", episodes: int = 20, seed: int = 0,
-                     progress: bool = True) -> BatchResult:
+                     progress: bool = True, shield: str = "none") -> BatchResult:
     """Run ``episodes`` seeded episodes of ``shieldpis/Merge-v0`` with random available CAV actions."""
     import gymnasium as gym
 
     import shieldpis  # noqa: F401  (registers the env)
+    from shieldpis.wrappers import ShieldWrapper
 
     env = gym.make("shieldpis/Merge-v0", config={"mode": mode, "traffic": traffic})
+    if shield != "none":
+        env = ShieldWrapper(env, shield)
     rng = np.random.default_rng(seed)
-    decisions = crashed_episodes = 0
+    decisions = crashed_episodes = interventions = uncertified = 0
     speeds: list[float] = []
-    bar = _progress(episodes, f"{mode}/{traffic}", progress)
+    bar = _progress(episodes, f"{mode}/{traffic} {shield}", progress)
     start = time.perf_counter()
     for k in range(episodes):
         _, info = env.reset(seed=seed + k)
@@ -63,6 +70,9 @@ def run_random_batch(mode: str = "hard", traffic: str = "homogeneous", episodes:
             action = tuple(int(rng.choice(np.flatnonzero(m))) for m in masks)
             _, _, terminated, truncated, info = env.step(action)
             decisions += 1
+            if "shield" in info:
+                interventions += any(info["shield"]["intervened"])
+                uncertified += not info["shield"]["all_certified"]
             speeds.extend(float(s) for s in info["agents_speeds"])
             crashed = crashed or any(info["agents_crashed"])
             if terminated or truncated:
@@ -75,22 +85,26 @@ def run_random_batch(mode: str = "hard", traffic: str = "homogeneous", episodes:
         bar.close()
     env.close()
     return BatchResult(f"{mode}/{traffic}", episodes, decisions, crashed_episodes,
-                       float(np.mean(speeds)) if speeds else float("nan"), seconds)
+                       float(np.mean(speeds)) if speeds else float("nan"), seconds, shield, interventions, uncertified)
 
 
-def format_table(results: list[BatchResult], policy: str = "random", shield: str = "none") -> str:
-    header = f"{'scenario':<24} {'policy':<8} {'shield':<7} {'episodes':>8} {'decisions':>9} " \
-             f"{'collision rate':>14} {'mean CAV speed [m/s]':>20} {'steps/s':>8}"
+def format_table(results: list[BatchResult], policy: str = "random") -> str:
+    header = f"{'scenario':<20} {'policy':<7} {'shield':<7} {'episodes':>8} {'decisions':>9} " \
+             f"{'collision rate':>14} {'mean CAV speed [m/s]':>20} {'interventions':>13} {'uncertified':>11} " \
+             f"{'steps/s':>8}"
     lines = [header, "-" * len(header)]
     for r in results:
-        lines.append(f"{r.label:<24} {policy:<8} {shield:<7} {r.episodes:>8d} {r.decisions:>9d} "
-                     f"{r.collision_rate:>14.3f} {r.mean_cav_speed:>20.2f} {r.steps_per_second:>8.1f}")
+        share = (lambda n: f"{n / max(r.decisions, 1):.3f}") if r.shield != "none" else (lambda n: "-")
+        lines.append(f"{r.label:<20} {policy:<7} {r.shield:<7} {r.episodes:>8d} {r.decisions:>9d} "
+                     f"{r.collision_rate:>14.3f} {r.mean_cav_speed:>20.2f} {share(r.interventions):>13} "
+                     f"{share(r.uncertified):>11} {r.steps_per_second:>8.1f}")
     return "\n".join(lines)
 
 
-def main(mode: str = "hard", traffic: tuple[str, ...] = ("homogeneous", "heterogeneous"), episodes: int = 50,
-         seed: int = 0, progress: bool = True) -> str:
-    results = [run_random_batch(mode, t, episodes, seed, progress) for t in traffic]
+def main(mode: str = "hard", traffic: tuple[str, ...] = ("homogeneous", "heterogeneous"), episodes: int = 20,
+         seed: int = 0, progress: bool = True, shields: tuple[str, ...] = ("none", "sem")) -> str:
+    results = [run_random_batch(mode, t, episodes, seed, progress, shield) for t in traffic for shield in shields]
     title = (f"shieldpis demo: paper-merge road, {mode} mode, {episodes} episodes per row "
-             f"(seeds {seed}-{seed + episodes - 1}), random available CAV actions, no shield")
+             f"(seeds {seed}-{seed + episodes - 1}), random available CAV actions; collision rate = fraction of "
+             "episodes with a CAV crash; interventions / uncertified = fraction of decisions")
     return title + "\n" + format_table(results)
