@@ -2,6 +2,7 @@
 
 import gymnasium as gym
 import numpy as np
+
 import shieldpis
 from shieldpis.wrappers import ShieldWrapper
 

@@ -100,7 +100,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _cmd_demo(args) -> int:
     from shieldpis.demo import main as demo_main
-
     from shieldpis.shields import registered_shields
 
     traffic = tuple(args.traffic or ("homogeneous", "heterogeneous"))
