@@ -93,11 +93,13 @@ def format_table(results: list[BatchResult], policy: str = "random") -> str:
              f"{'collision rate':>14} {'mean CAV speed [m/s]':>20} {'interventions':>13} {'uncertified':>11} " \
              f"{'steps/s':>8}"
     lines = [header, "-" * len(header)]
+    def share(r: BatchResult, n: int) -> str:
+        return f"{n / max(r.decisions, 1):.3f}" if r.shield != "none" else "-"
+
     for r in results:
-        share = (lambda n: f"{n / max(r.decisions, 1):.3f}") if r.shield != "none" else (lambda n: "-")
         lines.append(f"{r.label:<20} {policy:<7} {r.shield:<7} {r.episodes:>8d} {r.decisions:>9d} "
-                     f"{r.collision_rate:>14.3f} {r.mean_cav_speed:>20.2f} {share(r.interventions):>13} "
-                     f"{share(r.uncertified):>11} {r.steps_per_second:>8.1f}")
+                     f"{r.collision_rate:>14.3f} {r.mean_cav_speed:>20.2f} {share(r, r.interventions):>13} "
+                     f"{share(r, r.uncertified):>11} {r.steps_per_second:>8.1f}")
     return "\n".join(lines)
 
 
