@@ -9,6 +9,7 @@ import highway_env  # noqa: F401
 import numpy as np
 import pytest
 from hypothesis import given
+from hypothesis import strategies as st
 
 from shieldpis import Scene, SceneError
 from shieldpis.road import Road
@@ -216,3 +217,55 @@ def test_from_highway_env_reads_the_reference_env(mode, traffic):
     assert list(scene.style_names[scene.n_cavs:]) == base.hv_styles
     assert scene.cav_target_speeds == (10.0, 15.0, 20.0, 25.0, 30.0)
     assert Scene.from_json(scene.to_json()) == scene
+
+
+JSON = st.recursive(
+    st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=8),
+    lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=8), children, max_size=4),
+    max_leaves=20,
+)
+
+
+@st.composite
+def corrupted_scene_dicts(draw):
+    """A valid scene dict with one field somewhere replaced by arbitrary JSON, or deleted."""
+    d = draw(scene_dicts(max_cavs=2, max_hvs=2))
+    paths = [("schema",), ("road",), ("vehicles",), ("actions",)]
+    for i, veh in enumerate(d["vehicles"]):
+        paths += [("vehicles", i, key) for key in veh]
+    path = draw(st.sampled_from(paths))
+    node = d
+    for key in path[:-1]:
+        node = node[key]
+    if draw(st.booleans()):
+        node.pop(path[-1], None) if isinstance(node, dict) else None
+    else:
+        node[path[-1]] = draw(JSON)
+    return d
+
+
+@given(corrupted_scene_dicts())
+def test_corrupted_scenes_give_a_scene_or_a_scene_error(data):
+    try:
+        Scene.from_dict(data)
+    except SceneError as err:
+        assert str(err).split(":")[0] and "\n" not in str(err)
+
+
+@given(JSON)
+def test_arbitrary_json_gives_a_scene_or_a_scene_error(data):
+    try:
+        Scene.from_dict(data)
+    except SceneError:
+        pass
+
+
+def test_import_shieldpis_is_light():
+    import subprocess
+    import sys
+
+    heavy = "('torch', 'highway_env', 'fcl', 'pandas')"
+    code = f"import sys, shieldpis; print(sorted(m for m in {heavy} if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

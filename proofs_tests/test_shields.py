@@ -12,12 +12,17 @@ from hypothesis import strategies as st
 
 import shieldpis
 from shieldpis import Scene, make_shield
-from shieldpis.geometry import fcl as gfcl
-from shieldpis.geometry.sat import boxes_from_states
 from shieldpis.predict import joint_rollout
 from shieldpis.shields.base import RESULT_SCHEMA, registered_shields
 from shieldpis.shields.sem import SEMShield, merge_lanes
-from shieldpis.testing import env_scenes, scenes
+from shieldpis.testing import (
+    assert_idempotent,
+    assert_priority_respected,
+    assert_safe_input_unchanged,
+    assert_sound,
+    env_scenes,
+    scenes,
+)
 from shieldpis.wrappers import ShieldWrapper
 
 from .test_scene import EXAMPLE
@@ -27,14 +32,6 @@ def proposals():
     return st.lists(st.integers(0, 4), min_size=6, max_size=6)
 
 
-def _fcl_conflicts(scene: Scene, states: np.ndarray, crashed: np.ndarray, cav_index: int) -> bool:
-    """Independent check with python-fcl: does CAV ``cav_index`` touch any other box at any sample, or crash?"""
-    boxes = boxes_from_states(states, scene.length[:, None], scene.width[:, None])
-    others = [boxes[j] for j in range(scene.n_vehicles) if j != cav_index]
-    others += [np.repeat(o[None], boxes.shape[1], axis=0) for o in scene.road.obstacle_boxes]
-    return bool(crashed[cav_index].any()) or any(gfcl.trajectories_collide(boxes[cav_index], o).any() for o in others)
-
-
 def _proposal(scene, codes):
     return {cid: codes[k] for k, cid in enumerate(scene.cav_ids)}
 
@@ -42,33 +39,23 @@ def _proposal(scene, codes):
 @settings(max_examples=60, deadline=None)
 @given(st.one_of(env_scenes(), scenes(min_cavs=1, max_cavs=5, max_hvs=5)), proposals())
 def test_certified_intents_never_overlap_by_fcl(scene, codes):
-    result = make_shield("sem").correct(scene, _proposal(scene, codes))
-    traj = result.trajectories
-    for i, cid in zip(scene.cav_indices, scene.cav_ids):
-        if result.certificates[cid].certified:
-            assert not _fcl_conflicts(scene, traj.states, traj.crashed, i), cid
-            assert result.certificates[cid].min_margin > 0
+    result = assert_sound(make_shield("sem"), scene, _proposal(scene, codes))
     # the certificate is about the final actions' own joint roll-out
-    np.testing.assert_array_equal(traj.states, joint_rollout(scene, result.actions).states)
+    np.testing.assert_array_equal(result.trajectories.states, joint_rollout(scene, result.actions).states)
 
 
 @settings(max_examples=40, deadline=None)
 @given(st.one_of(env_scenes(), scenes(min_cavs=1, max_cavs=3, max_hvs=2)), proposals())
 def test_safe_proposal_comes_back_unchanged(scene, codes):
-    proposal = _proposal(scene, codes)
-    traj = joint_rollout(scene, proposal)
-    assume(not any(_fcl_conflicts(scene, traj.states, traj.crashed, i) for i in scene.cav_indices))
-    result = make_shield("sem").correct(scene, proposal)
-    assert result.actions == proposal and result.intervened == [] and result.certified
+    result = assert_safe_input_unchanged(make_shield("sem"), scene, _proposal(scene, codes))
+    assume(result is not None)
+    assert result.intervened == [] and result.certified
 
 
 @settings(max_examples=40, deadline=None)
 @given(st.one_of(env_scenes(), scenes(min_cavs=1, max_cavs=3, max_hvs=2)), proposals())
 def test_correcting_a_certified_correction_changes_nothing(scene, codes):
-    first = make_shield("sem").correct(scene, _proposal(scene, codes))
-    assume(first.certified)
-    again = make_shield("sem").correct(scene, first.actions)
-    assert again.actions == first.actions and again.intervened == []
+    assume(assert_idempotent(make_shield("sem"), scene, _proposal(scene, codes)).certified)
 
 
 @settings(max_examples=40, deadline=None)
@@ -89,13 +76,49 @@ def test_overlap_at_sample_zero_is_never_certified(scene, codes, data):
 @settings(max_examples=40, deadline=None)
 @given(st.one_of(env_scenes(), scenes(min_cavs=2, max_cavs=5, max_hvs=5)), proposals())
 def test_lower_priority_corrections_never_change_higher_priority_actions(scene, codes):
-    shield = make_shield("sem")
-    result = shield.correct(scene, _proposal(scene, codes))
-    order = [scene.cav_ids.index(cid) for cid in result.extra["priority_order"]]
+    result = assert_priority_respected(make_shield("sem"), scene, _proposal(scene, codes))
     trace = np.array(result.extra["trace"])
-    for step, c in enumerate(order):  # once CAV c is decided, no later step changes its action
-        assert np.all(trace[step:, c] == trace[step, c])
-    assert [result.actions[scene.cav_ids[c]] for c in order] == [trace[-1][c] for c in order]
+    assert [result.actions[cid] for cid in scene.cav_ids] == trace[-1].tolist()
+
+
+class _LyingShield:
+    """Certifies everything without checking: the soundness helper must catch it."""
+
+    name = "liar"
+
+    def correct(self, scene, actions=None):
+        from dataclasses import replace
+
+        result = make_shield("none").correct(scene, actions)
+        certs = {cid: replace(c, certified=True, min_margin=1.0, reason=None) for cid, c in result.certificates.items()}
+        return replace(result, certificates=certs)
+
+
+def test_the_soundness_check_bites_on_a_lying_shield():
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"][1].update(x=333.0, y=4.0, lane=["b", "c", 1])  # an HV 3 m ahead of cav0, same lane
+    with pytest.raises(AssertionError, match="FCL finds it touching hv0|crashes"):
+        assert_sound(_LyingShield(), Scene.from_dict(d))
+
+
+def test_a_user_written_shield_can_be_registered_and_tested():
+    """The documented path for a user's own shield: register it, build it by name, test it with the helpers."""
+    from shieldpis import register_shield
+    from shieldpis.shields.base import Timer, base_result
+
+    @register_shield("always-slower-test")
+    class AlwaysSlower:
+        def correct(self, scene, actions=None):
+            with Timer() as timer:
+                final = np.full(scene.n_cavs, 4)
+                traj = joint_rollout(scene, final)
+            return base_result(self.name, scene, np.ones(scene.n_cavs, dtype=int), final, traj, 0.0, "repeat",
+                               "idm-mobil", 8, timer.ms)
+
+    shield = make_shield("always-slower-test")
+    scene = Scene.from_dict(EXAMPLE)
+    result = assert_sound(shield, scene)
+    assert result.actions == {"cav0": 4} and result.intervened == ["cav0"]
 
 
 def test_priority_follows_the_paper():

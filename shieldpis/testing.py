@@ -115,3 +115,103 @@ def env_scenes(draw, modes=("easy", "hard"), traffic=("homogeneous", "heterogene
         scene = Scene.from_highway_env(env)
     env.close()
     return scene
+
+
+# ------------------------------------------------------------------------------------------ assertions
+#
+# Each helper raises AssertionError with the reason; use them in your own property tests:
+#
+#     @given(env_scenes(), st.lists(st.integers(0, 4), min_size=6, max_size=6))
+#     def test_my_shield_is_sound(scene, codes):
+#         actions = {cid: codes[k] for k, cid in enumerate(scene.cav_ids)}
+#         assert_sound(my_shield, scene, actions)
+
+SPEED_BOUND = 40.0 + 1.0  # [m/s] highway-env's MAX_SPEED, with room for one step past it
+
+
+def assert_sound(shield, scene: Scene, actions=None, result=None):
+    """``shield.correct(scene, actions)`` keeps the soundness property, checked by python-fcl (a kernel
+    independent of the SAT one shields certify with): for every certified CAV, at every sample, its box
+    (inflated by nothing: the safety distance only adds margin) touches no other vehicle or obstacle, and
+    it is never crashed; sample 0 of the trajectories is the scene; the trajectories are physically
+    plausible (finite, speeds within highway-env's bounds, displacements within speed x dt). Returns the
+    result."""
+    from shieldpis.geometry import fcl as gfcl
+    from shieldpis.geometry.sat import boxes_from_states
+
+    result = result if result is not None else shield.correct(scene, actions)
+    traj = result.trajectories
+    states = traj.states
+    assert states.shape[0] == scene.n_vehicles, "trajectories must hold every vehicle of the scene"
+    np.testing.assert_array_equal(states[:, 0], np.stack([scene.x, scene.y, scene.heading, scene.speed], -1),
+                                  err_msg="sample 0 must be the scene's state")
+    assert np.all(np.isfinite(states)), "trajectories must be finite"
+    assert np.all(np.abs(states[..., 3]) <= SPEED_BOUND), "speeds beyond highway-env's bounds"
+    if states.shape[1] > 1:
+        # a collision impact displaces a vehicle (and marks it crashed): samples ending crashed are exempt
+        step = np.linalg.norm(np.diff(states[..., :2], axis=1), axis=-1)
+        bound = np.maximum(np.abs(states[:, :-1, 3]), np.abs(states[:, 1:, 3])) * traj.dt + 1e-9
+        moving = ~traj.crashed[:, 1:]
+        assert np.all((step <= bound) | ~moving), "a vehicle moved farther in a sample than its speed allows"
+    boxes = boxes_from_states(states, scene.length[:, None], scene.width[:, None])
+    obstacles = [np.repeat(o[None], states.shape[1], axis=0) for o in scene.road.obstacle_boxes]
+    for i, cid in zip(scene.cav_indices, scene.cav_ids):
+        cert = result.certificates[cid]
+        if not cert.certified:
+            continue
+        assert not traj.crashed[i].any(), f"{cid} is certified but crashes in its own trajectories"
+        assert cert.min_margin > 0, f"{cid} is certified with a non-positive margin"
+        others = [(scene.ids[j], boxes[j]) for j in range(scene.n_vehicles) if j != i]
+        others += [(f"obstacle{k}", o) for k, o in enumerate(obstacles)]
+        for name, other in others:
+            hit = gfcl.trajectories_collide(boxes[i], other)
+            assert not hit.any(), f"{cid} is certified but FCL finds it touching {name} at sample {np.argmax(hit)}"
+    assert result.certified == all(c.certified for c in result.certificates.values())
+    return result
+
+
+def assert_idempotent(shield, scene: Scene, actions=None):
+    """Correcting a certified correction changes nothing."""
+    first = shield.correct(scene, actions)
+    if first.certified:
+        again = shield.correct(scene, first.actions)
+        assert again.actions == first.actions, f"correcting {first.actions} again gave {again.actions}"
+    return first
+
+
+def assert_safe_input_unchanged(shield, scene: Scene, actions):
+    """When the proposal's own joint roll-out is conflict-free by python-fcl, the shield must keep it."""
+    from shieldpis.geometry import fcl as gfcl
+    from shieldpis.geometry.sat import boxes_from_states
+    from shieldpis.predict import joint_rollout
+
+    traj = joint_rollout(scene, actions)
+    boxes = boxes_from_states(traj.states, scene.length[:, None], scene.width[:, None])
+    obstacles = [np.repeat(o[None], traj.states.shape[1], axis=0) for o in scene.road.obstacle_boxes]
+    for i in scene.cav_indices:
+        if traj.crashed[i].any():
+            return None
+        others = [boxes[j] for j in range(scene.n_vehicles) if j != i] + obstacles
+        if any(gfcl.trajectories_collide(boxes[i], o).any() for o in others):
+            return None
+    result = shield.correct(scene, actions)
+    expected = {cid: int(a) for cid, a in zip(scene.cav_ids, _codes(scene, actions))}
+    assert result.actions == expected, f"a safe proposal {expected} was changed to {result.actions}"
+    return result
+
+
+def assert_priority_respected(shield, scene: Scene, actions=None):
+    """For shields that report a priority order and a decision trace (``result.extra["priority_order"]`` and
+    ``["trace"]``, as the SEM does): once a CAV is decided, no later (lower-priority) step changes it."""
+    result = shield.correct(scene, actions)
+    order = [scene.cav_ids.index(cid) for cid in result.extra["priority_order"]]
+    trace = np.asarray(result.extra["trace"])
+    for step, c in enumerate(order):
+        assert np.all(trace[step:, c] == trace[step, c]), f"{scene.cav_ids[c]} changed after it was decided"
+    return result
+
+
+def _codes(scene: Scene, actions):
+    from shieldpis.predict import cav_actions
+
+    return cav_actions(scene, actions)
