@@ -49,7 +49,19 @@ class Objects:
         block = _obstacle_block(road, obstacle_lane, e)
 
         def cat(name, vehicle_values):
-            return np.concatenate([vehicle_values, block[name]], axis=1) if block else vehicle_values
+            if not block:
+                return vehicle_values
+            if name in _STATIC:  # sizes and presence do not change within a roll-out: join them once
+                key = (name, id(vehicle_values))
+                hit = _JOINED.get(key)
+                if hit is not None and hit[0] is vehicle_values:
+                    return hit[1]
+                joined = np.concatenate([vehicle_values, block[name]], axis=1)
+                if len(_JOINED) > 512:
+                    _JOINED.clear()
+                _JOINED[key] = (vehicle_values, joined)
+                return joined
+            return np.concatenate([vehicle_values, block[name]], axis=1)
 
         x, y = cat("x", state.x), cat("y", state.y)
         present = cat("present", state.active)
@@ -63,11 +75,28 @@ class Objects:
             x=x, y=y, heading=cat("heading", state.heading), speed=cat("speed", state.speed),
             length=cat("length", state.length), width=cat("width", state.width), lane=cat("lane", state.lane),
             target_speed=cat("target_speed", state.target_speed),
-            is_vehicle=cat("is_vehicle", np.ones(state.shape, dtype=bool)), present=present, s=s, r=r, on=on,
+            is_vehicle=_is_vehicle(block, state.shape), present=present, s=s, r=r, on=on,
         )
 
 
 _BLOCKS: dict = {}
+_IS_VEHICLE: dict = {}
+
+
+def _is_vehicle(block: dict, shape) -> np.ndarray:
+    """(E, N) True for the vehicles, False for the obstacles, cached per shape."""
+    o = block["x"].shape[1] if block else 0
+    key = (shape, o)
+    hit = _IS_VEHICLE.get(key)
+    if hit is None:
+        hit = np.concatenate([np.ones(shape, dtype=bool), np.zeros((shape[0], o), dtype=bool)], axis=1)
+        hit.setflags(write=False)
+        if len(_IS_VEHICLE) > 256:
+            _IS_VEHICLE.clear()
+        _IS_VEHICLE[key] = hit
+    return hit
+_STATIC = ("length", "width", "present")
+_JOINED: dict = {}
 
 
 def _obstacle_block(road: Road, obstacle_lane: np.ndarray, e: int) -> dict:

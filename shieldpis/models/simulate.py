@@ -15,6 +15,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from shieldpis.models import collision, control, kinematics, mobil
@@ -33,6 +35,14 @@ class Simulator:
         self.dt = float(dt)
         self.obstacle_lane = obstacle_lanes(road)
         self._coords = None  # (x, y, s, r) of the positions the last frame ended with
+        self._behaviour_of = None  # (style array, Behaviour)
+
+    def _behaviour(self, state: TrafficState) -> Behaviour:
+        cached = self._behaviour_of
+        if cached is None or cached[0] is not state.style:
+            cached = (state.style, Behaviour.of(state))
+            self._behaviour_of = cached
+        return cached[1]
 
     def frame(self, state: TrafficState, cav_actions: np.ndarray | None = None,
               acceleration_override: np.ndarray | None = None, behaviour: Behaviour | None = None) -> TrafficState:
@@ -42,8 +52,8 @@ class Simulator:
         road = self.road
         cached = self._coords
         coords = cached[2:] if cached is not None and cached[0] is state.x and cached[1] is state.y else None
-        st = state.copy()
-        beh = behaviour or Behaviour.of(st)
+        st = replace(state)  # fields are replaced, never written into: a shallow copy keeps the input intact
+        beh = behaviour or self._behaviour(st)
         cav = st.is_cav & st.active
         hv = ~st.is_cav & st.active
         live_hv = hv & ~st.crashed

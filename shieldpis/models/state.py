@@ -32,7 +32,9 @@ LINEAR_STEERING = (1 / 0.2, 1 / 0.2 * 1 / 0.6)  # LinearVehicle STEERING_PARAMET
 class TrafficState:
     """Vehicles of ``E`` scenes on one road, arrays ``(E, V)`` (``impact`` components NaN where none).
 
-    ``is_cav`` rows have ``style == -1``; ``timer`` is the HV MOBIL timer [s]; ``active`` is False on padding."""
+    ``is_cav`` rows have ``style == -1``; ``timer`` is the HV MOBIL timer [s]; ``active`` is False on padding.
+    The arrays are values: a frame returns new arrays and never writes into those it was given (the
+    simulator caches what it derives from arrays that do not change, by identity)."""
 
     x: np.ndarray
     y: np.ndarray
@@ -86,6 +88,7 @@ class TrafficState:
                     arr[k, :n] = np.where(sc.is_cav, 4.0, sc.delta)
                 else:
                     arr[k, :n] = getattr(sc, name)
+            arr.setflags(write=False)  # states are values: frames replace arrays, never write into them
             out[name] = arr
         return cls(**out)
 
