@@ -127,8 +127,17 @@ def rollout_cavs(road, x, y, heading, speed, length, target_lane, target_speed, 
     half_length = length / 2
     crashed_any = bool(np.any(crashed))
     lane_params = _LaneParams(road, target_lane)
+    # Without overrides or crashes, v += KP_A (v_target - v) dt with KP_A dt < 1 stays between the initial
+    # speeds and the grid speeds: the speed limit and the not_zero guard can then be skipped, exactly.
+    has_impact = impact_x is not None and not np.all(np.isnan(impact_x))
+    free_speeds = accelerations is None and not crashed_any and not has_impact and b > 0 and (
+        control.KP_A * dt < 1)
+    lo = min(float(np.min(speed)), float(np.min(grid))) if b else 0.0
+    hi = max(float(np.max(np.abs(speed))), float(np.max(np.abs(grid)))) if b else 0.0
+    check_limit = not (free_speeds and hi <= kinematics.MAX_SPEED)
+    check_zero = not (free_speeds and lo > control.NOT_ZERO_EPS)
     for k in range(n):
-        limit_any = bool(np.any(np.abs(speed) > kinematics.MAX_SPEED))
+        limit_any = check_limit and bool(np.any(np.abs(speed) > kinematics.MAX_SPEED))
         # follow_road (first thing of every act), the decision's meta-action, then the ControlledVehicle
         # steering law (control.steering_control), with the target lanes' parameters gathered once per lane
         # change rather than at every sample
@@ -140,7 +149,7 @@ def rollout_cavs(road, x, y, heading, speed, length, target_lane, target_speed, 
             if not np.array_equal(new_lane, target_lane):  # road.act() then calls follow_road again
                 target_lane, lane_params, s, r = _follow_road(road, new_lane, _LaneParams(road, new_lane), x, y)
         future_heading = lane_params.heading_at(s + speed * control.TAU_PURSUIT)
-        v = control.not_zero(speed)
+        v = control.not_zero(speed) if check_zero else speed
         heading_command = np.arcsin(control.clip(-control.KP_LATERAL * r / v, -1, 1))
         heading_ref = future_heading + control.clip(heading_command, -np.pi / 4, np.pi / 4)
         heading_rate_command = control.KP_HEADING * control.wrap_to_pi(heading_ref - heading)
@@ -157,9 +166,10 @@ def rollout_cavs(road, x, y, heading, speed, length, target_lane, target_speed, 
             acc = np.where(speed > kinematics.MAX_SPEED, np.minimum(acc, kinematics.MAX_SPEED - speed),
                            np.where(speed < kinematics.MIN_SPEED, np.maximum(acc, kinematics.MIN_SPEED - speed), acc))
         beta = np.arctan(1 / 2 * np.tan(steer))
-        x = x + speed * np.cos(heading + beta) * dt
-        y = y + speed * np.sin(heading + beta) * dt
-        if k == 0 and impact_x is not None and not np.all(np.isnan(impact_x)):
+        course = heading + beta
+        x = x + speed * np.cos(course) * dt
+        y = y + speed * np.sin(course) * dt
+        if k == 0 and has_impact:
             has = ~np.isnan(impact_x)
             x = np.where(has, x + np.where(has, impact_x, 0.0), x)
             y = np.where(has, y + np.where(has, impact_y, 0.0), y)
