@@ -16,3 +16,9 @@ settings.register_profile(
     suppress_health_check=[HealthCheck.too_slow],
 )
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+def at_least(n: int) -> int:
+    """Examples for a property: ``n`` under the ``ci`` profile, the profile's count when that is larger
+    (``thorough``: 10,000)."""
+    return max(n, settings().max_examples)

@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from proofs_tests.conftest import at_least
 from shieldpis import Scene
 from shieldpis.envs.adapters import rollout_highway_env
 from shieldpis.intent import intents
@@ -28,7 +29,7 @@ def _only(scene: Scene, keep, obstacles=True) -> Scene:
     return Scene.from_dict(d)
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=at_least(80), deadline=None)
 @given(scenes(min_cavs=1, max_cavs=4, max_hvs=2), st.sampled_from(["repeat", "once"]))
 def test_intent_is_the_cav_driving_alone(scene, model):
     """An intent is the CAV's own roll-out: equal to highway-env rolling that CAV alone on the road (without
@@ -73,7 +74,7 @@ def test_intents_of_chosen_candidates():
         intents(scene, model="sometimes")
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=at_least(40), deadline=None)
 @given(scenes(min_cavs=0, max_cavs=3, max_hvs=4))
 def test_prediction_models(scene):
     cv = make_prediction_model("constant-velocity").predict(scene)

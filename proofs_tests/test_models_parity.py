@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import shieldpis
+from proofs_tests.conftest import at_least
 from shieldpis import Scene
 from shieldpis.envs.adapters import rollout_highway_env
 from shieldpis.predict import joint_rollout
@@ -40,14 +41,14 @@ def scenes_with_actions(draw):
     return scene, np.array(codes, dtype=np.int64).reshape(HORIZON, scene.n_cavs)
 
 
-@settings(max_examples=500, deadline=None)
+@settings(max_examples=at_least(500), deadline=None)
 @given(scenes_with_actions())
 def test_joint_rollout_equals_highway_env_on_random_scenes(case):
     scene, actions = case
     assert_same_rollout(joint_rollout(scene, actions, HORIZON), rollout_highway_env(scene, actions, HORIZON))
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=at_least(60), deadline=None)
 @given(scenes(min_cavs=1, max_cavs=4, max_hvs=6), st.sampled_from(["repeat", "once"]), st.integers(0, 4))
 def test_intent_models_match_highway_env(scene, model, code):
     expected = np.full((HORIZON, scene.n_cavs), code)

@@ -11,6 +11,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import shieldpis
+from proofs_tests.conftest import at_least
 from shieldpis import Scene, make_shield
 from shieldpis.predict import joint_rollout
 from shieldpis.shields.base import RESULT_SCHEMA, registered_shields
@@ -36,7 +37,7 @@ def _proposal(scene, codes):
     return {cid: codes[k] for k, cid in enumerate(scene.cav_ids)}
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=at_least(60), deadline=None)
 @given(st.one_of(env_scenes(), scenes(min_cavs=1, max_cavs=5, max_hvs=5)), proposals())
 def test_certified_intents_never_overlap_by_fcl(scene, codes):
     result = assert_sound(make_shield("sem"), scene, _proposal(scene, codes))
@@ -44,7 +45,7 @@ def test_certified_intents_never_overlap_by_fcl(scene, codes):
     np.testing.assert_array_equal(result.trajectories.states, joint_rollout(scene, result.actions).states)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=at_least(40), deadline=None)
 @given(st.one_of(env_scenes(), scenes(min_cavs=1, max_cavs=3, max_hvs=2)), proposals())
 def test_safe_proposal_comes_back_unchanged(scene, codes):
     result = assert_safe_input_unchanged(make_shield("sem"), scene, _proposal(scene, codes))
@@ -52,13 +53,13 @@ def test_safe_proposal_comes_back_unchanged(scene, codes):
     assert result.intervened == [] and result.certified
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=at_least(40), deadline=None)
 @given(st.one_of(env_scenes(), scenes(min_cavs=1, max_cavs=3, max_hvs=2)), proposals())
 def test_correcting_a_certified_correction_changes_nothing(scene, codes):
     assume(assert_idempotent(make_shield("sem"), scene, _proposal(scene, codes)).certified)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=at_least(40), deadline=None)
 @given(scenes(min_cavs=1, max_cavs=4, max_hvs=4), proposals(), st.data())
 def test_overlap_at_sample_zero_is_never_certified(scene, codes, data):
     d = scene.to_dict()
@@ -73,7 +74,7 @@ def test_overlap_at_sample_zero_is_never_certified(scene, codes, data):
     assert not result.certified
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=at_least(40), deadline=None)
 @given(st.one_of(env_scenes(), scenes(min_cavs=2, max_cavs=5, max_hvs=5)), proposals())
 def test_lower_priority_corrections_never_change_higher_priority_actions(scene, codes):
     result = assert_priority_respected(make_shield("sem"), scene, _proposal(scene, codes))
