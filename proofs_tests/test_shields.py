@@ -265,3 +265,22 @@ def test_wrapper_refuses_bad_actions_and_envs():
     continuous = gym.make("highway-v0", config={"action": {"type": "ContinuousAction"}})
     with pytest.raises(ValueError, match="env: the shield needs DiscreteMetaAction"):
         ShieldWrapper(continuous, "sem")
+
+
+def test_closed_loop_no_certified_cav_crashes():
+    """Closed loop on the reference env, whose HVs move exactly as the idm-mobil prediction (our models are
+    highway-env's, bit for bit): a CAV certified at a decision never crashes during the step that follows."""
+    env = ShieldWrapper(gym.make(shieldpis.ENV_ID, config={"mode": "hard"}), "sem")
+    rng = np.random.default_rng(0)
+    steps = certified_crashes = 0
+    for seed in range(6):
+        _, info = env.reset(seed=seed)
+        for _ in range(100):
+            action = tuple(int(rng.choice(np.flatnonzero(m))) for m in info["action_mask"])
+            _, _, terminated, truncated, info = env.step(action)
+            steps += 1
+            certified_crashes += sum(ok and crash for ok, crash in zip(info["shield"]["certified"],
+                                                                        info["agents_crashed"]))
+            if terminated or truncated:
+                break
+    assert steps > 300 and certified_crashes == 0
