@@ -136,18 +136,29 @@ def rollout_cavs(road, x, y, heading, speed, length, target_lane, target_speed, 
     hi = max(float(np.max(np.abs(speed))), float(np.max(np.abs(grid)))) if b else 0.0
     check_limit = not (free_speeds and hi <= kinematics.MAX_SPEED)
     check_zero = not (free_speeds and lo > control.NOT_ZERO_EPS)
+    faster, slower = schedule == control.FASTER, schedule == control.SLOWER  # (B, H) per decision
+    left, right = schedule == control.LANE_LEFT, schedule == control.LANE_RIGHT
+    speed_change, turn = (faster | slower).any(axis=0).tolist(), (left | right).any(axis=0).tolist()
     for k in range(n):
         limit_any = check_limit and bool(np.any(np.abs(speed) > kinematics.MAX_SPEED))
         # follow_road (first thing of every act), the decision's meta-action, then the ControlledVehicle
         # steering law (control.steering_control), with the target lanes' parameters gathered once per lane
         # change rather than at every sample
         target_lane, lane_params, s, r = _follow_road(road, target_lane, lane_params, x, y)
-        if k % frames_per_decision == 0:
-            new_lane, target_speed = control.apply_meta_actions(
-                road, schedule[:, k // frames_per_decision], target_lane, target_speed, x, y, speed, grid,
-                followed=True)
-            if not np.array_equal(new_lane, target_lane):  # road.act() then calls follow_road again
-                target_lane, lane_params, s, r = _follow_road(road, new_lane, _LaneParams(road, new_lane), x, y)
+        if k % frames_per_decision == 0:  # MDPVehicle.act(action), as control.apply_meta_actions
+            d = k // frames_per_decision
+            if speed_change[d]:
+                index = control.speed_to_index(speed, grid)
+                new_index = control.clip(np.where(faster[:, d], index + 1, index - 1), 0, grid.size - 1)
+                target_speed = np.where(faster[:, d] | slower[:, d], grid[new_index], target_speed)
+            if turn[d]:
+                candidate = np.where(left[:, d], road.command_left[target_lane], road.command_right[target_lane])
+                cs, cr = road.lane_coordinates(candidate, x, y)  # is_reachable_from
+                ok = ((np.abs(cr) <= 2 * road.width[candidate]) & (0 <= cs)
+                      & (cs < road.length[candidate] + VEHICLE_LENGTH) & ~road.forbidden[candidate])
+                new_lane = np.where((left[:, d] | right[:, d]) & ok, candidate, target_lane)
+                if not np.array_equal(new_lane, target_lane):  # road.act() then calls follow_road again
+                    target_lane, lane_params, s, r = _follow_road(road, new_lane, _LaneParams(road, new_lane), x, y)
         future_heading = lane_params.heading_at(s + speed * control.TAU_PURSUIT)
         v = control.not_zero(speed) if check_zero else speed
         heading_command = np.arcsin(control.clip(-control.KP_LATERAL * r / v, -1, 1))
