@@ -19,7 +19,21 @@ def _highway_env_roads():
         "paper-merge": Road.preset("paper-merge").to_highway_env(),
         "merge-v0": merge.road,
         "highway-v0": highway.road,
+        "rotated": _rotated_road(),  # lanes not along x: the general formulas, not the axis-aligned shortcut
     }
+
+
+def _rotated_road():
+    from highway_env.road.lane import SineLane, StraightLane
+    from highway_env.road.road import Road as HERoad
+    from highway_env.road.road import RoadNetwork
+
+    net = RoadNetwork()
+    net.add_lane("p", "q", StraightLane([0, 0], [80, 60]))
+    net.add_lane("p", "q", StraightLane([-2.4, 3.2], [77.6, 63.2]))
+    net.add_lane("q", "r", SineLane([80, 60], [100, 160], 2.0, 0.05, 0.3))
+    net.add_lane("r", "s", StraightLane([100, 160], [40, 200], forbidden=True))
+    return HERoad(network=net)
 
 
 HE_ROADS = _highway_env_roads()

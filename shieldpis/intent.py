@@ -76,6 +76,7 @@ class _LaneParams:
     def __init__(self, road, lane: np.ndarray) -> None:
         self.sx, self.sy = road._sx[lane], road._sy[lane]
         self.dx, self.dy, self.nx, self.ny = road._dx[lane], road._dy[lane], road._nx[lane], road._ny[lane]
+        self.along_x = road._along_x
         self.sine = road._sine[lane]
         self.any_sine = bool(self.sine.any())
         self.amplitude, self.pulsation, self.phase = road.amplitude[lane], road.pulsation[lane], road.phase[lane]
@@ -84,8 +85,11 @@ class _LaneParams:
 
     def coordinates(self, x, y):
         ex, ey = x - self.sx, y - self.sy
-        s = ex * self.dx + ey * self.dy
-        r = ex * self.nx + ey * self.ny
+        if self.along_x:  # d = (1, 0), n = (0, 1): the dot products are exact copies
+            s, r = ex, ey
+        else:
+            s = ex * self.dx + ey * self.dy
+            r = ex * self.nx + ey * self.ny
         if self.any_sine:
             r = r - self.amplitude * np.sin(self.pulsation * s + self.phase)
         return s, r

@@ -159,6 +159,7 @@ class Road:
         object.__setattr__(self, "_index", index)
         object.__setattr__(self, "_sine", sine)
         object.__setattr__(self, "_any_sine", bool(sine.any()))
+        object.__setattr__(self, "_along_x", bool(np.all(direction == np.array([1.0, 0.0]))))
         object.__setattr__(self, "_all_lanes", np.arange(len(self.lanes)))
         for name, value in (("_sx", start[:, 0]), ("_sy", start[:, 1]), ("_dx", direction[:, 0]),
                             ("_dy", direction[:, 1]), ("_nx", -direction[:, 1]), ("_ny", direction[:, 0])):
@@ -412,8 +413,11 @@ class Road:
         """``(s, r)`` of points with coordinates ``x, y`` on lanes ``lane`` (all broadcast together)."""
         ex = x - self._sx[lane]
         ey = y - self._sy[lane]
-        s = ex * self._dx[lane] + ey * self._dy[lane]
-        r = ex * self._nx[lane] + ey * self._ny[lane]
+        if self._along_x:  # every lane points along +x: d = (1, 0), n = (0, 1) make the dot products exact copies
+            s, r = ex, ey
+        else:
+            s = ex * self._dx[lane] + ey * self._dy[lane]
+            r = ex * self._nx[lane] + ey * self._ny[lane]
         if self._any_sine and self._sine[lane].any():  # a straight lane has no sinusoidal offset
             r = r - self.amplitude[lane] * np.sin(self.pulsation[lane] * s + self.phase[lane])
         return s, r
