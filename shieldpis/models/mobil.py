@@ -35,22 +35,25 @@ def mobil_targets(road: Road, objects: Objects, beh: Behaviour, delta, lane, tar
     Only the eligible vehicles are evaluated, as flat queries (few are due at any frame)."""
     rows, ego = np.nonzero(eligible)  # (K,)
     own = lane[rows, ego]
-    sides = [road.side_left[own], road.side_right[own]]
-    front, rear = neighbours_of(objects, rows, ego,
-                                np.stack([own] + [np.where(side >= 0, side, own) for side in sides], axis=-1))
+    x, y, v = objects.x[rows, ego], objects.y[rows, ego], speed[rows, ego]
+    sides, considered = [], []
+    for candidate in (road.side_left[own], road.side_right[own]):
+        safe = np.where(candidate >= 0, candidate, own)
+        s, r = road.lane_coordinates(safe, x, y)  # is_reachable_from
+        reachable = ((np.abs(r) <= 2 * road.width[safe]) & (0 <= s) & (s < road.length[safe] + VEHICLE_LENGTH)
+                     & ~road.forbidden[safe])
+        sides.append(safe)
+        considered.append((candidate >= 0) & reachable & (np.abs(v) >= MIN_LANE_CHANGE_SPEED))
+    if not (considered[0].any() or considered[1].any()):  # nobody has a lane to consider: MOBIL is silent
+        return target_lane
+    front, rear = neighbours_of(objects, rows, ego, np.stack([own, *sides], axis=-1))
     params = (beh.linear[rows, ego], delta[rows, ego], beh.time_wanted[rows, ego], beh.theta[rows, ego])
     p_old, f_old = front[:, 0], rear[:, 0]
     self_a = acceleration(road, objects, ego, p_old, *params, rows=rows)
     old_following_a = acceleration(road, objects, f_old, ego, *params, rows=rows)
     old_following_pred_a = acceleration(road, objects, f_old, p_old, *params, rows=rows)
-    x, y, v = objects.x[rows, ego], objects.y[rows, ego], speed[rows, ego]
     chosen = target_lane[rows, ego]
-    for q, candidate in enumerate(sides, start=1):
-        s, r = road.lane_coordinates(np.where(candidate >= 0, candidate, own), x, y)  # is_reachable_from
-        safe = np.where(candidate >= 0, candidate, own)
-        reachable = ((np.abs(r) <= 2 * road.width[safe]) & (0 <= s) & (s < road.length[safe] + VEHICLE_LENGTH)
-                     & ~road.forbidden[safe])
-        consider = (candidate >= 0) & reachable & (np.abs(v) >= MIN_LANE_CHANGE_SPEED)
+    for q, (safe, consider) in enumerate(zip(sides, considered), start=1):
         if not consider.any():
             continue
         p_new, f_new = front[:, q], rear[:, q]
