@@ -135,12 +135,12 @@ def test_empty_scene_and_hv_only_scene():
     empty = Scene.from_dict({**EXAMPLE, "vehicles": [], "actions": {}})
     out = joint_rollout(empty)
     assert out.states.shape == (0, T, 4) and out.ids == ()
-    assert intents(empty).states.shape == (0, 0, T, 4)
+    assert intents(empty).states.shape == (0, 5, T, 4)
     assert make_prediction_model("constant-velocity").predict(empty).states.shape == (0, T, 4)
     hv_only = Scene.from_dict({**EXAMPLE, "vehicles": [EXAMPLE["vehicles"][1]], "actions": {}})
     out = joint_rollout(hv_only)
     np.testing.assert_array_equal(out.states, rollout_highway_env(hv_only).states)
-    assert intents(hv_only).states.shape == (0, 0, T, 4)
+    assert intents(hv_only).states.shape == (0, 5, T, 4)
 
 
 @pytest.mark.parametrize("actions, field", [

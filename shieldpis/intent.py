@@ -163,7 +163,8 @@ def rollout_cavs(road, x, y, heading, speed, length, target_lane, target_speed, 
                 new_lane = np.where((left[:, d] | right[:, d]) & ok, candidate, target_lane)
                 if not np.array_equal(new_lane, target_lane):  # road.act() then calls follow_road again
                     target_lane, lane_params, s, r = _follow_road(road, new_lane, _LaneParams(road, new_lane), x, y)
-        future_heading = lane_params.heading_at(s + speed * control.TAU_PURSUIT)
+        future_heading = (lane_params.heading_at(s + speed * control.TAU_PURSUIT) if lane_params.any_sine
+                          else lane_params.heading)  # a straight lane's heading is the same everywhere
         v = control.not_zero(speed) if check_zero else speed
         heading_command = np.arcsin(control.clip(-control.KP_LATERAL * r / v, -1, 1))
         heading_ref = future_heading + control.clip(heading_command, -np.pi / 4, np.pi / 4)
@@ -205,28 +206,41 @@ def intents(scene: Scene, candidates: Mapping[str, Sequence[int]] | None = None,
     ``candidates`` maps a CAV id to its candidate action codes (default: all five, for every CAV)."""
     if not isinstance(horizon, (int, np.integer)) or isinstance(horizon, bool) or horizon < 1:
         raise ValueError(f"horizon: must be a positive integer number of decisions, got {horizon!r}")
+    if model not in INTENT_MODELS:
+        raise ValueError(f"intent_model: must be one of {list(INTENT_MODELS)}, got {model!r}")
     cav_ids = scene.cav_ids
-    lists = []
-    for cid in cav_ids:
-        codes = list(range(len(ACTIONS))) if candidates is None or cid not in candidates else list(candidates[cid])
-        for code in codes:
-            if isinstance(code, bool) or not isinstance(code, (int, np.integer)) or not 0 <= code < len(ACTIONS):
-                raise ValueError(f"candidates.{cid}: action codes must be integers 0-4, got {code!r}")
-        lists.append(codes)
-    if candidates is not None:
+    c = len(cav_ids)
+    if candidates is None:  # every action of every CAV: a full (C, 5) grid
+        cand = np.broadcast_to(np.arange(len(ACTIONS)), (c, len(ACTIONS))).copy()
+    else:
         for cid in candidates:
             if cid not in cav_ids:
                 raise ValueError(f"candidates.{cid}: no CAV has this id")
-    c = len(cav_ids)
-    k_max = max((len(codes) for codes in lists), default=0)
-    cand = np.full((c, k_max), -1, dtype=np.int64)
-    for i, codes in enumerate(lists):
-        cand[i, : len(codes)] = codes
+        lists = []
+        for cid in cav_ids:
+            codes = list(range(len(ACTIONS))) if cid not in candidates else list(candidates[cid])
+            for code in codes:
+                if isinstance(code, bool) or not isinstance(code, (int, np.integer)) or not 0 <= code < len(ACTIONS):
+                    raise ValueError(f"candidates.{cid}: action codes must be integers 0-4, got {code!r}")
+            lists.append(codes)
+        cand = np.full((c, max((len(codes) for codes in lists), default=0)), -1, dtype=np.int64)
+        for i, codes in enumerate(lists):
+            cand[i, : len(codes)] = codes
+    k_max = cand.shape[1]
     t = horizon * frames_per_decision
+    valid = cand >= 0
+    if valid.all() and c:  # the common case: no padding, a plain reshape
+        idx = np.repeat(scene.cav_indices, k_max)
+        out = rollout_cavs(scene.road, scene.x[idx], scene.y[idx], scene.heading[idx], scene.speed[idx],
+                           scene.length[idx], scene.target_lane[idx], scene.target_speed[idx], scene.crashed[idx],
+                           np.asarray(scene.cav_target_speeds), action_schedule(cand.reshape(-1), horizon, model),
+                           frames_per_decision, dt, impact_x=scene.impact_x[idx], impact_y=scene.impact_y[idx])
+        states = out[0].reshape(c, k_max, t + 1, 4)
+        tl, ts = out[1].reshape(c, k_max, t + 1), out[2].reshape(c, k_max, t + 1)
+        return Intents(cav_ids, cand, states, tl, ts, dt, model)
     states = np.full((c, k_max, t + 1, 4), np.nan)
     tl = np.full((c, k_max, t + 1), -1, dtype=np.int64)
     ts = np.full((c, k_max, t + 1), np.nan)
-    valid = cand >= 0
     if valid.any():
         ci, ki = np.nonzero(valid)
         idx = scene.cav_indices[ci]

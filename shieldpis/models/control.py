@@ -46,9 +46,15 @@ def not_zero(x: np.ndarray, eps: float = NOT_ZERO_EPS) -> np.ndarray:
     return np.where(big, x, np.where(x >= 0, eps, -eps))
 
 
+try:  # the clip ufunc itself, without np.clip's Python wrapper (numpy >= 1.17 has it)
+    from numpy._core.umath import clip as _clip_ufunc
+except ImportError:  # pragma: no cover
+    from numpy.core.umath import clip as _clip_ufunc
+
+
 def clip(x, lo, hi):
-    """``np.clip`` for the small arrays of the hot paths (two ufuncs, no wrapper overhead)."""
-    return np.minimum(np.maximum(x, lo), hi)
+    """``np.clip`` for the small arrays of the hot paths: the ufunc, without the wrapper's overhead."""
+    return _clip_ufunc(x, lo, hi)
 
 
 def wrap_to_pi(angle: np.ndarray) -> np.ndarray:
