@@ -152,26 +152,15 @@ def rollout_cavs(road, x, y, heading, speed, length, target_lane, target_speed, 
         if k % frames_per_decision == 0:  # MDPVehicle.act(action), as control.apply_meta_actions
             d = k // frames_per_decision
             if speed_change[d]:
-                index = control.speed_to_index(speed, grid)
-                new_index = control.clip(np.where(faster[:, d], index + 1, index - 1), 0, grid.size - 1)
-                target_speed = np.where(faster[:, d] | slower[:, d], grid[new_index], target_speed)
+                target_speed = control.set_points_after(faster[:, d], slower[:, d], speed, target_speed, grid)
             if turn[d]:
-                candidate = np.where(left[:, d], road.command_left[target_lane], road.command_right[target_lane])
-                cs, cr = road.lane_coordinates(candidate, x, y)  # is_reachable_from
-                ok = ((np.abs(cr) <= 2 * road.width[candidate]) & (0 <= cs)
-                      & (cs < road.length[candidate] + VEHICLE_LENGTH) & ~road.forbidden[candidate])
-                new_lane = np.where((left[:, d] | right[:, d]) & ok, candidate, target_lane)
+                new_lane = control.lanes_after(road, left[:, d], right[:, d], target_lane, x, y)
                 if not np.array_equal(new_lane, target_lane):  # road.act() then calls follow_road again
                     target_lane, lane_params, s, r = _follow_road(road, new_lane, _LaneParams(road, new_lane), x, y)
         future_heading = (lane_params.heading_at(s + speed * control.TAU_PURSUIT) if lane_params.any_sine
                           else lane_params.heading)  # a straight lane's heading is the same everywhere
         v = control.not_zero(speed) if check_zero else speed
-        heading_command = np.arcsin(control.clip(-control.KP_LATERAL * r / v, -1, 1))
-        heading_ref = future_heading + control.clip(heading_command, -np.pi / 4, np.pi / 4)
-        heading_rate_command = control.KP_HEADING * control.wrap_to_pi(heading_ref - heading)
-        slip_angle = np.arcsin(control.clip(half_length / v * heading_rate_command, -1, 1))
-        steer = control.clip(np.arctan(2 * np.tan(slip_angle)), -control.MAX_STEERING_ANGLE,
-                             control.MAX_STEERING_ANGLE)
+        steer = control.steering_law(r, future_heading, heading, v, half_length)
         acc = control.speed_control(target_speed, speed)
         if accelerations is not None:
             override = accelerations[:, k]

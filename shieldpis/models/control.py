@@ -72,11 +72,17 @@ def lane_tracking(road: Road, lane: np.ndarray, x, y, heading, speed, coords=Non
 def steering_control(road: Road, lane: np.ndarray, x, y, heading, speed, length, coords=None) -> np.ndarray:
     """ControlledVehicle.steering_control towards ``lane`` (indices), clipped to the steering limit."""
     r, future_heading, v = lane_tracking(road, lane, x, y, heading, speed, coords)
+    return steering_law(r, future_heading, heading, v, length / 2)
+
+
+def steering_law(r, future_heading, heading, v, half_length) -> np.ndarray:
+    """The cascade of ``steering_control`` from the lateral offset ``r`` and look-ahead heading on the target
+    lane; ``v`` is the speed already passed through ``not_zero``."""
     lateral_speed_command = -KP_LATERAL * r
     heading_command = np.arcsin(clip(lateral_speed_command / v, -1, 1))
     heading_ref = future_heading + clip(heading_command, -np.pi / 4, np.pi / 4)
     heading_rate_command = KP_HEADING * wrap_to_pi(heading_ref - heading)
-    slip_angle = np.arcsin(clip(length / 2 / v * heading_rate_command, -1, 1))
+    slip_angle = np.arcsin(clip(half_length / v * heading_rate_command, -1, 1))
     steering = np.arctan(2 * np.tan(slip_angle))
     return clip(steering, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
 
@@ -144,15 +150,25 @@ def apply_meta_actions(road: Road, action: np.ndarray, target_lane, target_speed
         target_lane = follow_road(road, target_lane, x, y, acting, coords_all=coords_all)
     faster, slower = acting & (action == FASTER), acting & (action == SLOWER)
     if faster.any() or slower.any():
-        index = speed_to_index(speed, grid)
-        new_index = clip(np.where(faster, index + 1, index - 1), 0, grid.size - 1)
-        target_speed = np.where(faster | slower, grid[new_index], target_speed)
+        target_speed = set_points_after(faster, slower, speed, target_speed, grid)
     left, right = acting & (action == LANE_LEFT), acting & (action == LANE_RIGHT)
-    turning = left | right
-    if turning.any():
-        candidate = np.where(left, road.command_left[target_lane], road.command_right[target_lane])
-        s, r = coordinates(road, candidate, x, y, coords_all)  # is_reachable_from
-        ok = ((np.abs(r) <= 2 * road.width[candidate]) & (0 <= s) & (s < road.length[candidate] + VEHICLE_LENGTH)
-              & ~road.forbidden[candidate])
-        target_lane = np.where(turning & ok, candidate, target_lane)
+    if left.any() or right.any():
+        target_lane = lanes_after(road, left, right, target_lane, x, y, coords_all)
     return target_lane, target_speed
+
+
+def set_points_after(faster, slower, speed, target_speed, grid: np.ndarray) -> np.ndarray:
+    """MDPVehicle FASTER / SLOWER: the grid speed one index above / below the index of the current speed."""
+    index = speed_to_index(speed, grid)
+    new_index = clip(np.where(faster, index + 1, index - 1), 0, grid.size - 1)
+    return np.where(faster | slower, grid[new_index], target_speed)
+
+
+def lanes_after(road: Road, left, right, target_lane, x, y, coords_all=None) -> np.ndarray:
+    """ControlledVehicle LANE_LEFT / LANE_RIGHT: the lane id -/+ 1 of the target lane's road (clipped), taken
+    when it ``is_reachable_from`` the position."""
+    candidate = np.where(left, road.command_left[target_lane], road.command_right[target_lane])
+    s, r = coordinates(road, candidate, x, y, coords_all)  # is_reachable_from
+    ok = ((np.abs(r) <= 2 * road.width[candidate]) & (0 <= s) & (s < road.length[candidate] + VEHICLE_LENGTH)
+          & ~road.forbidden[candidate])
+    return np.where((left | right) & ok, candidate, target_lane)

@@ -120,31 +120,9 @@ def _obstacle_block(road: Road, obstacle_lane: np.ndarray, e: int) -> dict:
     return block
 
 
-def neighbours(objects: Objects, lanes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """front, rear ``(E, V, Q)``: object indices (into N) of vehicle v's leader and follower on the lanes
-    ``lanes[e, v, q]`` (lane indices), NONE where there is none."""
-    e, v, q = lanes.shape
-    n = objects.s.shape[1]
-    rows = np.arange(e)[:, None, None, None]
-    cols = np.arange(n)[None, None, None, :]
-    lane_q = lanes[..., None]  # (E, V, Q, 1)
-    s_obj = objects.s[rows, cols, lane_q]  # (E, V, Q, N)
-    on = objects.on[rows, cols, lane_q]
-    s_ego = objects.s[np.arange(e)[:, None, None], np.arange(v)[None, :, None], lanes][..., None]  # (E, V, Q, 1)
-    candidate = on & (np.arange(n)[None, None, None, :] != np.arange(v)[None, :, None, None])
-    ahead = candidate & (s_ego <= s_obj)
-    behind = candidate & (s_obj < s_ego)
-    front_s = np.where(ahead, s_obj, np.inf)
-    is_best = ahead & (front_s == front_s.min(axis=-1, keepdims=True))
-    front = np.where(is_best.any(axis=-1), n - 1 - np.argmax(is_best[..., ::-1], axis=-1), NONE)  # last on ties
-    rear_s = np.where(behind, s_obj, -np.inf)
-    rear = np.where(behind.any(axis=-1), np.argmax(rear_s, axis=-1), NONE)  # first on ties
-    return front, rear
-
-
 def neighbours_of(objects: Objects, rows: np.ndarray, ego: np.ndarray, lanes: np.ndarray):
-    """:func:`neighbours` for flat queries: vehicle ``ego[k]`` of scene ``rows[k]`` on ``lanes[k, q]``;
-    returns front, rear ``(K, Q)``."""
+    """front, rear ``(K, Q)``: object indices (into N) of the leader and follower of vehicle ``ego[k]`` of
+    scene ``rows[k]`` on the lanes ``lanes[k, q]``, NONE where there is none."""
     n = objects.s.shape[1]
     r = rows[:, None, None]
     cols = np.arange(n)[None, None, :]
