@@ -42,7 +42,9 @@ def _proposal(scene, codes):
 def test_certified_intents_never_overlap_by_fcl(scene, codes):
     result = assert_sound(make_shield("sem"), scene, _proposal(scene, codes))
     # the certificate is about the final actions' own joint roll-out
-    np.testing.assert_array_equal(result.trajectories.states, joint_rollout(scene, result.actions).states)
+    own = joint_rollout(scene, result.actions)
+    np.testing.assert_array_equal(result.trajectories.states, own.states)
+    np.testing.assert_array_equal(result.trajectories.lane, own.lane)
 
 
 @settings(max_examples=at_least(40), deadline=None)

@@ -123,8 +123,10 @@ class SEMShield:
         with Timer() as timer:
             proposed = cav_actions(scene, actions)
             final, states, crashed, targets, fallbacks, order, n_rollouts = self._correct(scene, proposed)
-            traj = Trajectories(scene.ids, states, crashed, np.full(crashed.shape, -1), targets, self.dt,
-                                self.prediction_model)
+            lanes = np.empty(crashed.shape, dtype=np.int64)  # highway-env's lane_index: the closest lane
+            lanes[:, 0] = scene.lane
+            lanes[:, 1:] = scene.road.closest_lane(states[:, 1:, :2], states[:, 1:, 2])
+            traj = Trajectories(scene.ids, states, crashed, lanes, targets, self.dt, self.prediction_model)
         return base_result(self.name, scene, proposed, final, traj, self.safety_distance, self.intent_model,
                            self.prediction_model, self.horizon, timer.ms, fallbacks,
                            extra={"priority_order": [scene.cav_ids[c] for c in order], "rollouts": n_rollouts,
