@@ -22,7 +22,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from shieldpis.geometry.sat import boxes_from_states, separation
-from shieldpis.predict import Trajectories, cav_actions, make_prediction_model
+from shieldpis.predict import Trajectories
 from shieldpis.scene import Scene
 
 RESULT_SCHEMA = "shieldpis.result/1"
@@ -258,4 +258,4 @@ def check_common_config(horizon, safety_distance, intent_model, prediction_model
 
 
 __all__ = ["Certificate", "Shield", "ShieldResult", "certify_trajectories", "make_shield", "register_shield",
-           "registered_shields", "cav_actions", "make_prediction_model"]
+           "registered_shields"]
