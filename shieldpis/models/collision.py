@@ -42,26 +42,42 @@ def polygons(x, y, heading, length, width) -> np.ndarray:
     """Box corners ``(P, 4, 2)`` in highway-env's order, computed as ``RoadObject.polygon`` does (a rotation
     matrix product, whose rounding differs from the expanded sum: it matters for exactly touching boxes)."""
     c, s = np.cos(heading), np.sin(heading)
-    rotation = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)  # (P, 2, 2)
-    local = np.stack([np.stack([-length / 2, -length / 2, length / 2, length / 2], axis=-1),
-                      np.stack([-width / 2, width / 2, width / 2, -width / 2], axis=-1)], axis=-2)  # (P, 2, 4)
-    return np.swapaxes(rotation @ local, -1, -2) + np.stack([x, y], axis=-1)[:, None, :]
+    p = c.shape[0]
+    rotation = np.empty((p, 2, 2))
+    rotation[:, 0, 0], rotation[:, 0, 1], rotation[:, 1, 0], rotation[:, 1, 1] = c, -s, s, c
+    half_l, half_w = length / 2, width / 2
+    local = np.empty((p, 2, 4))
+    local[:, 0, :2], local[:, 0, 2:] = -half_l[:, None], half_l[:, None]
+    local[:, 1, 0], local[:, 1, 1], local[:, 1, 2], local[:, 1, 3] = -half_w, half_w, half_w, -half_w
+    corners = np.swapaxes(rotation @ local, -1, -2)  # (P, 4, 2)
+    corners[..., 0] += x[:, None]
+    corners[..., 1] += y[:, None]
+    return corners
+
+
+_NEXT_CORNER = [1, 2, 3, 0]
+
+
+def edge_normals(polys: np.ndarray) -> np.ndarray:
+    """Unit edge normals ``(P, 4, 2)`` of polygons ``(P, 4, 2)``, as ``are_polygons_intersecting`` forms them."""
+    p2 = polys[:, _NEXT_CORNER]
+    normal = np.empty_like(polys)
+    normal[..., 0] = -p2[..., 1] + polys[..., 1]
+    normal[..., 1] = p2[..., 0] - polys[..., 0]
+    return normal / np.sqrt(normal[..., 0] ** 2 + normal[..., 1] ** 2)[..., None]
 
 
 def _interval_distance(min_a, max_a, min_b, max_b):
     return np.where(min_a < min_b, min_b - max_a, min_a - max_b)
 
 
-def sat_with_lookahead(poly_a, poly_b, disp_a, disp_b):
-    """``are_polygons_intersecting`` for arrays of pairs: poly (P, 4, 2), disp (P, 2).
+def sat_with_lookahead(poly_a, poly_b, disp_a, disp_b, normals=None):
+    """``are_polygons_intersecting`` for arrays of pairs: poly (P, 4, 2), disp (P, 2); ``normals (P, 8, 2)``
+    (A's four edge normals, then B's) when the caller has them.
 
     Returns (intersecting (P,), will_intersect (P,), translation (P, 2); zero where not will_intersect)."""
-    edges = []
-    for poly in (poly_a, poly_b):
-        p1, p2 = poly, np.roll(poly, -1, axis=1)
-        normal = np.stack([-p2[..., 1] + p1[..., 1], p2[..., 0] - p1[..., 0]], axis=-1)  # (P, 4, 2)
-        edges.append(normal / np.sqrt(normal[..., 0] ** 2 + normal[..., 1] ** 2)[..., None])
-    normals = np.concatenate(edges, axis=1)  # (P, 8, 2)
+    if normals is None:
+        normals = np.concatenate([edge_normals(poly_a), edge_normals(poly_b)], axis=1)  # (P, 8, 2)
     proj_a = np.einsum("pkd,pcd->pkc", normals, poly_a)  # (P, 8, 4)
     proj_b = np.einsum("pkd,pcd->pkc", normals, poly_b)
     min_a, max_a = proj_a.min(axis=-1), proj_a.max(axis=-1)
@@ -102,14 +118,15 @@ def handle_collisions(objects, n_vehicles: int, dt: float):
         return crashed, impact_x, impact_y
     ee, pp = np.nonzero(close)  # (K,) the candidate pairs, in (scene, pair) order
     a, b = first[pp], second[pp]
-    poly_a = polygons(x[ee, a], y[ee, a], objects.heading[ee, a], objects.length[ee, a], objects.width[ee, a])
-    poly_b = polygons(x[ee, b], y[ee, b], objects.heading[ee, b], objects.length[ee, b], objects.width[ee, b])
-
-    def displacement(idx):
-        v, h = objects.speed[ee, idx], objects.heading[ee, idx]
-        return np.stack([v * np.cos(h) * dt, v * np.sin(h) * dt], axis=-1)
-
-    intersecting, will, translation = sat_with_lookahead(poly_a, poly_b, displacement(a), displacement(b))
+    k = len(pp)
+    rows, who = np.concatenate([ee, ee]), np.concatenate([a, b])  # both members of every pair at once
+    heading, speed = objects.heading[rows, who], objects.speed[rows, who]
+    polys = polygons(x[rows, who], y[rows, who], heading, objects.length[rows, who], objects.width[rows, who])
+    normals = edge_normals(polys)
+    disp = np.empty((2 * k, 2))
+    disp[:, 0], disp[:, 1] = speed * np.cos(heading) * dt, speed * np.sin(heading) * dt
+    intersecting, will, translation = sat_with_lookahead(
+        polys[:k], polys[k:], disp[:k], disp[k:], np.concatenate([normals[:k], normals[k:]], axis=1))
     b_is_vehicle = b < n_vehicles
     hit = intersecting
     crashed[ee[hit], a[hit]] = True

@@ -36,6 +36,15 @@ class Simulator:
         self.obstacle_lane = obstacle_lanes(road)
         self._coords = None  # (x, y, s, r) of the positions the last frame ended with
         self._behaviour_of = None  # (style array, Behaviour)
+        self._kinds_of = None  # (is_cav, active, CAV mask, HV mask)
+
+    def _kinds(self, state: TrafficState) -> tuple[np.ndarray, np.ndarray]:
+        """(CAV, HV) masks of the active vehicles, cached while the arrays they come from are the same."""
+        cached = self._kinds_of
+        if cached is None or cached[0] is not state.is_cav or cached[1] is not state.active:
+            cached = (state.is_cav, state.active, state.is_cav & state.active, ~state.is_cav & state.active)
+            self._kinds_of = cached
+        return cached[2], cached[3]
 
     def _behaviour(self, state: TrafficState) -> Behaviour:
         cached = self._behaviour_of
@@ -54,8 +63,7 @@ class Simulator:
         coords = cached[2:] if cached is not None and cached[0] is state.x and cached[1] is state.y else None
         st = replace(state)  # fields are replaced, never written into: a shallow copy keeps the input intact
         beh = behaviour or self._behaviour(st)
-        cav = st.is_cav & st.active
-        hv = ~st.is_cav & st.active
+        cav, hv = self._kinds(st)
         live_hv = hv & ~st.crashed
         v = st.shape[1]
         if coords is None:  # (s, r) of every object on every lane; positions do not move until step 3
@@ -90,7 +98,7 @@ class Simulator:
             linear_steer = control.linear_steering_control(road, st.target_lane, st.x, st.y, st.heading, st.speed,
                                                            st.length, k_heading, k_lateral, target_coords)
             steer = np.where(beh.linear & hv, linear_steer, steer)
-        steer = np.where(hv, np.clip(steer, -control.MAX_STEERING_ANGLE, control.MAX_STEERING_ANGLE), steer)
+        steer = np.where(hv, control.clip(steer, -control.MAX_STEERING_ANGLE, control.MAX_STEERING_ANGLE), steer)
 
         acc = control.speed_control(st.target_speed, st.speed)
         if acceleration_override is not None:
@@ -111,11 +119,15 @@ class Simulator:
 
         # 3. step
         st.timer = np.where(hv, st.timer + self.dt, st.timer)
-        steer, acc = kinematics.clip_actions(steer, acc, st.speed, st.crashed)
+        if st.crashed.any() or np.abs(st.speed).max(initial=0.0) > kinematics.MAX_SPEED:
+            steer, acc = kinematics.clip_actions(steer, acc, st.speed, st.crashed)
         has_impact = ~np.isnan(st.impact_x)
+        pending = bool(has_impact.any())
         st.x, st.y, st.heading, st.speed = kinematics.bicycle_step(
-            st.x, st.y, st.heading, st.speed, st.length, steer, acc, self.dt, st.impact_x, st.impact_y)
-        st.crashed = st.crashed | (has_impact & st.active)
+            st.x, st.y, st.heading, st.speed, st.length, steer, acc, self.dt,
+            st.impact_x if pending else None, st.impact_y if pending else None)
+        if pending:
+            st.crashed = st.crashed | (has_impact & st.active)
         objects = Objects.gather(road, st, self.obstacle_lane)
         s, r = objects.s[:, :v], objects.r[:, :v]  # on_state_update: the closest lane, heading included
         distance = np.abs(r) + np.maximum(s - road.length, 0.0) + np.maximum(-s, 0.0) + np.abs(
