@@ -404,7 +404,7 @@ class Road:
         lane = np.asarray(lane)
         s = np.asarray(s, dtype=float)
         sine = self._sine[lane]
-        if not sine.any():  # straight lanes only: the constant heading (and no work for the sine)
+        if not (self._any_sine if lane is self._all_lanes else sine.any()):  # straight lanes: a constant heading
             return np.broadcast_to(self.heading[lane], np.broadcast_shapes(lane.shape, s.shape)).copy()
         slope = self.amplitude[lane] * self.pulsation[lane] * np.cos(self.pulsation[lane] * s + self.phase[lane])
         return np.where(sine, self.heading[lane] + np.arctan(slope), self.heading[lane])
@@ -418,7 +418,7 @@ class Road:
         else:
             s = ex * self._dx[lane] + ey * self._dy[lane]
             r = ex * self._nx[lane] + ey * self._ny[lane]
-        if self._any_sine and self._sine[lane].any():  # a straight lane has no sinusoidal offset
+        if self._any_sine and (lane is self._all_lanes or self._sine[lane].any()):  # straight: no sine offset
             r = r - self.amplitude[lane] * np.sin(self.pulsation[lane] * s + self.phase[lane])
         return s, r
 

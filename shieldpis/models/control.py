@@ -103,7 +103,21 @@ def speed_control(target_speed: np.ndarray, speed: np.ndarray) -> np.ndarray:
 
 def at_lane(values_all: np.ndarray, lane: np.ndarray) -> np.ndarray:
     """``values_all (..., L)`` (a coordinate on every lane) taken at ``lane (...)``."""
-    return np.take_along_axis(values_all, lane[..., None], axis=-1)[..., 0]
+    return values_all[_grid(lane.shape) + (lane,)]
+
+
+_GRIDS: dict = {}
+
+
+def _grid(shape: tuple[int, ...]) -> tuple[np.ndarray, ...]:
+    """Open index grids for ``shape`` (as ``np.ogrid``), cached: fancy indexing without take_along_axis."""
+    hit = _GRIDS.get(shape)
+    if hit is None:
+        hit = tuple(np.arange(n).reshape((1,) * k + (n,) + (1,) * (len(shape) - k - 1)) for k, n in enumerate(shape))
+        if len(_GRIDS) > 256:
+            _GRIDS.clear()
+        _GRIDS[shape] = hit
+    return hit
 
 
 def coordinates(road: Road, lane, x, y, coords_all=None):

@@ -93,11 +93,12 @@ class Simulator:
         target_coords = control.coordinates(road, st.target_lane, st.x, st.y, vehicle_coords)
         steer = control.steering_control(road, st.target_lane, st.x, st.y, st.heading, st.speed, st.length,
                                          target_coords)
-        if (beh.linear & hv).any():
+        linear_hv = beh.linear & hv
+        if linear_hv.any():
             k_heading, k_lateral = 1 / control.TAU_HEADING, 1 / control.TAU_HEADING * control.KP_LATERAL
             linear_steer = control.linear_steering_control(road, st.target_lane, st.x, st.y, st.heading, st.speed,
                                                            st.length, k_heading, k_lateral, target_coords)
-            steer = np.where(beh.linear & hv, linear_steer, steer)
+            steer = np.where(linear_hv, linear_steer, steer)
         steer = np.where(hv, control.clip(steer, -control.MAX_STEERING_ANGLE, control.MAX_STEERING_ANGLE), steer)
 
         acc = control.speed_control(st.target_speed, st.speed)
