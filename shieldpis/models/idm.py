@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from shieldpis.models.control import clip as control_clip
 from shieldpis.models.control import not_zero
 from shieldpis.models.neighbours import NONE, Objects
 from shieldpis.models.state import COMFORT_ACC_MAX, COMFORT_ACC_MIN, DISTANCE_WANTED
@@ -77,19 +78,23 @@ def acceleration(road: Road, objects: Objects, ego: np.ndarray, front: np.ndarra
     d = lane_distance(objects, ego, front, rows)
     v_front = _take(objects.speed, front, rows)
 
-    # IDM
-    v0_idm = np.clip(np.where(ego_is_vehicle, v0, 0.0), 0, road.speed_limit[lane])
-    free = COMFORT_ACC_MAX * (1 - np.power(np.maximum(v, 0) / np.abs(not_zero(v0_idm)), delta))
-    gap = desired_gap(v, heading, v_front, _take(objects.heading, front, rows), time_wanted)
-    interaction = COMFORT_ACC_MAX * np.power(gap / not_zero(d), 2)
-    idm = np.where(has_front, free - interaction, free)
-    idm = np.where(ego_is_vehicle, idm, 0.0)
-
-    # linear model: obstacles have no target speed (highway-env's getattr default is the speed itself)
-    vt = np.where(ego_is_vehicle, v0 - v, 0.0)
-    d_safe = DISTANCE_WANTED + np.maximum(v, 0) * time_wanted
-    dv = np.where(has_front, np.minimum(v_front - v, 0), 0.0)
-    dp = np.where(has_front, np.minimum(d - d_safe, 0), 0.0)
-    lin = theta[..., 0] * vt + theta[..., 1] * dv + theta[..., 2] * dp
-    lin = np.where(has_ego, lin, 0.0)
-    return np.where(linear, lin, idm)
+    any_linear = bool(linear.any())
+    all_linear = any_linear and bool(linear.all())
+    idm = lin = None
+    if not all_linear:  # IDM
+        v0_idm = control_clip(np.where(ego_is_vehicle, v0, 0.0), 0, road.speed_limit[lane])
+        free = COMFORT_ACC_MAX * (1 - np.power(np.maximum(v, 0) / np.abs(not_zero(v0_idm)), delta))
+        gap = desired_gap(v, heading, v_front, _take(objects.heading, front, rows), time_wanted)
+        interaction = COMFORT_ACC_MAX * np.power(gap / not_zero(d), 2)
+        idm = np.where(has_front, free - interaction, free)
+        idm = np.where(ego_is_vehicle, idm, 0.0)
+    if any_linear:  # linear model: obstacles have no target speed (highway-env's default is the speed itself)
+        vt = np.where(ego_is_vehicle, v0 - v, 0.0)
+        d_safe = DISTANCE_WANTED + np.maximum(v, 0) * time_wanted
+        dv = np.where(has_front, np.minimum(v_front - v, 0), 0.0)
+        dp = np.where(has_front, np.minimum(d - d_safe, 0), 0.0)
+        lin = theta[..., 0] * vt + theta[..., 1] * dv + theta[..., 2] * dp
+        lin = np.where(has_ego, lin, 0.0)
+    if idm is None:
+        return lin
+    return idm if lin is None else np.where(linear, lin, idm)

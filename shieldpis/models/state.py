@@ -70,6 +70,8 @@ class TrafficState:
         for k, sc in enumerate(scenes):
             if sc.road != road:
                 raise ValueError(f"scenes[{k}]: all scenes of a batch must share one road")
+        if all(sc is scenes[0] for sc in scenes):  # one scene, E times (a shield's candidates): views, no copies
+            return cls._repeated(scenes[0], len(scenes))
         e, v = len(scenes), max(sc.n_vehicles for sc in scenes)
         defaults = {"x": 0.0, "y": 0.0, "heading": 0.0, "speed": 0.0, "length": 5.0, "width": 2.0, "lane": 0,
                     "target_lane": 0, "target_speed": 0.0, "crashed": False, "timer": 0.0, "delta": 4.0,
@@ -95,6 +97,17 @@ class TrafficState:
     @classmethod
     def from_scene(cls, scene: Scene) -> TrafficState:
         return cls.from_scenes([scene])
+
+    @classmethod
+    def _repeated(cls, scene: Scene, e: int) -> TrafficState:
+        v = scene.n_vehicles
+        values = {name: getattr(scene, name) for name in ("x", "y", "heading", "speed", "length", "width", "lane",
+                                                           "target_lane", "target_speed", "crashed", "impact_x",
+                                                           "impact_y", "is_cav", "style")}
+        values["timer"] = np.where(scene.is_cav, 0.0, scene.lane_change_timer)
+        values["delta"] = np.where(scene.is_cav, 4.0, scene.delta)
+        values["active"] = np.ones(v, dtype=bool)
+        return cls(**{name: np.broadcast_to(arr, (e, v)) for name, arr in values.items()})  # read-only views
 
 
 @dataclass(frozen=True)

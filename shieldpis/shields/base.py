@@ -189,10 +189,12 @@ def pairwise_separation(scene: Scene, traj: Trajectories) -> tuple[np.ndarray, n
 
 
 def certify_trajectories(scene: Scene, traj: Trajectories, safety_distance: float,
-                         fallbacks: Mapping[str, str] | None = None) -> dict[str, Certificate]:
-    """The certificate of every CAV on final trajectories ``traj`` (see the module docstring)."""
+                         fallbacks: Mapping[str, str] | None = None, separation=None) -> dict[str, Certificate]:
+    """The certificate of every CAV on final trajectories ``traj`` (see the module docstring).
+
+    ``separation``: :func:`pairwise_separation` of exactly these trajectories, when already computed."""
     fallbacks = fallbacks or {}
-    sep, ids = pairwise_separation(scene, traj)
+    sep, ids = separation if separation is not None else pairwise_separation(scene, traj)
     margin = sep - safety_distance  # (C, V + O, T + 1)
     out = {}
     for c, i in enumerate(scene.cav_indices):
@@ -222,14 +224,14 @@ class Timer:
 
 def base_result(shield: str, scene: Scene, proposed: np.ndarray, final: np.ndarray, traj: Trajectories,
                 safety_distance: float, intent_model: str, prediction_model: str, horizon: int, timing_ms: float,
-                fallbacks=None, accelerations=None, extra=None) -> ShieldResult:
+                fallbacks=None, accelerations=None, extra=None, separation=None) -> ShieldResult:
     ids = scene.cav_ids
     return ShieldResult(
         shield=shield,
         actions={cid: int(a) for cid, a in zip(ids, final)},
         proposed={cid: int(a) for cid, a in zip(ids, proposed)},
         trajectories=traj,
-        certificates=certify_trajectories(scene, traj, safety_distance, fallbacks),
+        certificates=certify_trajectories(scene, traj, safety_distance, fallbacks, separation),
         obstacles=scene.road.obstacle_boxes,
         prediction_model=prediction_model,
         intent_model=intent_model,

@@ -35,9 +35,9 @@ class NoShield:
                 traj = Trajectories(scene.ids, np.stack([scene.x, scene.y, scene.heading, scene.speed], -1)[:, None],
                                     scene.crashed[:, None], scene.lane[:, None], scene.target_lane[:, None],
                                     1 / 15, "none")
-        result = base_result(self.name, scene, proposed, proposed, traj, 0.0, "repeat",
-                             traj.model, self.horizon, timer.ms)
-        certs = {cid: Certificate(False, c.min_margin if self.rollout else float("nan"), None, None,
-                                  "the none shield certifies nothing")
-                 for cid, c in result.certificates.items()}
-        return replace(result, certificates=certs)
+            result = base_result(self.name, scene, proposed, proposed, traj, 0.0, "repeat",
+                                 traj.model, self.horizon, 0.0)
+            certs = {cid: Certificate(False, c.min_margin if self.rollout else float("nan"), None, None,
+                                      "the none shield certifies nothing")
+                     for cid, c in result.certificates.items()}
+        return replace(result, certificates=certs, timing_ms=timer.ms)

@@ -30,6 +30,8 @@ Differences from the released code (upstream-code.md section 3) are listed in do
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from shieldpis.intent import DEFAULT_HORIZON, FRAMES_PER_DECISION, SIM_DT, available_actions
@@ -97,7 +99,7 @@ class SEMShield:
             headway_time)
         self.seed = int(seed)
         self.rng = np.random.default_rng(self.seed)
-        self._simulators: dict[int, Simulator] = {}
+        self._simulator: Simulator | None = None  # kept while scenes come on the same road
 
     # ------------------------------------------------------------------ priority
 
@@ -122,35 +124,39 @@ class SEMShield:
     def correct(self, scene: Scene, actions=None) -> ShieldResult:
         with Timer() as timer:
             proposed = cav_actions(scene, actions)
-            final, states, crashed, targets, fallbacks, order, n_rollouts = self._correct(scene, proposed)
+            final, states, crashed, targets, fallbacks, order, n_rollouts, separation = self._correct(scene, proposed)
             lanes = np.empty(crashed.shape, dtype=np.int64)  # highway-env's lane_index: the closest lane
             lanes[:, 0] = scene.lane
             lanes[:, 1:] = scene.road.closest_lane(states[:, 1:, :2], states[:, 1:, 2])
             traj = Trajectories(scene.ids, states, crashed, lanes, targets, self.dt, self.prediction_model)
-        return base_result(self.name, scene, proposed, final, traj, self.safety_distance, self.intent_model,
-                           self.prediction_model, self.horizon, timer.ms, fallbacks,
-                           extra={"priority_order": [scene.cav_ids[c] for c in order], "rollouts": n_rollouts,
-                                  "trace": [t.tolist() for t in getattr(self, "last_trace", [])]})
+            result = base_result(self.name, scene, proposed, final, traj, self.safety_distance, self.intent_model,
+                                 self.prediction_model, self.horizon, 0.0, fallbacks,
+                                 extra={"priority_order": [scene.cav_ids[c] for c in order], "rollouts": n_rollouts,
+                                        "trace": [t.tolist() for t in getattr(self, "last_trace", [])]},
+                                 separation=separation)
+        return replace(result, timing_ms=timer.ms)  # the certificate's own computation included
 
     def _rollouts(self, scene: Scene, sets: np.ndarray):
         sim = None
         if self.prediction_model == "idm-mobil":
-            sim = self._simulators.get(id(scene.road))
-            if sim is None or sim.road is not scene.road or sim.dt != self.dt or tuple(sim.grid) != tuple(
-                    scene.cav_target_speeds):
-                sim = Simulator(scene.road, scene.cav_target_speeds, self.dt)
-                self._simulators = {id(scene.road): sim}
+            sim = self._simulator
+            if sim is None or sim.dt != self.dt or tuple(sim.grid) != scene.cav_target_speeds or not (
+                    sim.road is scene.road or sim.road == scene.road):
+                sim = self._simulator = Simulator(scene.road, scene.cav_target_speeds, self.dt)
         return rollout_action_sets(scene, sets, self.prediction_model, self.horizon, self.intent_model,
                                    self.frames_per_decision, self.dt, sim)
 
-    def _conflicts(self, scene: Scene, states: np.ndarray, crashed: np.ndarray) -> np.ndarray:
-        """Per roll-out and CAV ``(E, C)``: in conflict anywhere over the horizon."""
+    def _conflicts(self, scene: Scene, states: np.ndarray, crashed: np.ndarray):
+        """Per roll-out and CAV ``(E, C)``: in conflict anywhere over the horizon; and each roll-out's
+        :func:`pairwise_separation` (kept for the certificate of the one that becomes final)."""
         out = np.empty((states.shape[0], scene.n_cavs), dtype=bool)
+        seps = []
         for e in range(states.shape[0]):
             traj = Trajectories(scene.ids, states[e], crashed[e], crashed[e], crashed[e], self.dt, "")
-            sep, _ = pairwise_separation(scene, traj)
-            out[e] = ((sep <= self.safety_distance).any(axis=(1, 2)) | crashed[e][scene.cav_indices].any(axis=1))
-        return out
+            sep = pairwise_separation(scene, traj)
+            seps.append(sep)
+            out[e] = ((sep[0] <= self.safety_distance).any(axis=(1, 2)) | crashed[e][scene.cav_indices].any(axis=1))
+        return out, seps
 
     def _correct(self, scene: Scene, proposed: np.ndarray):
         c_count = scene.n_cavs
@@ -161,20 +167,22 @@ class SEMShield:
         fallbacks: dict[str, str] = {}
         if c_count == 0:
             self.last_trace = []
-            return current, state, crash, target, fallbacks, [], n_rollouts
+            return current, state, crash, target, fallbacks, [], n_rollouts, None
         order = list(np.argsort(-self.priorities(scene), kind="stable"))
-        conflict = self._conflicts(scene, states, crashed)[0]
-        available = available_actions(scene)
+        conflicts, seps = self._conflicts(scene, states, crashed)
+        conflict, separation = conflicts[0], seps[0]
+        available = None
         decided: list[int] = []
         self.last_trace = []  # the actions after each CAV was decided, in priority order
         for c in order:
             if conflict[c]:
+                available = available_actions(scene) if available is None else available
                 cands = np.array([a for a in CANDIDATE_ORDER if available[c, a]], dtype=np.int64)
                 sets = np.repeat(current[None], len(cands), axis=0)
                 sets[:, c] = cands
                 b_states, b_crashed, b_targets = self._rollouts(scene, sets)
                 n_rollouts += len(cands)
-                b_conflict = self._conflicts(scene, b_states, b_crashed)
+                b_conflict, b_seps = self._conflicts(scene, b_states, b_crashed)
                 keep = [h for h in decided if not conflict[h]]
                 acceptable = ~b_conflict[:, c] & ~b_conflict[:, keep].any(axis=1)
                 margins = safety_margins(scene, c, cands, b_states, b_targets)
@@ -188,10 +196,10 @@ class SEMShield:
                     fallbacks[scene.cav_ids[c]] = f"{self.fallback}: {ACTIONS[cands[pick]]}"
                 current[c] = cands[pick]
                 state, crash, target = b_states[pick], b_crashed[pick], b_targets[pick]
-                conflict = b_conflict[pick]
+                conflict, separation = b_conflict[pick], b_seps[pick]
             decided.append(c)
             self.last_trace.append(current.copy())
-        return current, state, crash, target, fallbacks, order, n_rollouts
+        return current, state, crash, target, fallbacks, order, n_rollouts, separation
 
 
 # ---------------------------------------------------------------------------------- helpers
