@@ -149,7 +149,7 @@ def run_episodes(shield: str = "sem", episodes: int = 1000, seed: int = 0, mode:
     """Seeded episodes of the reference env with a random policy (uniform over each CAV's available
     actions), wrapped in ``shield``. Metrics:
 
-    - ``collision_rate_as_coded``: the released code's "collision rate" (upstream-code.md section 5): per
+    - ``collision_rate_as_coded``: the released code's "collision rate" (its evaluation code): per
       episode, the number of crashed road vehicles summed over steps divided by the steps; mean over episodes;
     - ``crash_episode_fraction``: the plain fraction of episodes in which a CAV crashed;
     - ``uncertified_step_fraction``: steps where some CAV was not certified;

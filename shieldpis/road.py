@@ -522,7 +522,7 @@ PAPER_SPEED_LIMIT = 30.0
 
 
 def paper_merge() -> Road:
-    """The MAPPO-PIS merge road (the paper's code, upstream-code.md 1.1).
+    """The MAPPO-PIS merge road (as the paper's code builds it).
 
     Main line ``a-b-c-d`` along y = 0 from x = 0 to 520; the ramp ``j-k`` at y = 10.5 for 0 <= x < 220, the
     converging sine ``k-b`` down to y = 4 at x = 320, the merge lane ``("b","c",1)`` at y = 4 for

@@ -1,7 +1,7 @@
 """A traffic scene as arrays: the vehicles (CAVs and HVs), the road, and the actions the CAVs propose.
 
 Scenes are what shields read and what the models roll out. They come from a file (``shieldpis.scene/1``,
-see DESIGN.md), a dict, or a running highway-env environment (:meth:`Scene.from_highway_env`), and go back
+see docs/formats.md), a dict, or a running highway-env environment (:meth:`Scene.from_highway_env`), and go back
 to JSON exactly: ``Scene.from_json(scene.to_json()) == scene``.
 
 Per-vehicle arrays, all of shape ``(V,)`` in the scene's vehicle order:

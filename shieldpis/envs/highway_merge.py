@@ -3,7 +3,7 @@
 A one-lane main line and an on-ramp that ends in a 100 m parallel merge lane, populated with connected
 automated vehicles (CAVs, controlled by the agents) and human-driven vehicles (HVs, highway-env's own
 IDM/MOBIL and Linear models). Geometry, spawn logic and reward follow the code the MAPPO-PIS paper builds on
-(``reference/upstream-code.md`` sections 1.1-1.11); the simulator is highway-env 1.12.1 (collisions, vehicle
+(the released code); the simulator is highway-env 1.12.1 (collisions, vehicle
 models and their default constants). Every place where the paper, the released code and highway-env 1.12.1
 differ is listed in ``docs/divergences.md``.
 
@@ -398,7 +398,7 @@ class PaperMergeEnv(MergeEnv):
 
     def _make_road(self) -> None:
         """
-        The released code's road (upstream-code.md 1.1), added lane by lane in this order:
+        The released code's road, added lane by lane in this order:
 
             ("a","b",0)  (0, 0)    -> (320, 0)    straight           [c, c]
             ("b","c",0)  (320, 0)  -> (420, 0)    straight           [c, s]
@@ -464,7 +464,7 @@ class PaperMergeEnv(MergeEnv):
 
     def _make_vehicles(self) -> None:
         """
-        Spawn CAVs and HVs (upstream-code.md 1.2), all randomness from ``self.np_random``:
+        Spawn CAVs and HVs, all randomness from ``self.np_random``:
 
         - counts from the mode (or the n_cavs / n_hvs overrides);
         - CAVs: n_cavs // 2 slots of the main line, the rest of the ramp, without replacement; HVs likewise

@@ -4,7 +4,7 @@ A shield is anything with ``correct(scene, actions) -> ShieldResult``. ``make_sh
 a registered one; ``register_shield(name)`` registers a class (config keyword arguments must be checked by
 its constructor, each error naming the key).
 
-The soundness property (DESIGN.md) that a certificate states, for a certified CAV i, at every sample k of
+The soundness property that a certificate states, for a certified CAV i, at every sample k of
 the horizon of the final joint trajectories: i's box, inflated by the shield's safety distance, overlaps no
 other vehicle's box and no obstacle (SAT separation > safety distance), and i is never crashed under the
 simulator's own collision rule (highway-env anticipates contact one step ahead). ``certified`` for the
@@ -91,7 +91,7 @@ class ShieldResult:
         return tuple(int(self.actions[cid]) for cid in order)
 
     def to_dict(self) -> dict:
-        """The ``shieldpis.result/1`` JSON object (DESIGN.md)."""
+        """The ``shieldpis.result/1`` JSON object."""
         d = {
             "schema": RESULT_SCHEMA,
             "shield": self.shield,

@@ -25,7 +25,7 @@ For every decision:
 4. **Certificate**: computed on the joint prediction of the final actions, which is the roll-out the last
    correction was chosen on, so a replacement is always verified.
 
-Differences from the released code (upstream-code.md section 3) are listed in docs/divergences.md.
+Differences from the paper and from its released code are listed in docs/divergences.md.
 """
 
 from __future__ import annotations
