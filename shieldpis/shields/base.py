@@ -6,7 +6,8 @@ its constructor, each error naming the key).
 
 The soundness property that a certificate states, for a certified CAV i, at every sample k of
 the horizon of the final joint trajectories: i's box, inflated by the shield's safety distance, overlaps no
-other vehicle's box and no obstacle (SAT separation > safety distance), and i is never crashed under the
+other vehicle's box and no obstacle (SAT separation > safety distance + TOUCH_TOL, 1e-9 m, so that no
+rounding of either kernel can turn a certified gap into contact), and i is never crashed under the
 simulator's own collision rule (highway-env anticipates contact one step ahead). ``certified`` for the
 scene holds only when every CAV is certified. :func:`certify_trajectories` computes exactly that from a set
 of trajectories; every shield's final certificate comes from it.
@@ -21,7 +22,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from shieldpis.geometry.sat import boxes_from_states, separation
+from shieldpis.geometry.sat import TOUCH_TOL, boxes_from_states, separation
 from shieldpis.predict import Trajectories
 from shieldpis.scene import Scene
 
@@ -200,12 +201,12 @@ def certify_trajectories(scene: Scene, traj: Trajectories, safety_distance: floa
     for c, i in enumerate(scene.cav_indices):
         cid = scene.ids[i]
         m = margin[c]
-        bad = (m <= 0).any(axis=0) | traj.crashed[i]  # (T + 1,) samples with a conflict
+        bad = (m <= TOUCH_TOL).any(axis=0) | traj.crashed[i]  # (T + 1,) samples with a conflict
         min_margin = float(m.min()) if m.size else float("inf")
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
             other = str(ids[int(np.argmin(m[:, k]))]) if m.shape[0] else ""
-            reason = ("crashed under the simulator's collision rule" if traj.crashed[i, k] and m[:, k].min() > 0
+            reason = ("crashed under the simulator's collision rule" if traj.crashed[i, k] and m[:, k].min() > TOUCH_TOL
                       else f"box within {safety_distance} m of {other}")
             out[cid] = Certificate(False, min_margin, (k, other), fallbacks.get(cid), reason)
         else:

@@ -34,6 +34,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from shieldpis.geometry.sat import TOUCH_TOL
 from shieldpis.intent import DEFAULT_HORIZON, FRAMES_PER_DECISION, SIM_DT, available_actions
 from shieldpis.models import Simulator
 from shieldpis.models.control import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER
@@ -155,7 +156,8 @@ class SEMShield:
             traj = Trajectories(scene.ids, states[e], crashed[e], crashed[e], crashed[e], self.dt, "")
             sep = pairwise_separation(scene, traj)
             seps.append(sep)
-            out[e] = ((sep[0] <= self.safety_distance).any(axis=(1, 2)) | crashed[e][scene.cav_indices].any(axis=1))
+            out[e] = ((sep[0] <= self.safety_distance + TOUCH_TOL).any(axis=(1, 2))
+                      | crashed[e][scene.cav_indices].any(axis=1))
         return out, seps
 
     def _correct(self, scene: Scene, proposed: np.ndarray):
