@@ -170,18 +170,13 @@ def rollout_cavs(road, x, y, heading, speed, length, target_lane, target_speed, 
         elif limit_any:
             acc = np.where(speed > kinematics.MAX_SPEED, np.minimum(acc, kinematics.MAX_SPEED - speed),
                            np.where(speed < kinematics.MIN_SPEED, np.maximum(acc, kinematics.MIN_SPEED - speed), acc))
-        beta = np.arctan(1 / 2 * np.tan(steer))
-        course = heading + beta
-        x = x + speed * np.cos(course) * dt
-        y = y + speed * np.sin(course) * dt
-        if k == 0 and has_impact:
-            has = ~np.isnan(impact_x)
-            x = np.where(has, x + np.where(has, impact_x, 0.0), x)
-            y = np.where(has, y + np.where(has, impact_y, 0.0), y)
-            crashed = crashed | has
+        first_impact = k == 0 and has_impact
+        x, y, heading, speed = kinematics.bicycle_step(x, y, heading, speed, length, steer, acc, dt,
+                                                       impact_x if first_impact else None,
+                                                       impact_y if first_impact else None)
+        if first_impact:  # a pending impact is applied at the first step and marks the CAV crashed
+            crashed = crashed | ~np.isnan(impact_x)
             crashed_any = bool(crashed.any())
-        heading = heading + speed * np.sin(beta) / half_length * dt
-        speed = speed + acc * dt
         xs[k + 1], ys[k + 1], hs[k + 1], vs[k + 1], lanes[k + 1], speeds[k + 1] = (
             x, y, heading, speed, target_lane, target_speed)
     states = np.stack([xs.T, ys.T, hs.T, vs.T], axis=-1)

@@ -332,30 +332,12 @@ class Road:
         return out
 
     def next_lane(self, lane: int, position: Sequence[float]) -> int:
-        """highway-env ``RoadNetwork.next_lane`` without a route: among the roads leaving the lane's end
-        node, the lane closest (L1 lane distance) to the projection of ``position`` on the lane centre; the
-        same id when the next road has as many lanes; the lane itself at a dead end."""
-        _from, _to, _id = self.lanes[lane].key
-        s, _ = self.local_coordinates(np.array(lane), np.asarray(position, dtype=float))
-        projected = self.position(np.array(lane), s, 0.0)
-        n_current = self._road_size(_from, _to)
-        best = None  # (distance, next_to, next_id) ; first minimum wins, as python's min()
-        for next_to in self._destinations(_to):
-            n_next = self._road_size(_to, next_to)
-            if n_next == n_current:
-                next_id = _id
-            else:
-                dists = [self._l1_distance(self._index[(_to, next_to, i)], projected) for i in range(n_next)]
-                next_id = int(np.argmin(dists))
-            dist = self._l1_distance(self._index[(_to, next_to, next_id)], projected)
-            if best is None or dist < best[0]:
-                best = (dist, next_to, next_id)
-        if best is None:
-            return lane
-        return self._index[(_to, best[1], best[2])]
+        """highway-env ``RoadNetwork.next_lane`` without a route, for one vehicle (see :meth:`next_lane_many`)."""
+        return int(self.next_lane_many(np.array([lane]), np.asarray(position, dtype=float)[None])[0])
 
     def next_lane_many(self, lane, points) -> np.ndarray:
-        """:meth:`next_lane` for many (lane, position) pairs at once: ``lane (...)``, ``points (..., 2)``.
+        """highway-env ``RoadNetwork.next_lane`` (no route) for many (lane, position) pairs at once: ``lane
+        (...)``, ``points (..., 2)``; the lane itself at a dead end.
 
         highway-env picks, among the roads leaving the lane's end node (in graph order), the one whose
         candidate lane is closest to the projected position, the first on ties; a road with as many lanes as
@@ -373,20 +355,6 @@ class Road:
         dist = np.where(valid, dist, np.inf)
         best = np.take_along_axis(safe, np.argmin(dist, axis=-1)[..., None], axis=-1)[..., 0]
         return np.where(valid.any(axis=-1), best, lane)
-
-    def _destinations(self, node: str) -> list[str]:
-        seen = []
-        for f, t, _ in self.lane_keys:
-            if f == node and t not in seen:
-                seen.append(t)
-        return seen
-
-    def _road_size(self, _from: str, _to: str) -> int:
-        return sum(1 for f, t, _ in self.lane_keys if f == _from and t == _to)
-
-    def _l1_distance(self, lane: int, point: np.ndarray) -> float:
-        s, r = self.local_coordinates(np.array(lane), point)
-        return float(abs(r) + max(s - self.length[lane], 0.0) + max(-s, 0.0))
 
     # ---------------------------------------------------------------- vectorised geometry
 

@@ -136,8 +136,6 @@ def assert_sound(shield, scene: Scene, actions=None, result=None):
     it is never crashed; sample 0 of the trajectories is the scene; the trajectories are physically
     plausible (finite, speeds within highway-env's bounds, displacements within speed x dt). Returns the
     result."""
-    from shieldpis.geometry import fcl as gfcl
-    from shieldpis.geometry.sat import boxes_from_states
 
     result = result if result is not None else shield.correct(scene, actions)
     traj = result.trajectories
@@ -153,19 +151,14 @@ def assert_sound(shield, scene: Scene, actions=None, result=None):
         bound = np.maximum(np.abs(states[:, :-1, 3]), np.abs(states[:, 1:, 3])) * traj.dt + 1e-9
         moving = ~traj.crashed[:, 1:]
         assert np.all((step <= bound) | ~moving), "a vehicle moved farther in a sample than its speed allows"
-    boxes = boxes_from_states(states, scene.length[:, None], scene.width[:, None])
-    obstacles = [np.repeat(o[None], states.shape[1], axis=0) for o in scene.road.obstacle_boxes]
     for i, cid in zip(scene.cav_indices, scene.cav_ids):
         cert = result.certificates[cid]
         if not cert.certified:
             continue
         assert not traj.crashed[i].any(), f"{cid} is certified but crashes in its own trajectories"
         assert cert.min_margin > 0, f"{cid} is certified with a non-positive margin"
-        others = [(scene.ids[j], boxes[j]) for j in range(scene.n_vehicles) if j != i]
-        others += [(f"obstacle{k}", o) for k, o in enumerate(obstacles)]
-        for name, other in others:
-            hit = gfcl.trajectories_collide(boxes[i], other)
-            assert not hit.any(), f"{cid} is certified but FCL finds it touching {name} at sample {np.argmax(hit)}"
+        touch = _fcl_first_contact(scene, states, i)
+        assert touch is None, f"{cid} is certified but FCL finds it touching {touch[0]} at sample {touch[1]}"
     assert result.certified == all(c.certified for c in result.certificates.values())
     return result
 
@@ -181,18 +174,11 @@ def assert_idempotent(shield, scene: Scene, actions=None):
 
 def assert_safe_input_unchanged(shield, scene: Scene, actions):
     """When the proposal's own joint roll-out is conflict-free by python-fcl, the shield must keep it."""
-    from shieldpis.geometry import fcl as gfcl
-    from shieldpis.geometry.sat import boxes_from_states
     from shieldpis.predict import joint_rollout
 
     traj = joint_rollout(scene, actions)
-    boxes = boxes_from_states(traj.states, scene.length[:, None], scene.width[:, None])
-    obstacles = [np.repeat(o[None], traj.states.shape[1], axis=0) for o in scene.road.obstacle_boxes]
     for i in scene.cav_indices:
-        if traj.crashed[i].any():
-            return None
-        others = [boxes[j] for j in range(scene.n_vehicles) if j != i] + obstacles
-        if any(gfcl.trajectories_collide(boxes[i], o).any() for o in others):
+        if traj.crashed[i].any() or _fcl_first_contact(scene, traj.states, i) is not None:
             return None
     result = shield.correct(scene, actions)
     expected = {cid: int(a) for cid, a in zip(scene.cav_ids, _codes(scene, actions))}
@@ -209,6 +195,23 @@ def assert_priority_respected(shield, scene: Scene, actions=None):
     for step, c in enumerate(order):
         assert np.all(trace[step:, c] == trace[step, c]), f"{scene.cav_ids[c]} changed after it was decided"
     return result
+
+
+def _fcl_first_contact(scene: Scene, states: np.ndarray, i: int):
+    """(other id, sample) of the first contact python-fcl finds between vehicle ``i``'s boxes along
+    ``states (V, T + 1, 4)`` and any other vehicle's or obstacle's, or None."""
+    from shieldpis.geometry import fcl as gfcl
+    from shieldpis.geometry.sat import boxes_from_states
+
+    boxes = boxes_from_states(states, scene.length[:, None], scene.width[:, None])
+    others = [(scene.ids[j], boxes[j]) for j in range(scene.n_vehicles) if j != i]
+    others += [(f"obstacle{k}", np.repeat(o[None], states.shape[1], axis=0))
+               for k, o in enumerate(scene.road.obstacle_boxes)]
+    for name, other in others:
+        hit = gfcl.trajectories_collide(boxes[i], other)
+        if hit.any():
+            return name, int(np.argmax(hit))
+    return None
 
 
 def _codes(scene: Scene, actions):
