@@ -1,0 +1,143 @@
+"""K-FAC: Kronecker-factored natural-gradient optimiser (Martens & Grosse 2015), as ACKTR uses it (Wu et al. 2017).
+
+For a linear layer s = W_bar a_bar (a_bar = [a, 1], the bias as an extra input column) the Fisher block of
+vec(W_bar) is approximated by the Kronecker product of two small factors,
+
+    F_l ~= A (x) G,    A = E[a_bar a_bar^T]  (in+1 x in+1),    G = E[g g^T]  (out x out),
+
+with g = dL/ds of the Fisher loss (per-sample: the batch-mean gradient times the batch size). Both factors
+are running averages (decay ``stat_decay``) of the statistics gathered while :meth:`KFAC.capture` is on.
+The preconditioned gradient of a layer with gradient matrix D (out x in+1) is, with A = Q_A diag(d_A) Q_A^T
+and G = Q_G diag(d_G) Q_G^T (eigendecompositions refreshed every ``Tf`` steps),
+
+    V = Q_G [ (Q_G^T D Q_A) / (d_G d_A^T + damping) ] Q_A^T   =  unvec((A (x) G + damping I)^-1 vec(D))
+
+(column-major vec), exactly the damped Kronecker inverse. Parameters outside linear layers (LayerNorm
+gains) keep their plain gradient. The step is then scaled so that the predicted KL stays below
+``kl_clip``:  nu = min(1, sqrt(kl_clip / (lr^2 sum_l <V_l, D_l>))), and applied by SGD with momentum.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+from torch import nn
+
+
+class KFAC(torch.optim.Optimizer):
+    """K-FAC over every ``nn.Linear`` of ``modules`` (other parameters: plain gradient).
+
+    Defaults are the ACKTR reference values: lr 0.25, momentum 0.9, stat_decay 0.99, kl_clip 0.001,
+    damping 1e-2, Ts 1 (statistics every step), Tf 10 (eigendecompositions every 10 steps)."""
+
+    def __init__(self, modules: list[nn.Module], lr: float = 0.25, momentum: float = 0.9, stat_decay: float = 0.99,
+                 kl_clip: float = 0.001, damping: float = 1e-2, Ts: int = 1, Tf: int = 10) -> None:
+        params = [p for m in modules for p in m.parameters()]
+        super().__init__(params, dict(lr=lr, momentum=momentum))
+        self.stat_decay, self.kl_clip, self.damping, self.Ts, self.Tf = stat_decay, kl_clip, damping, Ts, Tf
+        self.layers: list[nn.Linear] = [m for mod in modules for m in mod.modules() if isinstance(m, nn.Linear)]
+        self._capturing = False
+        self.steps = 0
+        self.A: dict[int, torch.Tensor] = {}
+        self.G: dict[int, torch.Tensor] = {}
+        self._eig: dict[int, tuple] = {}
+        for i, layer in enumerate(self.layers):
+            layer.register_forward_pre_hook(self._make_forward_hook(i))
+            layer.register_full_backward_hook(self._make_backward_hook(i))
+
+    # ------------------------------------------------------------------ statistics
+
+    @contextlib.contextmanager
+    def capture(self):
+        """Record A and G from the forward and backward passes run inside (the Fisher loss's)."""
+        self._capturing = True
+        try:
+            yield
+        finally:
+            self._capturing = False
+
+    @property
+    def capture_due(self) -> bool:
+        """Whether this step gathers statistics (every ``Ts`` steps)."""
+        return self.steps % self.Ts == 0
+
+    def _running(self, store: dict, i: int, value: torch.Tensor) -> None:
+        if i not in store:
+            store[i] = value.clone()
+        else:
+            store[i].mul_(self.stat_decay).add_(value, alpha=1 - self.stat_decay)
+
+    def _make_forward_hook(self, i: int):
+        def hook(module, inputs):
+            if not self._capturing:
+                return
+            a = inputs[0].detach().reshape(-1, module.in_features)
+            a = torch.cat([a, torch.ones(a.shape[0], 1, dtype=a.dtype)], dim=1)
+            self._running(self.A, i, a.T @ a / a.shape[0])
+        return hook
+
+    def _make_backward_hook(self, i: int):
+        def hook(module, grad_input, grad_output):
+            if not self._capturing:
+                return
+            g = grad_output[0].detach().reshape(-1, module.out_features)
+            g = g * g.shape[0]  # per-sample gradients of a batch-mean loss
+            self._running(self.G, i, g.T @ g / g.shape[0])
+        return hook
+
+    # ------------------------------------------------------------------ step
+
+    def precondition(self, i: int, grad: torch.Tensor) -> torch.Tensor:
+        """(A (x) G + damping I)^-1 applied to layer i's gradient matrix ``grad (out, in + 1)``."""
+        if i not in self._eig or self.steps % self.Tf == 0:
+            d_a, q_a = torch.linalg.eigh(self.A[i].double())
+            d_g, q_g = torch.linalg.eigh(self.G[i].double())
+            self._eig[i] = (d_a.clamp(min=0), q_a, d_g.clamp(min=0), q_g)
+        d_a, q_a, d_g, q_g = self._eig[i]
+        v = q_g.T @ grad.double() @ q_a
+        v = v / (d_g[:, None] * d_a[None, :] + self.damping)
+        return (q_g @ v @ q_a.T).to(grad.dtype)
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        lr = self.param_groups[0]["lr"]
+        updates: dict[torch.Tensor, torch.Tensor] = {}
+        for i, layer in enumerate(self.layers):
+            if layer.weight.grad is None or i not in self.A:
+                continue
+            grad = torch.cat([layer.weight.grad, layer.bias.grad[:, None]], dim=1)
+            nat = self.precondition(i, grad)
+            updates[layer.weight], updates[layer.bias] = nat[:, :-1], nat[:, -1]
+        params = [p for g in self.param_groups for p in g["params"] if p.grad is not None]
+        for p in params:
+            updates.setdefault(p, p.grad)
+        vg = sum(float((updates[p] * p.grad).sum()) for p in params) * lr * lr
+        nu = min(1.0, (self.kl_clip / vg) ** 0.5) if vg > 0 else 1.0
+        for group in self.param_groups:
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                d = updates[p] * nu
+                state = self.state[p]
+                buf = state.get("momentum_buffer")
+                if buf is None:
+                    buf = state["momentum_buffer"] = d.clone()
+                else:
+                    buf.mul_(group["momentum"]).add_(d)
+                p.add_(buf, alpha=-group["lr"])
+        self.steps += 1
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def state_dict(self) -> dict:
+        d = super().state_dict()
+        d["kfac"] = {"steps": self.steps, "A": dict(self.A), "G": dict(self.G), "eig": dict(self._eig)}
+        return d
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        state_dict = dict(state_dict)
+        k = state_dict.pop("kfac")
+        super().load_state_dict(state_dict)
+        self.steps = k["steps"]
+        self.A, self.G, self._eig = dict(k["A"]), dict(k["G"]), dict(k["eig"])
