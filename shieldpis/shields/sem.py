@@ -22,7 +22,13 @@ For every decision:
    action that brakes hardest, i.e. gives the lowest speed set-point: SLOWER unless at the lowest target
    speed) or ``max-margin`` (the paper's argmax
    over all available actions); the CAV is then uncertified and says which fallback was applied.
-4. **Certificate**: computed on the joint prediction of the final actions, which is the roll-out the last
+4. **Repair**: a CAV still in conflict after the pass (it was judged against lower-priority proposals that
+   were corrected after it) tries its other available actions once more, in priority order, on the joint
+   prediction of the final actions; it takes the one of largest margin that leaves it conflict-free and
+   keeps every conflict-free CAV so (``extra["repaired"]`` lists them). So an uncertified CAV had no available
+   action that would certify it with the other CAVs' final actions fixed, without costing another CAV its
+   certificate.
+5. **Certificate**: computed on the joint prediction of the final actions, which is the roll-out the last
    correction was chosen on, so a replacement is always verified.
 
 Differences from the paper and from its released code are listed in docs/divergences.md.
@@ -133,7 +139,8 @@ class SEMShield:
             result = base_result(self.name, scene, proposed, final, traj, self.safety_distance, self.intent_model,
                                  self.prediction_model, self.horizon, 0.0, fallbacks,
                                  extra={"priority_order": [scene.cav_ids[c] for c in order], "rollouts": n_rollouts,
-                                        "trace": [t.tolist() for t in getattr(self, "last_trace", [])]},
+                                        "trace": [t.tolist() for t in getattr(self, "last_trace", [])],
+                                        "repaired": list(getattr(self, "last_repaired", []))},
                                  separation=separation)
         return replace(result, timing_ms=timer.ms)  # the certificate's own computation included
 
@@ -160,6 +167,13 @@ class SEMShield:
                       | crashed[e][scene.cav_indices].any(axis=1))
         return out, seps
 
+    def _margins(self, scene: Scene, c: int, cands: np.ndarray, states: np.ndarray, targets: np.ndarray,
+                 checks: list) -> np.ndarray:
+        """The replacement criterion of CAV ``c`` for each candidate roll-out ``(K,)`` (larger is better):
+        the paper's margin, :func:`safety_margins`. ``checks``: what :meth:`_conflicts` returned for these
+        roll-outs. A hook for shields built on the SEM's procedure."""
+        return safety_margins(scene, c, cands, states, targets)
+
     def _correct(self, scene: Scene, proposed: np.ndarray):
         c_count = scene.n_cavs
         current = proposed.copy()
@@ -167,6 +181,7 @@ class SEMShield:
         state, crash, target = states[0], crashed[0], targets[0]
         n_rollouts = 1
         fallbacks: dict[str, str] = {}
+        self.last_repaired = []
         if c_count == 0:
             self.last_trace = []
             return current, state, crash, target, fallbacks, [], n_rollouts, None
@@ -187,7 +202,7 @@ class SEMShield:
                 b_conflict, b_seps = self._conflicts(scene, b_states, b_crashed)
                 keep = [h for h in decided if not conflict[h]]
                 acceptable = ~b_conflict[:, c] & ~b_conflict[:, keep].any(axis=1)
-                margins = safety_margins(scene, c, cands, b_states, b_targets)
+                margins = self._margins(scene, c, cands, b_states, b_targets, b_seps)
                 if acceptable.any():
                     pick = int(np.flatnonzero(acceptable)[np.argmax(margins[acceptable])])
                 else:
@@ -201,6 +216,29 @@ class SEMShield:
                 conflict, separation = b_conflict[pick], b_seps[pick]
             decided.append(c)
             self.last_trace.append(current.copy())
+        self.last_repaired = []
+        if conflict.any():  # a repair pass on the final joint roll-out, in priority order
+            available = available_actions(scene) if available is None else available
+            for c in order:
+                if not conflict[c]:
+                    continue
+                cands = np.array([a for a in CANDIDATE_ORDER if available[c, a] and a != current[c]], dtype=np.int64)
+                if not len(cands):
+                    continue
+                sets = np.repeat(current[None], len(cands), axis=0)
+                sets[:, c] = cands
+                b_states, b_crashed, b_targets = self._rollouts(scene, sets)
+                n_rollouts += len(cands)
+                b_conflict, b_seps = self._conflicts(scene, b_states, b_crashed)
+                acceptable = ~b_conflict[:, c] & ~b_conflict[:, ~conflict].any(axis=1)
+                if acceptable.any():
+                    margins = self._margins(scene, c, cands, b_states, b_targets, b_seps)
+                    pick = int(np.flatnonzero(acceptable)[np.argmax(margins[acceptable])])
+                    current[c] = cands[pick]
+                    state, crash, target = b_states[pick], b_crashed[pick], b_targets[pick]
+                    conflict, separation = b_conflict[pick], b_seps[pick]
+                    fallbacks.pop(scene.cav_ids[c], None)
+                    self.last_repaired.append(scene.cav_ids[c])
         return current, state, crash, target, fallbacks, order, n_rollouts, separation
 
 
