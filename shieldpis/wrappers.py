@@ -3,10 +3,13 @@
     env = ShieldWrapper(gym.make("shieldpis/Merge-v0", config={"mode": "hard"}), make_shield("sem"))
     obs, info = env.reset(seed=0)
     obs, reward, terminated, truncated, info = env.step(policy(obs))   # the shield corrects the actions
-    info["shield"]  # proposed / executed actions, intervened, certified, margins, time
+    info["shield"]  # proposed / executed actions, intervened, certified, margins, overrides, time
 
 At every step the wrapper reads the env's state as a :class:`~shieldpis.scene.Scene`, asks the shield to
-correct the proposed actions, steps the env with the corrected ones and reports what it did. Single-agent
+correct the proposed actions, steps the env with the corrected ones (and, for a shield that returns
+acceleration overrides such as ``qp``, applies the first ``frames_per_decision`` values of each CAV's
+override in place of its speed controller for this step; :mod:`shieldpis.envs.overrides`) and reports what
+it did. Single-agent
 envs (``merge-v0``, ``highway-v0``: one ``DiscreteMetaAction``) take and pass an int; multi-agent envs
 (``MultiAgentAction`` of ``DiscreteMetaAction``, our reference env) a tuple, one action per controlled
 vehicle, in ``env.controlled_vehicles`` order (the scene's ``cav<k>`` is controlled vehicle k).
@@ -86,7 +89,9 @@ class ShieldWrapper(gym.Wrapper):
         result = self.shield.correct(scene, dict(zip(ids, proposed)))
         executed = [int(result.actions[cid]) for cid in ids]
         self.last_result = result
-        obs, reward, terminated, truncated, info = self.env.step(tuple(executed) if multi else executed[0])
+        overrides = self._overrides(result, ids)
+        step_action = tuple(executed) if multi else executed[0]
+        obs, reward, terminated, truncated, info = self._step_with(step_action, overrides)
         info = dict(info)
         info["shield"] = {
             "name": getattr(self.shield, "name", type(self.shield).__name__),
@@ -97,9 +102,38 @@ class ShieldWrapper(gym.Wrapper):
             "all_certified": result.certified,
             "min_margins": tuple(result.certificates[cid].min_margin for cid in ids),
             "fallbacks": tuple(result.certificates[cid].fallback for cid in ids),
+            "accelerations": tuple(None if k not in overrides else tuple(float(a) for a in overrides[k])
+                                   for k in range(len(ids))),
             "time_ms": result.timing_ms,
         }
         return obs, reward, terminated, truncated, info
+
+    def _overrides(self, result, ids) -> dict[int, list[float]]:
+        """The shield's acceleration overrides for this step: controlled-vehicle index -> the first
+        ``frames_per_decision`` values of ``result.accelerations`` (one per simulation frame)."""
+        from shieldpis.envs.overrides import frames_per_decision
+
+        if not result.accelerations:
+            return {}
+        frames = frames_per_decision(self.env.unwrapped)
+        return {k: list(result.accelerations[cid][:frames]) for k, cid in enumerate(ids)
+                if cid in result.accelerations}
+
+    def _step_with(self, action, overrides: dict[int, list[float]]):
+        """``env.step(action)`` with the acceleration overrides applied for this step: through the env's own
+        ``set_acceleration_overrides`` (our reference env), else by hooking the controlled vehicles of any
+        highway-env env (:func:`shieldpis.envs.overrides.acceleration_overrides`)."""
+        from shieldpis.envs.overrides import acceleration_overrides
+
+        base = self.env.unwrapped
+        if not overrides:
+            return self.env.step(action)
+        if hasattr(base, "set_acceleration_overrides"):
+            base.set_acceleration_overrides(overrides)
+            return self.env.step(action)
+        vehicles = base.controlled_vehicles
+        with acceleration_overrides(base, {vehicles[k]: values for k, values in overrides.items()}):
+            return self.env.step(action)
 
     def correct(self, action) -> Sequence[int] | int:
         """What the shield would execute for ``action`` in the current state, without stepping."""

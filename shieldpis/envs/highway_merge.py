@@ -16,6 +16,7 @@ differ is listed in ``docs/divergences.md``.
 from __future__ import annotations
 
 import numbers
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -32,6 +33,8 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import AggressiveVehicle, DefensiveVehicle, IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Obstacle
+
+from shieldpis.envs.overrides import acceleration_overrides, check_override_values, frames_per_decision
 
 LaneIndex = tuple[str, str, int]
 
@@ -363,13 +366,45 @@ class PaperMergeEnv(MergeEnv):
         self._check_count("n_cavs", overrides.get("n_cavs"), 1, self.MAX_CAVS, "options")
         self._check_count("n_hvs", overrides.get("n_hvs"), 0, self.MAX_HVS, "options")
         self._episode_counts = {k: int(v) for k, v in overrides.items() if v is not None}
+        self._acceleration_overrides = None
         return super().reset(seed=seed, options=options)
 
     def step(self, action):
-        """Advance one decision (``simulation_frequency / policy_frequency`` simulation frames)."""
+        """Advance one decision (``simulation_frequency / policy_frequency`` simulation frames), with the
+        acceleration overrides set by :meth:`set_acceleration_overrides` for this step, if any."""
         action = self._as_action_tuple(action)
         self._decisions += 1
-        return super().step(action)
+        pending = getattr(self, "_acceleration_overrides", None)
+        self._acceleration_overrides = None
+        if not pending:
+            return super().step(action)
+        with acceleration_overrides(self, pending):
+            return super().step(action)
+
+    def set_acceleration_overrides(self, overrides: Mapping[int | str, Sequence[float]] | None) -> None:
+        """
+        Override CAV accelerations for the next ``step`` only (None or {} clears).
+
+        :param overrides: controlled-vehicle index ``k`` (or the scene id ``"cav<k>"``) -> one longitudinal
+            acceleration [m/s2] per simulation frame of the step (``simulation_frequency //
+            policy_frequency`` values). For that step the CAV's acceleration at frame j is the j-th value
+            instead of its speed controller's; its steering stays with its lateral controller, and
+            highway-env's ``clip_actions`` still applies (a crashed vehicle brakes with a = -v). These are
+            the semantics of ``ShieldResult.accelerations`` in the joint roll-out
+            (:mod:`shieldpis.envs.overrides`).
+        """
+        if not overrides:
+            self._acceleration_overrides = None
+            return
+        frames = frames_per_decision(self)
+        cavs = self.controlled_vehicles
+        out = {}
+        for key, values in overrides.items():
+            k = int(key[3:]) if isinstance(key, str) and key.startswith("cav") and key[3:].isdigit() else key
+            if not _is_int(k) or not 0 <= k < len(cavs):
+                raise ValueError(f"accelerations[{key!r}]: not a controlled vehicle (0-{len(cavs) - 1} or 'cav<k>')")
+            out[cavs[k]] = check_override_values(values, frames, f"accelerations[{key!r}]")
+        self._acceleration_overrides = out
 
     def _as_action_tuple(self, action) -> tuple[int, ...]:
         if np.isscalar(action):

@@ -1,0 +1,470 @@
+"""The minimal-deviation QP shield (``make_shield("qp")``): for every CAV in conflict, the longitudinal
+acceleration profile over the horizon closest to the one its proposed action would produce, subject to
+gap, speed and acceleration constraints; solved with OSQP, re-verified on the joint roll-out.
+
+The QP of one CAV (all quantities along its own path; N = horizon x frames sample intervals of dt seconds):
+
+    variables     a_0 .. a_{N-1}                                     acceleration per interval [m/s2]
+    objective     min 1/2 sum_k (a_k - a_ref,k)^2                    a_ref: the proposed action's profile
+    dynamics      v_{k+1} = v_k + a_k dt,  v_0 the CAV's speed        (double integrator along the path)
+                  ds_{k+1} = ds_k + (v_k - v_lin,k) dt,  ds_0 = 0    ds: shift along the path from the
+                                                                     linearisation trajectory (v_lin, p_lin)
+    bounds        A_MIN <= a_k <= A_MAX,  v_lo <= v_k <= v_hi        (k = 1 .. N for v)
+    leaders       g_k = lon_ok - ext_ok - ds_k >= HARD_GAP                            (no contact)
+                  g_k - d_0 - T_h v_k >= -rho^(k - k_o) [d_0 + T_h v_lin,k_o - g_lin,k_o]_+  (headway)
+    followers     g_k = -lon_ok - ext_ok + ds_k >= HARD_GAP
+                  g_k - d_0 - T_h v_o,k >= -rho^(k - k_o) [d_0 + T_h v_o,k_o - g_lin,k_o]_+
+
+For every other vehicle and every obstacle o, and every sample k = 1 .. N: ``lon_ok`` / ``lat_ok`` is o's
+centre relative to the CAV's linearisation position, along / across its heading there; ``ext_ok`` the
+sum of the two boxes' half extents along the heading. o constrains sample k when it is in the CAV's
+corridor there, |lat_ok| < w/2 + (o's half extent across the heading) + LATERAL_MARGIN; its first such
+sample is k_o, and o is a leader when lon_{o,k_o} > 0 (ahead), else a follower. That covers the leader on
+the CAV's lane, the leader and follower on the target lane of a lane change (they enter the corridor as
+the CAV moves across), and the obstacle at the end of the merge lane (a leader of speed 0). A follower
+already in the corridor at sample 0 (the vehicle behind on the CAV's own lane) is its own follower's
+business (it brakes for the CAV) and is not constrained. The headway part lets a deficit that already
+exists at k_o close at rate rho = 1 - RECOVERY per sample; the no-contact part is hard. The
+constraints are linear in a, so this is a QP with N variables and 4 N rows: v (N), a (N), ds (N) with the
+tightest leader and follower bound of each sample, ds + T_h v (N). Its matrices depend only on (N, dt,
+T_h) and are built once; each call updates q, l and u and warm-starts OSQP.
+
+The procedure, in the SEM's priority order (:meth:`SEMShield.priorities`), on the joint roll-out of the
+current actions and overrides (the CAVs of higher priority with their decided profiles):
+
+1. a CAV conflict-free on the current joint roll-out (SAT, safety distance, the simulator's crash rule)
+   keeps its proposal, untouched;
+2. a CAV in conflict gets the QP, linearised about its current trajectory, the others' trajectories being
+   the current joint roll-out's (the CAVs decided before it: their exact trajectories under their new
+   profiles); a lane change whose QP has no solution is dropped (IDLE) and the QP solved again;
+3. the joint roll-out of all actions and profiles is the new current one; the passes repeat while a CAV
+   is in conflict (up to ``max_passes``);
+4. the certificate is computed on the final joint roll-out (:func:`certify_trajectories`, the exact SAT
+   check). When it does not certify every CAV, or OSQP reported anything but ``solved`` for a CAV whose
+   action could not be dropped, the result is the SEM's (run on the same scene and proposal) and says so:
+   ``extra["fallback"] = "sem"``, ``extra["fallback_reason"]``, and each certificate's ``fallback``
+   starts with ``sem``. Infeasibility is reported, never absorbed by a slack variable.
+
+The profile is applied as a continuous acceleration override (``ShieldResult.accelerations``: one value per
+sample interval, replacing the CAV's speed controller; steering stays with its lateral controller), which
+both envs accept for the next decision step (:mod:`shieldpis.envs.overrides`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from shieldpis.geometry.sat import TOUCH_TOL
+from shieldpis.intent import DEFAULT_HORIZON, FRAMES_PER_DECISION, SIM_DT, action_schedule, rollout_cavs
+from shieldpis.models import Simulator, TrafficState
+from shieldpis.models.control import IDLE, LANE_LEFT, LANE_RIGHT
+from shieldpis.predict import Trajectories, cav_actions, joint_rollout_state
+from shieldpis.scene import ACTIONS, Scene
+from shieldpis.shields.base import (
+    ShieldResult,
+    Timer,
+    base_result,
+    check_common_config,
+    pairwise_separation,
+    register_shield,
+)
+from shieldpis.shields.sem import SEMShield
+
+A_MIN = -9.0  # [m/s2] hardest braking the QP may plan (about 0.9 g)
+A_MAX = 6.0  # [m/s2] strongest acceleration the QP may plan (highway-env IDM's ACC_MAX)
+STANDSTILL_DISTANCE = 2.0  # [m] d_0, bumper-to-bumper gap kept at standstill
+TIME_HEADWAY = 1.0  # [s] T_h
+HARD_GAP = 0.5  # [m] bumper gap the plan never goes below (room for the double integrator's model error)
+LATERAL_MARGIN = 0.5  # [m] added to the half widths when deciding who is in the CAV's corridor
+MOVING_SPEED = 1.0  # [m/s] a leader slower than this gets the stopping row instead of the headway rows
+RECOVERY = 0.01  # [1/sample] rate at which an existing headway deficit must close (0.15 / s at 15 Hz)
+OSQP_SETTINGS = {"eps_abs": 1e-8, "eps_rel": 1e-8, "max_iter": 20000, "polish": False, "verbose": False}
+
+
+# ---------------------------------------------------------------------------------------- one CAV's QP
+
+
+@dataclass(frozen=True)
+class QPInstance:
+    """One CAV's QP (see the module docstring), in the quantities of its statement.
+
+    ``a_ref (N,)`` [m/s2]: the proposed action's profile; ``v_lin (N + 1,)`` [m/s]: speeds of the
+    linearisation trajectory (v_lin,0 = v_0); for samples k = 1 .. N: ``lead_room (N,)`` [m]: upper bound
+    of ds_k (+inf: none); ``lead_headway_room (N,)`` [m]: upper bound of ds_k + T_h v_k;
+    ``follow_room (N,)`` [m]: lower bound of ds_k (-inf: none); ``stop_room`` [m]: upper bound of
+    ds_N + T_s v_N (the terminal stopping row, +inf: none). ``dt`` [s], ``time_headway`` T_h [s],
+    ``stop_headway`` T_s [s], acceleration bounds [m/s2] and speed bounds [m/s]."""
+
+    a_ref: np.ndarray
+    v_lin: np.ndarray
+    lead_room: np.ndarray
+    lead_headway_room: np.ndarray
+    follow_room: np.ndarray
+    stop_room: float
+    dt: float
+    time_headway: float
+    stop_headway: float
+    a_bounds: tuple[float, float]
+    v_bounds: tuple[float, float]
+
+    @property
+    def n(self) -> int:
+        return self.a_ref.shape[0]
+
+    @property
+    def a_lin(self) -> np.ndarray:
+        return np.diff(self.v_lin) / self.dt
+
+
+def _matrices(n: int, dt: float, time_headway: float, stop_headway: float) -> list[np.ndarray]:
+    """The condensed constraint blocks (4 N + 1 rows, N columns): v_k - v_0 (N), a (N), ds_k about a_lin = 0
+    (N), ds_k + T_h (v_k - v_0) (N), and ds_N + T_s (v_N - v_0) (1). With a_lin = 0, v_k - v_0 =
+    dt sum_{j < k} a_j and ds_k = dt^2 sum_{i < k - 1} (k - 1 - i) a_i."""
+    lower = np.tril(np.ones((n, n)))  # row k - 1: sum_{j < k} a_j
+    k = np.arange(1, n + 1)[:, None]
+    i = np.arange(n)[None, :]
+    shift = np.where(i < k - 1, (k - 1 - i) * dt * dt, 0.0)
+    return [dt * lower, np.eye(n), shift, shift + time_headway * dt * lower,
+            shift[-1:] + stop_headway * dt * lower[-1:]]
+
+
+class OSQPSolver:
+    """OSQP on the condensed QP, set up once per (N, dt, T_h, T_s); each :meth:`solve` updates q, l, u and
+    warm starts from the reference profile (clipped to the bounds), keeping the previous dual."""
+
+    def __init__(self, n: int, dt: float, time_headway: float, stop_headway: float,
+                 settings: dict | None = None) -> None:
+        import osqp
+        from scipy import sparse
+
+        self.key = (n, float(dt), float(time_headway), float(stop_headway))
+        blocks = _matrices(n, dt, time_headway, stop_headway)
+        self.shift = blocks[2]
+        a = sparse.csc_matrix(np.vstack(blocks))
+        self.prob = osqp.OSQP()
+        # setup gets a copy: osqp 1.1.3's update(Ax=) writes into the matrix it was set up with
+        self.prob.setup(sparse.triu(sparse.eye(n), format="csc"), np.zeros(n), a.copy(),
+                        np.full(4 * n + 1, -np.inf), np.full(4 * n + 1, np.inf), **(settings or OSQP_SETTINGS))
+        self.n = n
+
+    def bounds(self, inst: QPInstance) -> tuple[np.ndarray, np.ndarray]:
+        """(l, u) of the 4 N + 1 rows of :func:`_matrices` for ``inst``."""
+        n, v0, th, ts = self.n, inst.v_lin[0], inst.time_headway, inst.stop_headway
+        shift_lin = self.shift @ inst.a_lin  # the rows' ds is about a = 0, the instance's about a_lin
+        lo = np.concatenate([np.full(n, inst.v_bounds[0] - v0), np.full(n, inst.a_bounds[0]),
+                             inst.follow_room + shift_lin, np.full(n + 1, -np.inf)])
+        hi = np.concatenate([np.full(n, inst.v_bounds[1] - v0), np.full(n, inst.a_bounds[1]),
+                             inst.lead_room + shift_lin, inst.lead_headway_room + shift_lin - th * v0,
+                             [inst.stop_room + shift_lin[-1] - ts * v0]])
+        return lo, hi
+
+    def solve(self, inst: QPInstance) -> tuple[str, np.ndarray | None, int]:
+        """(OSQP status, solution or None, iterations). Crossing bounds (some l > u) are reported as
+        ``primal infeasible`` without calling OSQP, which refuses them."""
+        if (inst.n, inst.dt, inst.time_headway, inst.stop_headway) != self.key:
+            raise ValueError("instance: its (N, dt, T_h, T_s) differ from the solver's")
+        lo, hi = self.bounds(inst)
+        if np.any(lo > hi):
+            return "primal infeasible", None, 0
+        self.prob.update(q=-inst.a_ref, l=lo, u=hi)
+        self.prob.warm_start(x=np.clip(inst.a_ref, *inst.a_bounds))
+        res = self.prob.solve(raise_error=False)
+        status = res.info.status
+        return status, (np.array(res.x) if status == "solved" else None), int(res.info.iter)
+
+
+def solve_cvxpy(inst: QPInstance, solver: str = "CLARABEL") -> tuple[str, np.ndarray | None]:
+    """The same QP stated in cvxpy, the state trajectories as variables and the dynamics as equalities
+    (the reference the OSQP path is tested against). Returns (cvxpy status, a or None)."""
+    import cvxpy as cp
+
+    n, dt, th = inst.n, inst.dt, inst.time_headway
+    a = cp.Variable(n)  # [m/s2]
+    v = cp.Variable(n + 1)  # [m/s]
+    ds = cp.Variable(n + 1)  # [m] shift along the path from the linearisation trajectory
+    cons = [v[0] == inst.v_lin[0], ds[0] == 0,
+            v[1:] == v[:-1] + dt * a,
+            ds[1:] == ds[:-1] + dt * (v[:-1] - inst.v_lin[:-1]),
+            a >= inst.a_bounds[0], a <= inst.a_bounds[1],
+            v[1:] >= inst.v_bounds[0], v[1:] <= inst.v_bounds[1]]
+    for room, expr, upper in ((inst.lead_room, ds[1:], True), (inst.lead_headway_room, ds[1:] + th * v[1:], True),
+                              (inst.follow_room, ds[1:], False)):
+        finite = np.flatnonzero(np.isfinite(room))
+        if finite.size:
+            cons.append(expr[finite] <= room[finite] if upper else expr[finite] >= room[finite])
+    if np.isfinite(inst.stop_room):
+        cons.append(ds[n] + inst.stop_headway * v[n] <= inst.stop_room)
+    prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(a - inst.a_ref)), cons)
+    prob.solve(solver=solver)
+    return prob.status, (np.array(a.value) if prob.status == cp.OPTIMAL else None)
+
+
+def build_instance(scene: Scene, i: int, lin_states: np.ndarray, a_ref: np.ndarray, others: np.ndarray,
+                   other_size: np.ndarray, dt: float, time_headway: float = TIME_HEADWAY,
+                   standstill: float = STANDSTILL_DISTANCE, hard_gap: float = HARD_GAP,
+                   lateral_margin: float = LATERAL_MARGIN, recovery: float = RECOVERY,
+                   a_bounds=(A_MIN, A_MAX)) -> QPInstance:
+    """The QP of vehicle ``i`` of ``scene``: ``lin_states (N + 1, 4)`` its linearisation trajectory,
+    ``a_ref (N,)`` the proposed profile, ``others (M, N + 1, 4)`` every other vehicle's and obstacle's
+    trajectory, ``other_size (M, 2)`` their length and width [m]."""
+    n = lin_states.shape[0] - 1
+    length, width = float(scene.length[i]), float(scene.width[i])
+    psi = lin_states[:, 2]  # (N + 1,)
+    t = np.stack([np.cos(psi), np.sin(psi)], -1)  # (N + 1, 2) along the heading
+    nrm = np.stack([-np.sin(psi), np.cos(psi)], -1)
+    rel = others[:, :, :2] - lin_states[None, :, :2]  # (M, N + 1, 2)
+    lon = np.einsum("mkj,kj->mk", rel, t)
+    lat = np.einsum("mkj,kj->mk", rel, nrm)
+    dpsi = others[:, :, 2] - psi[None]
+    c, s = np.abs(np.cos(dpsi)), np.abs(np.sin(dpsi))
+    half_l, half_w = other_size[:, 0:1] / 2, other_size[:, 1:2] / 2
+    ext = half_l * c + half_w * s + length / 2  # (M, N + 1) both boxes' half extents along the heading
+    corridor = np.abs(lat) < width / 2 + half_l * s + half_w * c + lateral_margin  # (M, N + 1)
+    in_corridor, corridor0 = corridor[:, 1:], corridor[:, 0]
+    lon, ext = lon[:, 1:], ext[:, 1:]  # (M, N) samples 1 .. N
+    v_lin = lin_states[:, 3]
+    v_other = others[:, 1:, 3]  # (M, N)
+    m_idx = np.arange(others.shape[0])
+    k_o = np.argmax(in_corridor, axis=1)  # (M,) first constrained sample (index 0 is sample 1)
+    present = in_corridor.any(axis=1)
+    leader = present & (lon[m_idx, k_o] > 0)
+    follower = present & ~leader & ~corridor0  # behind on the CAV's own lane at sample 0: not constrained
+    decay = (1.0 - recovery) ** np.maximum(np.arange(n)[None, :] - k_o[:, None], 0)  # (M, N)
+    gap_ahead = lon - ext  # (M, N) bumper gap to o ahead along the linearisation trajectory
+    gap_behind = -lon - ext
+    lead_deficit = np.maximum(standstill + time_headway * v_lin[k_o + 1] - gap_ahead[m_idx, k_o], 0.0)
+    follow_deficit = np.maximum(standstill + time_headway * v_other[m_idx, k_o] - gap_behind[m_idx, k_o], 0.0)
+    lead_rows = in_corridor & leader[:, None]
+    moving = v_other >= MOVING_SPEED
+    lead_room = np.where(lead_rows, gap_ahead - hard_gap, np.inf).min(axis=0, initial=np.inf)
+    lead_headway_room = np.where(lead_rows & moving, gap_ahead - standstill + decay * lead_deficit[:, None],
+                                 np.inf).min(axis=0, initial=np.inf)
+    need = np.maximum(hard_gap - gap_behind,
+                      standstill + time_headway * v_other - gap_behind - decay * follow_deficit[:, None])
+    follow_room = np.where(in_corridor & follower[:, None], need, -np.inf).max(axis=0, initial=-np.inf)
+    # a leader standing still at the end of the horizon (an obstacle, a stopped vehicle): the CAV must be
+    # able to stop before it, d_0 + v_N^2 / (2 b) <= gap_N, with v^2 <= v_hi v on [0, v_hi] (T_s = v_hi / 2b)
+    still = lead_rows[:, -1] & ~moving[:, -1]
+    stop_room = float(np.min(gap_ahead[still, -1] - standstill, initial=np.inf))
+    v0 = float(v_lin[0])
+    v_top = float(np.max(scene.cav_target_speeds))
+    v_hi = max(v_top, v0) if not np.isfinite(stop_room) else v_top
+    v_lo = min(0.0, v0)
+    return QPInstance(np.asarray(a_ref, dtype=float), v_lin.astype(float), lead_room, lead_headway_room,
+                      follow_room, stop_room, float(dt), float(time_headway), stop_headway(v_top, a_bounds[0]),
+                      (float(a_bounds[0]), float(a_bounds[1])), (v_lo, v_hi))
+
+
+def stop_headway(v_top: float, a_min: float) -> float:
+    """T_s = v_top / (2 |a_min|) [s]: with v <= v_top, v^2 / (2 |a_min|) <= T_s v (the stopping distance)."""
+    return float(v_top) / (2.0 * abs(float(a_min)))
+
+
+# ------------------------------------------------------------------------------------------- the shield
+
+
+@register_shield("qp")
+class QPShield:
+    """The minimal-deviation QP shield; see the module docstring. Config keys:
+
+    ``horizon`` (decisions, 8), ``safety_distance`` (m, 0), ``intent_model`` ("repeat" | "once"),
+    ``prediction_model`` ("idm-mobil" only: the profile is checked on the joint roll-out), ``time_headway``
+    (s, 1.0), ``standstill_distance`` (m, 2.0), ``hard_gap`` (m, 0.5), ``a_min`` / ``a_max`` (m/s2, -9 / 6),
+    ``max_passes`` (2), ``seed`` (0, the priority noise and the SEM fallback's), and the timing
+    ``frames_per_decision`` (3) and ``dt`` (1/15 s), which :class:`~shieldpis.wrappers.ShieldWrapper` sets
+    from the env."""
+
+    name = "qp"
+
+    def __init__(self, horizon: int = DEFAULT_HORIZON, safety_distance: float = 0.0, intent_model: str = "repeat",
+                 prediction_model: str = "idm-mobil", time_headway: float = TIME_HEADWAY,
+                 standstill_distance: float = STANDSTILL_DISTANCE, hard_gap: float = HARD_GAP,
+                 a_min: float = A_MIN, a_max: float = A_MAX, max_passes: int = 2, seed: int = 0,
+                 frames_per_decision: int = FRAMES_PER_DECISION, dt: float = SIM_DT) -> None:
+        check_common_config(horizon, safety_distance, intent_model, prediction_model)
+        if prediction_model != "idm-mobil":
+            raise ValueError("prediction_model: the qp shield checks its profiles on the joint roll-out and "
+                             f"supports 'idm-mobil' only, got {prediction_model!r}")
+        for key, value, lo, hi in (("time_headway", time_headway, 0.0, 10.0),
+                                   ("standstill_distance", standstill_distance, 0.0, 50.0),
+                                   ("hard_gap", hard_gap, 0.0, 50.0), ("a_min", a_min, -50.0, 0.0),
+                                   ("a_max", a_max, 0.0, 50.0)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+                    np.isfinite(value) and lo <= value <= hi):
+                raise ValueError(f"{key}: must be a number in [{lo}, {hi}], got {value!r}")
+        if a_min >= a_max:
+            raise ValueError(f"a_min: must be below a_max, got {a_min!r} >= {a_max!r}")
+        if isinstance(max_passes, bool) or not isinstance(max_passes, (int, np.integer)) or not 1 <= max_passes <= 10:
+            raise ValueError(f"max_passes: must be an integer in 1-10, got {max_passes!r}")
+        # timing and seed checks are the SEM's (it is built with the same values)
+        self._sem = SEMShield(horizon, safety_distance, intent_model, prediction_model, seed=seed,
+                              frames_per_decision=frames_per_decision, dt=dt)
+        self.horizon, self.safety_distance = int(horizon), float(safety_distance)
+        self.intent_model, self.prediction_model = intent_model, prediction_model
+        self.time_headway, self.standstill_distance, self.hard_gap = (float(time_headway),
+                                                                      float(standstill_distance), float(hard_gap))
+        self.a_bounds = (float(a_min), float(a_max))
+        self.max_passes, self.seed = int(max_passes), int(seed)
+        self._frames, self._dt = int(frames_per_decision), float(dt)
+        self._solver: OSQPSolver | None = None
+        self._simulator: Simulator | None = None
+
+    # the wrapper sets the timing; the SEM fallback must predict with the same
+    @property
+    def frames_per_decision(self) -> int:
+        return self._frames
+
+    @frames_per_decision.setter
+    def frames_per_decision(self, value: int) -> None:
+        self._frames = self._sem.frames_per_decision = int(value)
+
+    @property
+    def dt(self) -> float:
+        return self._dt
+
+    @dt.setter
+    def dt(self, value: float) -> None:
+        self._dt = self._sem.dt = float(value)
+
+    # ------------------------------------------------------------------ pieces
+
+    def _solver_for(self, n: int, scene: Scene) -> OSQPSolver:
+        key = (n, self.dt, self.time_headway, stop_headway(max(scene.cav_target_speeds), self.a_bounds[0]))
+        if self._solver is None or self._solver.key != key:
+            self._solver = OSQPSolver(*key)
+        return self._solver
+
+    def _sim(self, scene: Scene) -> Simulator:
+        sim = self._simulator
+        if sim is None or sim.dt != self.dt or tuple(sim.grid) != scene.cav_target_speeds or not (
+                sim.road is scene.road or sim.road == scene.road):
+            sim = self._simulator = Simulator(scene.road, scene.cav_target_speeds, self.dt)
+        return sim
+
+    def _joint(self, scene: Scene, actions: np.ndarray, acc: np.ndarray):
+        """Joint roll-out of CAV ``actions (C,)`` with overrides ``acc (N, V)`` (NaN: none)."""
+        v = scene.n_vehicles
+        schedule = np.full((1, self.horizon, v), -1, dtype=np.int64)
+        schedule[0][:, scene.cav_indices] = action_schedule(actions, self.horizon, self.intent_model).T
+        override = acc[None] if np.isfinite(acc).any() else None
+        states, crashed, lanes, targets, _ = joint_rollout_state(self._sim(scene), TrafficState.from_scene(scene),
+                                                                 schedule, self.frames_per_decision, override)
+        return Trajectories(scene.ids, states[0], crashed[0], lanes[0], targets[0], self.dt, self.prediction_model)
+
+    def _cav_states(self, scene: Scene, i: int, action: int, acc: np.ndarray | None) -> np.ndarray:
+        """Exact states ``(N + 1, 4)`` of CAV ``i`` under ``action`` and optional overrides (a CAV reacts to
+        nobody; collisions aside, this is its trajectory in any joint roll-out)."""
+        idx = np.array([i])
+        states, _, _ = rollout_cavs(
+            scene.road, scene.x[idx], scene.y[idx], scene.heading[idx], scene.speed[idx], scene.length[idx],
+            scene.target_lane[idx], scene.target_speed[idx], scene.crashed[idx],
+            np.asarray(scene.cav_target_speeds), action_schedule(np.array([action]), self.horizon, self.intent_model),
+            self.frames_per_decision, self.dt, None if acc is None else acc[None],
+            impact_x=scene.impact_x[idx], impact_y=scene.impact_y[idx])
+        return states[0]
+
+    def _conflicts(self, scene: Scene, traj: Trajectories):
+        sep = pairwise_separation(scene, traj)
+        bad = (sep[0] <= self.safety_distance + TOUCH_TOL).any(axis=(1, 2)) | traj.crashed[scene.cav_indices].any(1)
+        return bad, sep
+
+    # ------------------------------------------------------------------ correction
+
+    def correct(self, scene: Scene, actions=None) -> ShieldResult:
+        with Timer() as timer:
+            proposed = cav_actions(scene, actions)
+            outcome = self._correct(scene, proposed)
+            if outcome["fallback_reason"] is None:
+                result = base_result(self.name, scene, proposed, outcome["actions"], outcome["traj"],
+                                     self.safety_distance, self.intent_model, self.prediction_model, self.horizon,
+                                     0.0, accelerations=outcome["accelerations"] or None,
+                                     extra=outcome["extra"], separation=outcome["separation"])
+                if not result.certified:
+                    bad = [cid for cid, c in result.certificates.items() if not c.certified]
+                    outcome["fallback_reason"] = f"the final joint roll-out does not certify {', '.join(bad)}"
+            if outcome["fallback_reason"] is not None:
+                result = self._fallback(scene, proposed, outcome)
+        return replace(result, timing_ms=timer.ms)
+
+    def _fallback(self, scene: Scene, proposed: np.ndarray, outcome: dict) -> ShieldResult:
+        sem = self._sem.correct(scene, proposed)
+        certs = {cid: replace(c, fallback="sem" if c.fallback is None else f"sem, {c.fallback}")
+                 for cid, c in sem.certificates.items()}
+        extra = dict(outcome["extra"])
+        extra.update({"fallback": "sem", "fallback_reason": outcome["fallback_reason"],
+                      "sem": {"priority_order": sem.extra.get("priority_order"),
+                              "rollouts": sem.extra.get("rollouts")}})
+        return replace(sem, shield=self.name, certificates=certs, extra=extra)
+
+    def _correct(self, scene: Scene, proposed: np.ndarray) -> dict:
+        n = self.horizon * self.frames_per_decision
+        v_count = scene.n_vehicles
+        cav = scene.cav_indices
+        current = proposed.copy()
+        acc = np.full((n, v_count), np.nan)  # overrides per sample interval and vehicle
+        traj = self._joint(scene, current, acc)
+        rollouts = 1
+        conflict, separation = self._conflicts(scene, traj)
+        reports: dict[str, dict] = {}
+        out = {"actions": current, "traj": traj, "accelerations": {}, "separation": separation,
+               "fallback_reason": None, "extra": {}}
+        order = list(np.argsort(-self._sem.priorities(scene), kind="stable")) if len(cav) else []
+        out["extra"] = {"priority_order": [scene.cav_ids[c] for c in order], "qp": reports}
+        if not conflict.any():
+            out["extra"].update(rollouts=rollouts, passes=0)
+            return out
+        obst = scene.road.obstacle_boxes  # (O, 5)
+        obst_states = np.zeros((len(obst), n + 1, 4))
+        obst_states[..., :3] = obst[:, None, :3]
+        sizes = np.concatenate([np.stack([scene.length, scene.width], -1), obst[:, 3:5]], axis=0)  # (V + O, 2)
+        solver = self._solver_for(n, scene)
+        passes = 0
+        while conflict.any() and passes < self.max_passes:
+            passes += 1
+            states = np.concatenate([traj.states, obst_states], axis=0)  # (V + O, N + 1, 4), updated as we go
+            for c in order:
+                if not conflict[c] or scene.crashed[cav[c]]:
+                    continue  # a crashed CAV brakes with a = -v whatever it is told
+                i, cid = int(cav[c]), scene.cav_ids[c]
+                report = reports.setdefault(cid, {})
+                tried = [int(current[c])]
+                if current[c] in (LANE_LEFT, LANE_RIGHT):
+                    tried.append(IDLE)
+                a_star = None
+                for action in tried:
+                    ref_states = self._cav_states(scene, i, action, None)
+                    a_ref = np.diff(ref_states[:, 3]) / self.dt
+                    lin = ref_states if np.isnan(acc[:, i]).all() or action != current[c] else states[i]
+                    others = np.delete(states, i, axis=0)
+                    inst = build_instance(scene, i, lin, a_ref, others, np.delete(sizes, i, axis=0), self.dt,
+                                          self.time_headway, self.standstill_distance, self.hard_gap,
+                                          a_bounds=self.a_bounds)
+                    with Timer() as qp_timer:
+                        status, a_sol, iters = solver.solve(inst)
+                    report.setdefault("solves", []).append({"action": ACTIONS[action], "status": status,
+                                                            "iterations": iters, "solve_ms": qp_timer.ms})
+                    if a_sol is not None:
+                        a_star = a_sol
+                        current[c] = action
+                        break
+                report["dropped_lane_change"] = len(report["solves"]) > 1 and a_star is not None
+                if a_star is None:
+                    out["fallback_reason"] = (f"{cid}: OSQP reports {status!r} for "
+                                              f"{' and '.join(ACTIONS[a] for a in tried)}")
+                    out["extra"].update(rollouts=rollouts, passes=passes)
+                    return out
+                acc[:, i] = a_star
+                report["max_deviation"] = float(np.max(np.abs(a_star - a_ref)))
+                states[i] = self._cav_states(scene, i, int(current[c]), a_star)  # exact, for the CAVs after it
+            traj = self._joint(scene, current, acc)
+            rollouts += 1
+            conflict, separation = self._conflicts(scene, traj)
+        out.update(actions=current, traj=traj, separation=separation,
+                   accelerations={scene.ids[i]: acc[:, i].tolist() for i in cav if not np.isnan(acc[:, i]).all()})
+        out["extra"].update(rollouts=rollouts, passes=passes)
+        return out
+
+
+__all__ = ["OSQPSolver", "QPInstance", "QPShield", "build_instance", "solve_cvxpy"]
