@@ -4,10 +4,12 @@
     shieldpis scene --mode hard --seed 3 -o scene.json
     shieldpis validate scene.json
     shieldpis certify --shield sem scene.json
+    shieldpis verify scene.json result.json
     shieldpis bench models | parity
 
 Exit status: 0 on success, 2 on bad input (one line on stderr naming the offending field), 1 on an
-internal error (one line; set ``SHIELDPIS_DEBUG=1`` for the traceback). Never a traceback by default.
+internal error (one line; set ``SHIELDPIS_DEBUG=1`` for the traceback), and for ``verify`` 1 when it found
+violations. Never a traceback by default.
 """
 
 from __future__ import annotations
@@ -95,6 +97,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     validate = sub.add_parser("validate", help="check a scene file and print a summary")
     validate.add_argument("scene", metavar="SCENE.json", help="a shieldpis.scene/1 file")
+
+    verify = sub.add_parser("verify", help="re-check a result with the other geometry kernel (exit 1 on violations)")
+    verify.add_argument("scene", metavar="SCENE.json", help="the shieldpis.scene/1 file the result is about")
+    verify.add_argument("result", metavar="RESULT.json", help="a shieldpis.result/1 file (from certify)")
+    verify.add_argument("--kernel", choices=("sat", "fcl"), default=None,
+                        help="force a kernel (default: the one the result was not certified with)")
+    verify.add_argument("--no-rerun", action="store_true", help="do not re-run the prediction of the final actions")
     return parser
 
 
@@ -196,8 +205,28 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_verify(args) -> int:
+    from shieldpis import Scene
+    from shieldpis.verify import verify
+
+    scene = Scene.from_json(args.scene)
+    try:
+        with open(args.result) as f:
+            result = json.load(f)
+    except OSError as err:
+        raise BadInput(f"result: cannot read {args.result}: {err.strerror or err}") from None
+    except json.JSONDecodeError as err:
+        raise BadInput(f"result: not valid JSON ({err.msg} at line {err.lineno})") from None
+    try:
+        violations = verify(scene, result, kernel=args.kernel, rerun=not args.no_rerun)
+    except ValueError as err:
+        raise BadInput(str(err)) from None
+    print(json.dumps({"violations": [v.to_dict() for v in violations], "ok": not violations}))
+    return 1 if violations else 0
+
+
 COMMANDS = {"demo": _cmd_demo, "scene": _cmd_scene, "validate": _cmd_validate, "bench": _cmd_bench,
-            "certify": _cmd_certify}
+            "certify": _cmd_certify, "verify": _cmd_verify}
 
 
 def main(argv: list[str] | None = None) -> int:
