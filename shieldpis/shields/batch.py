@@ -1,0 +1,529 @@
+"""Shields over a batch of scenes: :func:`correct_batch` gives, for E scenes, what ``shield.correct`` gives
+for each, in one call.
+
+- any shield: one ``correct`` per scene, in order (the generic path);
+- the SEM (:class:`~shieldpis.shields.sem.SEMShield` itself, prediction model ``idm-mobil``): the paper's
+  procedure for all E scenes at once. The priorities of every CAV of every scene are one array (the tie
+  noise drawn from the shield's generator in scene order, as E calls would draw it); the initial joint
+  roll-outs of all scenes are one batched simulation; then, rank by rank along each scene's priority
+  order, the candidate roll-outs of every scene whose CAV of that rank is in conflict are one batched
+  simulation, and the choice (acceptable candidates, margins, fallback) is made for all of them in array
+  operations; the repair pass goes the same way. The results equal the per-scene ones (tested), the
+  shield's generator ends in the same state, and ``last_trace`` / ``last_repaired`` are the last scene's.
+
+:func:`correct_state` is the same on a :class:`~shieldpis.models.TrafficState` batch without building
+Scene or ShieldResult objects (what :class:`~shieldpis.envs.fast_merge.FastMergeEnv` calls at every step);
+it also returns the state after the first decision of the final roll-out, which *is* the next env state
+when the roll-out starts at that state (the simulator is deterministic), so the env does not step twice.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from shieldpis.geometry.sat import TOUCH_TOL, separation
+from shieldpis.intent import action_schedule
+from shieldpis.models import Simulator, TrafficState, control
+from shieldpis.models.neighbours import NONE, Objects, neighbours_of
+from shieldpis.models.state import obstacle_lanes
+from shieldpis.predict import Trajectories, cav_actions
+from shieldpis.road import Road
+from shieldpis.scene import ACTIONS, Scene
+from shieldpis.shields.base import ShieldResult, Timer, base_result
+
+
+@dataclass
+class BatchDecision:
+    """What a shield decided for E scenes, CAV slots ``(E, C)`` (C the largest CAV count; ``valid`` marks
+    real CAVs). ``next_state``: the state after the first decision of each scene's final roll-out (None
+    when not computed); the other fields are the final joint roll-outs and the SEM's bookkeeping."""
+
+    actions: np.ndarray  # (E, C) final action codes
+    proposed: np.ndarray  # (E, C)
+    certified: np.ndarray  # (E, C) bool, the certificate's rule on the final roll-out
+    valid: np.ndarray  # (E, C) bool
+    next_state: TrafficState | None = None
+    states: np.ndarray | None = None  # (E, V, T + 1, 4)
+    crashed: np.ndarray | None = None  # (E, V, T + 1)
+    targets: np.ndarray | None = None  # (E, V, T + 1)
+    separation: np.ndarray | None = None  # (E, C, V + O, T + 1)
+    order: list[list[int]] | None = None
+    fallbacks: list[dict[int, str]] | None = None
+    repaired: list[list[int]] | None = None
+    trace: list[list[np.ndarray]] | None = None
+    rollouts: np.ndarray | None = None  # (E,)
+
+    @property
+    def intervened(self) -> np.ndarray:
+        return (self.actions != self.proposed) & self.valid
+
+
+def batchable(shield) -> bool:
+    """Whether :func:`correct_batch` has a batched path for this shield (the SEM itself, ``idm-mobil``)."""
+    from shieldpis.shields.sem import SEMShield
+
+    return type(shield) is SEMShield and shield.prediction_model == "idm-mobil"
+
+
+def correct_batch(shield, scenes: Sequence[Scene], actions_list: Sequence | None = None) -> list[ShieldResult]:
+    """``[shield.correct(scene, actions) for scene, actions in zip(scenes, actions_list)]``, batched for
+    the SEM (see the module docstring). ``actions_list``: one entry per scene, anything ``correct`` takes
+    (a mapping by CAV id, a sequence in CAV order, None for the scenes' own proposals)."""
+    scenes = list(scenes)
+    actions_list = [None] * len(scenes) if actions_list is None else list(actions_list)
+    if len(actions_list) != len(scenes):
+        raise ValueError(f"actions_list: expected {len(scenes)} entries (one per scene), got {len(actions_list)}")
+    if not scenes:
+        return []
+    road = scenes[0].road
+    same_kind = all(s.road == road and s.cav_target_speeds == scenes[0].cav_target_speeds for s in scenes)
+    if not (batchable(shield) and same_kind):
+        return [shield.correct(s, a) for s, a in zip(scenes, actions_list)]
+    with Timer() as timer:
+        proposed = [cav_actions(s, a) for s, a in zip(scenes, actions_list)]
+        state = TrafficState.from_scenes(scenes)
+        e = len(scenes)
+        c = max(s.n_cavs for s in scenes)
+        cav_cols = np.zeros((e, c), dtype=np.int64)
+        valid = np.zeros((e, c), dtype=bool)
+        codes = np.full((e, c), control.IDLE, dtype=np.int64)
+        for k, s in enumerate(scenes):
+            n = s.n_cavs
+            cav_cols[k, :n], valid[k, :n], codes[k, :n] = s.cav_indices, True, proposed[k]
+        sim = _simulator(shield, road, scenes[0].cav_target_speeds)
+        out = _sem_batch(shield, road, state, cav_cols, valid, codes, sim, keep_next=False)
+    results = []
+    o = len(road.obstacle_boxes)
+    v_max = state.shape[1]
+    for k, s in enumerate(scenes):
+        n, v = s.n_cavs, s.n_vehicles
+        states, crashed, targets = out.states[k, :v], out.crashed[k, :v], out.targets[k, :v]
+        lanes = np.empty(crashed.shape, dtype=np.int64)  # highway-env's lane_index: the closest lane
+        lanes[:, 0] = s.lane
+        lanes[:, 1:] = road.closest_lane(states[:, 1:, :2], states[:, 1:, 2])
+        traj = Trajectories(s.ids, states, crashed, lanes, targets, shield.dt, shield.prediction_model)
+        sep = None
+        if n:
+            cols = np.concatenate([np.arange(v), v_max + np.arange(o)])
+            ids = np.array(list(s.ids) + [f"obstacle{j}" for j in range(o)], dtype=object)
+            sep = (out.separation[k, :n][:, cols], ids)
+        cav_ids = s.cav_ids
+        extra = {"priority_order": [cav_ids[i] for i in out.order[k]], "rollouts": int(out.rollouts[k]),
+                 "trace": [t[:n].tolist() for t in out.trace[k]],
+                 "repaired": [cav_ids[i] for i in out.repaired[k]]}
+        fallbacks = {cav_ids[i]: text for i, text in out.fallbacks[k].items()}
+        result = base_result(shield.name, s, proposed[k], out.actions[k, :n], traj, shield.safety_distance,
+                             shield.intent_model, shield.prediction_model, shield.horizon, 0.0, fallbacks,
+                             extra=extra, separation=sep)
+        results.append(replace(result, timing_ms=timer.ms / e))
+    last = out.trace[-1]
+    shield.last_trace = [t[: scenes[-1].n_cavs].copy() for t in last]
+    shield.last_repaired = [scenes[-1].cav_ids[i] for i in out.repaired[-1]]
+    return results
+
+
+def correct_state(shield, road: Road, state: TrafficState, n_cavs: np.ndarray, codes: np.ndarray,
+                  sim: Simulator | None = None, keep_next: bool = True) -> BatchDecision:
+    """The shield's decision for a batch state whose CAVs are the first ``n_cavs[e]`` vehicles of scene e,
+    proposing ``codes (E, C)`` (entries beyond n_cavs ignored). Batched for the SEM; any other shield is
+    asked scene by scene (through :func:`~shieldpis.envs.fast_merge.scene_of`)."""
+    e, c = codes.shape
+    valid = np.arange(c)[None, :] < np.asarray(n_cavs)[:, None]
+    codes = np.where(valid, codes, control.IDLE).astype(np.int64)
+    if batchable(shield):
+        cav_cols = np.broadcast_to(np.arange(c), (e, c))
+        sim = sim if sim is not None and sim.dt == shield.dt else _simulator(shield, road, tuple(sim.grid) if sim
+                                                                              else None)
+        return _sem_batch(shield, road, state, cav_cols, valid, codes, sim, keep_next=keep_next)
+    from shieldpis.envs.fast_merge import scene_of
+
+    actions = codes.copy()
+    certified = np.zeros((e, c), dtype=bool)
+    for k in range(e):
+        n = int(n_cavs[k])
+        scene = scene_of(road, state, k, n)
+        result = shield.correct(scene, {f"cav{i}": int(codes[k, i]) for i in range(n)})
+        if result.accelerations:
+            raise ValueError(f"shield {shield.name!r} returns acceleration overrides; correct_state takes "
+                             "meta-action shields only")
+        for i in range(n):
+            actions[k, i] = result.actions[f"cav{i}"]
+            certified[k, i] = result.certificates[f"cav{i}"].certified
+    return BatchDecision(actions, codes, certified, valid)
+
+
+# ---------------------------------------------------------------------------------- the batched SEM
+
+
+def _simulator(shield, road: Road, grid) -> Simulator:
+    from shieldpis.scene import CAV_TARGET_SPEEDS
+
+    grid = tuple(grid) if grid is not None else CAV_TARGET_SPEEDS
+    sim = getattr(shield, "_batch_simulator", None)
+    if sim is None or sim.dt != shield.dt or tuple(sim.grid) != grid or not (sim.road is road or sim.road == road):
+        sim = Simulator(road, grid, shield.dt)
+        shield._batch_simulator = sim
+    return sim
+
+
+def _take(state: TrafficState, rows: np.ndarray) -> TrafficState:
+    """The scenes ``rows`` of a batch (repeats allowed)."""
+    return TrafficState(**{f.name: getattr(state, f.name)[rows] for f in fields(state)})
+
+
+def _rollout(sim: Simulator, state: TrafficState, schedule: np.ndarray, frames: int, keep_next: bool):
+    """``joint_rollout_state`` that also keeps the state after the first decision (``frames`` frames).
+
+    Returns states (K, V, T + 1, 4), crashed and target lanes (K, V, T + 1), the kept state (or None)."""
+    k, horizon, v = schedule.shape
+    t = horizon * frames
+    states = np.empty((k, v, t + 1, 4))
+    crashed = np.empty((k, v, t + 1), dtype=bool)
+    targets = np.empty((k, v, t + 1), dtype=np.int64)
+
+    def record(j, st):
+        states[:, :, j, 0], states[:, :, j, 1], states[:, :, j, 2], states[:, :, j, 3] = (
+            st.x, st.y, st.heading, st.speed)
+        crashed[:, :, j], targets[:, :, j] = st.crashed, st.target_lane
+
+    record(0, state)
+    kept = None
+    for j in range(t):
+        decision = schedule[:, j // frames] if j % frames == 0 else None
+        state = sim.frame(state, decision)
+        if keep_next and j + 1 == frames:
+            kept = state
+        record(j + 1, state)
+    return states, crashed, targets, kept
+
+
+def _separation(road: Road, state: TrafficState, rows: np.ndarray, cav_cols: np.ndarray, valid: np.ndarray,
+                states: np.ndarray) -> np.ndarray:
+    """``pairwise_separation`` of roll-outs ``states (K, V, T + 1, 4)`` of the scenes ``rows (K,)``:
+    ``(K, C, V + O, T + 1)``, +inf against itself, padded vehicles and padded CAV slots."""
+    k, v, t1, _ = states.shape
+    length = state.length[rows][:, :, None]  # (K, V, 1)
+    width = state.width[rows][:, :, None]
+    boxes = np.stack([states[..., 0], states[..., 1], states[..., 2], np.broadcast_to(length, (k, v, t1)),
+                      np.broadcast_to(width, (k, v, t1))], axis=-1)  # (K, V, T + 1, 5)
+    obst = road.obstacle_boxes
+    others = np.concatenate([boxes, np.broadcast_to(obst[None, :, None, :], (k, len(obst), t1, 5))], axis=1)
+    cols = cav_cols[rows]  # (K, C)
+    mine = boxes[np.arange(k)[:, None], cols]  # (K, C, T + 1, 5)
+    sep = separation(mine[:, :, None], others[:, None])  # (K, C, V + O, T + 1)
+    present = np.concatenate([state.active[rows], np.ones((k, len(obst)), dtype=bool)], axis=1)  # (K, V + O)
+    sep = np.where(present[:, None, :, None], sep, np.inf)
+    sep[np.arange(k)[:, None], np.arange(cols.shape[1])[None, :], cols] = np.inf
+    sep[~valid[rows]] = np.inf
+    return sep
+
+
+def _conflicts(shield, sep: np.ndarray, crashed: np.ndarray, cav_cols: np.ndarray, rows: np.ndarray,
+               valid: np.ndarray) -> np.ndarray:
+    """``SEMShield._conflicts`` per roll-out and CAV slot ``(K, C)`` (False on padded slots)."""
+    cav_crashed = crashed[np.arange(len(rows))[:, None], cav_cols[rows]].any(axis=-1)  # (K, C)
+    near = (sep <= shield.safety_distance + TOUCH_TOL).any(axis=(2, 3))
+    return (near | cav_crashed) & valid[rows]
+
+
+def _certified(shield, sep: np.ndarray, crashed: np.ndarray, cav_cols: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``certify_trajectories``' rule per CAV slot ``(E, C)``: margin sep - d > TOUCH_TOL everywhere, never
+    crashed (False on padded slots)."""
+    rows = np.arange(sep.shape[0])
+    cav_crashed = crashed[rows[:, None], cav_cols].any(axis=-1)
+    bad = ((sep - shield.safety_distance) <= TOUCH_TOL).any(axis=(2, 3)) | cav_crashed
+    return ~bad & valid
+
+
+def _merge_lanes(road: Road) -> np.ndarray:
+    from shieldpis.shields.sem import merge_lanes
+
+    return merge_lanes(road)
+
+
+def _priorities(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``SEMShield.priorities`` of every CAV slot ``(E, C)``; the noise drawn in scene order (-inf padded)."""
+    from shieldpis.shields.sem import HEADWAY_DEFAULT
+
+    e = state.shape[0]
+    rows = np.arange(e)[:, None]
+    lane = state.lane[rows, cav_cols]
+    x, y, v = state.x[rows, cav_cols], state.y[rows, cav_cols], state.speed[rows, cav_cols]
+    merge = _merge_lanes(road)[lane]
+    s, _ = road.lane_coordinates(lane, x, y)
+    p_m = np.where(merge, 0.5, 0.0)
+    p_e = np.where(merge, s / road.length[lane], 0.0)
+    nxt = road.next_lane_many(lane, np.stack([x, y], axis=-1))
+    ahead = state.x[:, None, :] > x[..., None]  # (E, C, V)
+    same = (state.lane[:, None, :] == lane[..., None]) | (state.lane[:, None, :] == nxt[..., None])
+    gap = np.where(ahead & same & state.active[:, None, :], state.x[:, None, :] - x[..., None], np.inf)
+    d = np.minimum(gap.min(axis=-1, initial=np.inf), HEADWAY_DEFAULT)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        p_h = np.where(v > 0, -np.log(d / (shield.headway_time * np.where(v > 0, v, 1.0))), 0.0)
+    a1, a2, a3 = shield.alpha
+    counts = valid.sum(axis=1)
+    noise = np.zeros(valid.shape)
+    draws = shield.rng.normal(0.0, shield.noise_std, size=int(counts.sum()))  # = one draw of counts[e] per scene
+    noise[valid] = draws  # row-major: scene by scene, CAV slots in order
+    return np.where(valid, a1 * p_m + a2 * p_e + a3 * p_h + noise, -np.inf)
+
+
+def _available(road: Road, state: TrafficState, cav_cols: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """``intent.available_actions`` of every CAV slot ``(E, C, 5)`` bool."""
+    rows = np.arange(state.shape[0])[:, None]
+    lane = state.lane[rows, cav_cols]
+    pts = np.stack([state.x[rows, cav_cols], state.y[rows, cav_cols]], axis=-1)
+    mask = np.zeros(lane.shape + (len(ACTIONS),), dtype=bool)
+    mask[..., control.IDLE] = True
+    for code, side in ((control.LANE_LEFT, road.side_left[lane]), (control.LANE_RIGHT, road.side_right[lane])):
+        exists = side >= 0
+        mask[..., code] = exists & road.is_reachable_from(np.where(exists, side, lane), pts)
+    index = control.speed_to_index(state.target_speed[rows, cav_cols], grid)
+    mask[..., control.FASTER] = index < grid.size - 1
+    mask[..., control.SLOWER] = index > 0
+    return mask
+
+
+def _margins(road: Road, objects: Objects, state: TrafficState, rows: np.ndarray, ego: np.ndarray,
+             cands: np.ndarray, states: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """``sem.safety_margins`` for K candidate roll-outs at once: scene ``rows[k]``, vehicle ``ego[k]``
+    taking ``cands[k]``, roll-out ``states[k]``; ``objects`` gathered from the batch's initial state."""
+    from shieldpis.shields.sem import MARGIN_CAP
+
+    k = len(rows)
+    lane0 = state.lane[rows, ego]  # (K,)
+    target_lane = targets[np.arange(k), ego, -1]
+    lanes = np.stack([lane0, target_lane], axis=-1)  # (K, 2)
+    front, rear = neighbours_of(objects, rows, ego, lanes)
+    obst = road.obstacle_boxes
+    t = states.shape[2]
+    xs = np.concatenate([states[..., 0], np.broadcast_to(obst[None, :, None, 0], (k, len(obst), t))], axis=1)
+    ys = np.concatenate([states[..., 1], np.broadcast_to(obst[None, :, None, 1], (k, len(obst), t))], axis=1)
+    s, _ = road.lane_coordinates(lane0[:, None, None], xs, ys)  # (K, V + O, T + 1)
+    ks = np.arange(k)
+    s_ego = s[ks, ego]  # (K, T + 1)
+
+    def gap(idx, signed):
+        present = idx != NONE
+        g = s[ks, np.where(present, idx, 0)] - s_ego
+        g = g if signed else np.abs(g)
+        return np.where(present[:, None], g, np.inf)
+
+    change = np.isin(cands, (control.LANE_LEFT, control.LANE_RIGHT)) & (target_lane != lane0)
+    lane_change = np.minimum.reduce([gap(front[:, 0], False), gap(rear[:, 0], False),
+                                     gap(front[:, 1], False), gap(rear[:, 1], False)])
+    keep = gap(front[:, 0], True)
+    d = np.where(change[:, None], lane_change, keep)
+    return np.minimum(d, MARGIN_CAP).min(axis=1)
+
+
+def _set_points(state: TrafficState, e: int, i: int, cands: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """``sem.set_points`` of vehicle ``i`` of scene ``e`` for its candidates."""
+    index = int(control.speed_to_index(np.array(state.speed[e, i]), grid))
+    up, down = grid[min(index + 1, grid.size - 1)], grid[max(index - 1, 0)]
+    return np.array([up if a == control.FASTER else down if a == control.SLOWER else state.target_speed[e, i]
+                     for a in cands])
+
+
+class _Batch:
+    """The running decision of every scene: actions, conflict flags and the current final roll-out."""
+
+    def __init__(self, shield, road, state, cav_cols, valid, codes, sim, keep_next):
+        self.shield, self.road, self.state, self.sim = shield, road, state, sim
+        self.cav_cols, self.valid, self.keep_next = cav_cols, valid, keep_next
+        self.current = codes.copy()
+        self.e, self.c = codes.shape
+        self.grid = np.asarray(sim.grid)
+        self.frames = shield.frames_per_decision
+        self.rows_all = np.arange(self.e)
+        self.objects = None
+        self.available = None
+
+    def rollouts(self, rows: np.ndarray, sets: np.ndarray):
+        """Roll-outs of scenes ``rows (K,)`` with CAV actions ``sets (K, C)``; (states, crashed, targets, kept,
+        separation, conflict)."""
+        k = len(rows)
+        v = self.state.shape[1]
+        schedule = np.full((k, self.shield.horizon, v), control.NO_ACTION, dtype=np.int64)
+        sched = np.swapaxes(action_schedule(sets, self.shield.horizon, self.shield.intent_model), 1, 2)  # (K, H, C)
+        kk, jj = np.nonzero(self.valid[rows])  # real CAV slots only: padded slots may alias a real column
+        schedule[kk, :, self.cav_cols[rows][kk, jj]] = sched[kk, :, jj]
+        start = self.state if k == self.e and np.array_equal(rows, self.rows_all) else _take(self.state, rows)
+        states, crashed, targets, kept = _rollout(self.sim, start, schedule, self.frames, self.keep_next)
+        sep = _separation(self.road, self.state, rows, self.cav_cols, self.valid, states)
+        conflict = _conflicts(self.shield, sep, crashed, self.cav_cols, rows, self.valid)
+        return states, crashed, targets, kept, sep, conflict
+
+    def margins(self, rows, ego, cands, states, targets):
+        if self.objects is None:
+            self.objects = Objects.gather(self.road, self.state, obstacle_lanes(self.road))
+        return _margins(self.road, self.objects, self.state, rows, ego, cands, states, targets)
+
+
+def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, valid: np.ndarray,
+               codes: np.ndarray, sim: Simulator, keep_next: bool) -> BatchDecision:
+    """``SEMShield._correct`` for every scene of a batch (see the module docstring)."""
+    b = _Batch(shield, road, state, cav_cols, valid, codes, sim, keep_next)
+    e, c = codes.shape
+    rows_all = np.arange(e)
+    states, crashed, targets, kept, sep, conflict = b.rollouts(rows_all, b.current)
+    rollouts = np.ones(e, dtype=np.int64)
+    counts = valid.sum(axis=1)
+    has_cavs = counts > 0
+    order = np.zeros((e, c), dtype=np.int64)
+    if has_cavs.any():
+        prio = _priorities(shield, road, state, cav_cols, valid)
+        order = np.argsort(np.where(valid, -prio, np.inf), axis=1, kind="stable")  # valid slots first
+    orders = [list(order[k, : counts[k]]) for k in range(e)]
+    fallbacks: list[dict[int, str]] = [{} for _ in range(e)]
+    traces: list[list[np.ndarray]] = [[] for _ in range(e)]
+    repaired: list[list[int]] = [[] for _ in range(e)]
+    decided = np.zeros((e, c), dtype=bool)  # CAVs of earlier ranks (the 'keep' rule reads them with conflict)
+    next_rows = {} if keep_next else None
+    grid = b.grid
+
+    def adopt(rows_k, pick_rows, rb):
+        """Make roll-out ``pick_rows`` of batch ``rb`` the current final roll-out of scenes ``rows_k``."""
+        b_states, b_crashed, b_targets, b_kept, b_sep, b_conflict = rb
+        states[rows_k], crashed[rows_k], targets[rows_k] = b_states[pick_rows], b_crashed[pick_rows], b_targets[
+            pick_rows]
+        sep[rows_k], conflict[rows_k] = b_sep[pick_rows], b_conflict[pick_rows]
+        if keep_next:
+            for scene, p in zip(rows_k, pick_rows):
+                next_rows[int(scene)] = (b_kept, int(p))
+
+    for r in range(c):
+        at_rank = np.flatnonzero(counts > r)
+        slot = order[at_rank, r]
+        need = conflict[at_rank, slot]
+        scenes, slots = at_rank[need], slot[need]
+        if len(scenes):
+            if b.available is None:
+                b.available = _available(road, state, cav_cols, grid)
+            pairs_row, pairs_cand, owner = [], [], []
+            for j, (k, i) in enumerate(zip(scenes, slots)):
+                cands = [a for a in _CANDIDATE_ORDER if b.available[k, i, a]]
+                pairs_row += [k] * len(cands)
+                pairs_cand += cands
+                owner += [j] * len(cands)
+            pairs_row, pairs_cand, owner = np.array(pairs_row), np.array(pairs_cand), np.array(owner)
+            sets = b.current[pairs_row].copy()
+            sets[np.arange(len(pairs_row)), slots[owner]] = pairs_cand
+            rb = b.rollouts(pairs_row, sets)
+            b_conflict = rb[5]
+            ego = cav_cols[pairs_row, slots[owner]]
+            margins = b.margins(pairs_row, ego, pairs_cand, rb[0], rb[2])
+            keep = decided & ~conflict  # (E, C) decided CAVs not in conflict now
+            acceptable = ~b_conflict[np.arange(len(pairs_row)), slots[owner]] & ~(
+                b_conflict & keep[pairs_row]).any(axis=1)
+            picks_scene, picks_row = [], []
+            for j, (k, i) in enumerate(zip(scenes, slots)):
+                mine = np.flatnonzero(owner == j)
+                acc, m = acceptable[mine], margins[mine]
+                if acc.any():
+                    pick = int(np.flatnonzero(acc)[np.argmax(m[acc])])
+                else:
+                    if shield.fallback == "max-margin":
+                        pick = int(np.argmax(m))
+                    else:
+                        pick = int(np.argmin(_set_points(state, k, cav_cols[k, i], pairs_cand[mine], grid)))
+                    fallbacks[k][int(i)] = f"{shield.fallback}: {ACTIONS[pairs_cand[mine][pick]]}"
+                b.current[k, i] = pairs_cand[mine][pick]
+                rollouts[k] += len(mine)
+                picks_scene.append(k)
+                picks_row.append(mine[pick])
+            adopt(np.array(picks_scene), np.array(picks_row), rb)
+        decided[at_rank, slot] = True
+        for k in at_rank:
+            traces[k].append(b.current[k].copy())
+
+    # the repair pass, rank by rank in priority order, on the final joint roll-outs
+    if conflict.any():
+        if b.available is None:
+            b.available = _available(road, state, cav_cols, grid)
+        for r in range(c):
+            at_rank = np.flatnonzero(counts > r)
+            slot = order[at_rank, r]
+            need = conflict[at_rank, slot]
+            scenes, slots = at_rank[need], slot[need]
+            pairs_row, pairs_cand, owner = [], [], []
+            for j, (k, i) in enumerate(zip(scenes, slots)):
+                cands = [a for a in _CANDIDATE_ORDER if b.available[k, i, a] and a != b.current[k, i]]
+                pairs_row += [k] * len(cands)
+                pairs_cand += cands
+                owner += [j] * len(cands)
+            if not pairs_row:
+                continue
+            pairs_row, pairs_cand, owner = np.array(pairs_row), np.array(pairs_cand), np.array(owner)
+            sets = b.current[pairs_row].copy()
+            sets[np.arange(len(pairs_row)), slots[owner]] = pairs_cand
+            rb = b.rollouts(pairs_row, sets)
+            b_conflict = rb[5]
+            clear = ~conflict & valid  # (E, C)
+            acceptable = ~b_conflict[np.arange(len(pairs_row)), slots[owner]] & ~(
+                b_conflict & clear[pairs_row]).any(axis=1)
+            margins = None
+            picks_scene, picks_row = [], []
+            for j, (k, i) in enumerate(zip(scenes, slots)):
+                mine = np.flatnonzero(owner == j)
+                if not len(mine):
+                    continue
+                rollouts[k] += len(mine)
+                acc = acceptable[mine]
+                if not acc.any():
+                    continue
+                if margins is None:
+                    ego = cav_cols[pairs_row, slots[owner]]
+                    margins = b.margins(pairs_row, ego, pairs_cand, rb[0], rb[2])
+                m = margins[mine]
+                pick = int(np.flatnonzero(acc)[np.argmax(m[acc])])
+                b.current[k, i] = pairs_cand[mine][pick]
+                fallbacks[k].pop(int(i), None)
+                repaired[k].append(int(i))
+                picks_scene.append(k)
+                picks_row.append(mine[pick])
+            if picks_scene:
+                adopt(np.array(picks_scene), np.array(picks_row), rb)
+
+    next_state = None
+    if keep_next:
+        next_state = kept
+        if next_rows:
+            arrays = {f.name: np.array(getattr(kept, f.name)) for f in fields(kept)}
+            for scene, (b_kept, p) in next_rows.items():
+                for name, arr in arrays.items():
+                    arr[scene] = getattr(b_kept, name)[p]
+            next_state = TrafficState(**arrays)
+    certified = _certified(shield, sep, crashed, cav_cols, valid)
+    return BatchDecision(b.current, codes.copy(), certified, valid, next_state, states, crashed, targets, sep,
+                         orders, fallbacks, repaired, traces, rollouts)
+
+
+def _candidate_order() -> tuple[int, ...]:
+    from shieldpis.shields.sem import CANDIDATE_ORDER
+
+    return CANDIDATE_ORDER
+
+
+_CANDIDATE_ORDER = _candidate_order()
+
+
+def results_summary(results: Sequence[ShieldResult], cav_ids: Sequence[Sequence[str]]) -> dict[str, np.ndarray]:
+    """Per-scene shield facts as arrays ``(E, C)``: executed actions, intervened, certified (for reports)."""
+    e = len(results)
+    c = max((len(ids) for ids in cav_ids), default=0)
+    out = {"executed": np.full((e, c), control.IDLE), "intervened": np.zeros((e, c), bool),
+           "certified": np.zeros((e, c), bool)}
+    for k, (res, ids) in enumerate(zip(results, cav_ids)):
+        for i, cid in enumerate(ids):
+            out["executed"][k, i] = res.actions[cid]
+            out["intervened"][k, i] = cid in res.intervened
+            out["certified"][k, i] = res.certificates[cid].certified
+    return out
+
+
+__all__ = ["BatchDecision", "batchable", "correct_batch", "correct_state", "results_summary"]
+
