@@ -372,20 +372,23 @@ class FastMergeEnv(VectorEnv):
         codes = self._check_actions(actions)
         acc = self._check_accelerations(accelerations)
         resetting = self._needs_reset.copy() if self.autoreset_mode is AutoresetMode.NEXT_STEP else None
-        shield_info = None
+        shield_info = next_state = None
         if self.shield is not None:
-            codes, shield_info = self._shield(codes)
-        e, v, c = self.num_envs, self.max_vehicles, self.max_cavs
-        decision = np.full((e, v), control.NO_ACTION, dtype=np.int64)
-        decision[:, :c] = np.where(self.agents_mask, codes, control.NO_ACTION)
-        override = None
-        state = self.state
-        for frame in range(self.frames):
-            if acc is not None:
-                override = np.full((e, v), np.nan)
-                override[:, :c] = np.where(self.agents_mask, acc[:, :, frame], np.nan)
-            state = self.sim.frame(state, decision if frame == 0 else None, override)
-        self.state = state
+            codes, shield_info, next_state = self._shield(codes, keep_next=acc is None)
+        if next_state is not None:  # the first decision of the shield's final roll-out is this very step
+            self.state = next_state
+        else:
+            e, v, c = self.num_envs, self.max_vehicles, self.max_cavs
+            decision = np.full((e, v), control.NO_ACTION, dtype=np.int64)
+            decision[:, :c] = np.where(self.agents_mask, codes, control.NO_ACTION)
+            override = None
+            state = self.state
+            for frame in range(self.frames):
+                if acc is not None:
+                    override = np.full((e, v), np.nan)
+                    override[:, :c] = np.where(self.agents_mask, acc[:, :, frame], np.nan)
+                state = self.sim.frame(state, decision if frame == 0 else None, override)
+            self.state = state
         self.decisions += 1
         obs = self._observe()
         info = self._info(codes)
@@ -405,7 +408,7 @@ class FastMergeEnv(VectorEnv):
             return obs, rewards, terminated, truncated, info
         done = terminated | truncated
         if done.any():
-            final_obs = np.full(e, None, dtype=object)
+            final_obs = np.full(self.num_envs, None, dtype=object)
             for k in np.flatnonzero(done):
                 final_obs[k] = obs[k]
             final_info = _select_rows(info, done)
@@ -423,11 +426,11 @@ class FastMergeEnv(VectorEnv):
         """Scene ``index`` as a :class:`~shieldpis.scene.Scene` (``cav<k>`` is CAV slot k, ``hv<k>`` HV k)."""
         return scene_of(self.road, self.state, index, int(self.n_cavs[index]))
 
-    def _shield(self, codes: np.ndarray):
+    def _shield(self, codes: np.ndarray, keep_next: bool):
         from shieldpis.shields.batch import correct_state
 
         start = time.perf_counter()
-        out = correct_state(self.shield, self.road, self.state, self.n_cavs, codes, self.sim)
+        out = correct_state(self.shield, self.road, self.state, self.n_cavs, codes, self.sim, keep_next)
         mask = self.agents_mask
         executed = np.where(mask, out.actions, codes)
         info = {
@@ -439,7 +442,7 @@ class FastMergeEnv(VectorEnv):
             "all_certified": (out.certified | ~mask).all(axis=1),
             "time_ms": 1000 * (time.perf_counter() - start),
         }
-        return executed, info
+        return executed, info, out.next_state
 
     # ------------------------------------------------------------------ observation, reward, info
 
