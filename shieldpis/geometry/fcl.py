@@ -35,11 +35,12 @@ the minimum over points gives the claim. Translation and rotation are both cover
 dc = 0 and dh = 0.
 
 So a sub-interval is **proved clear** of a threshold (the safety distance plus :data:`TOUCH_TOL`) when
-dist(A_m, B_m) - rho > threshold. The check first uses the vectorised SAT separation (a lower bound on the
-distance, so a proof with it is a proof), then the exact FCL distance on the sub-intervals SAT did not
-prove, then halves the sub-intervals that are still unproved (rho shrinks with the length), up to
-:data:`MAX_SPLITS` times. An interval is a **conflict** when it is not proved; when an interpolated box at a
-sub-interval end is itself within the threshold, the conflict is real (a witness instant is reported).
+dist(A_m, B_m) - rho > threshold. The check first uses a vectorised lower bound on dist(A_m, B_m)
+(:func:`distance_bounds`: SAT gaps, so a proof with it is a proof; exact for boxes with parallel edges),
+then the exact FCL distance on the sub-intervals the bound did not prove, then halves the sub-intervals
+still unproved (rho shrinks with their length), up to :data:`MAX_SPLITS` times. An interval is a
+**conflict** when it is not proved; when an interpolated box inside it is itself within the threshold,
+the conflict is real (``witness``).
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ import math
 import fcl
 import numpy as np
 
-from shieldpis.geometry.sat import TOUCH_TOL, separation
+from shieldpis.geometry.sat import TOUCH_TOL
 
 BOX_HEIGHT = 100.0  # [m] z-extent of the boxes; far taller than any footprint
 MAX_SPLITS = 6  # halvings of an unproved interval before it is reported a conflict (64 sub-intervals)
@@ -107,22 +108,50 @@ def min_distance(a: np.ndarray, b: np.ndarray, lower: np.ndarray | None = None) 
     """The smallest exact FCL distance [m] over pairs ``a (N, 5)``, ``b (N, 5)`` and the index of a pair
     attaining it (``(inf, -1)`` for no pairs), with few FCL calls.
 
-    ``lower`` is a lower bound on each pair's distance (default: the SAT separation). Pairs are queried in
-    increasing order of the bound and the search stops once the next bound is no smaller than the best exact
-    distance found: every pair left has distance >= its bound >= that best, so the answer is exact."""
+    ``lower`` is a lower bound on each pair's distance (default: :func:`distance_bounds`). Pairs are queried in
+    increasing order of the bound and the search stops once the next bound is within ``TOUCH_TOL`` of the
+    best exact distance found (or above it): every pair left has distance >= its bound >= best - TOUCH_TOL,
+    so the answer is exact to TOUCH_TOL (1e-9 m; pairs at equal distances, such as boxes stuck in contact
+    over many samples, then cost one query, not one each)."""
     a = np.asarray(a, dtype=float).reshape(-1, 5)
     b = np.asarray(b, dtype=float).reshape(-1, 5)
     if len(a) == 0:
         return float("inf"), -1
-    lower = separation(a, b) if lower is None else np.asarray(lower, dtype=float).reshape(-1)
+    lower = distance_bounds(a, b)[1] if lower is None else np.asarray(lower, dtype=float).reshape(-1)
     best, arg = float("inf"), -1
     for n in np.argsort(lower, kind="stable"):
-        if lower[n] >= best:
+        if lower[n] >= best - TOUCH_TOL:
             break
         d = _distance_objects(_object(a[n]), _object(b[n]))
         if d < best:
             best, arg = d, int(n)
     return best, arg
+
+
+def distance_bounds(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """SAT separation and a tighter lower bound on the distance [m] of boxes ``a, b (..., 5)`` (broadcast).
+
+    With the gaps g_u, g_v of the two boxes' projections on the unit axes u, v of one box (as in
+    :func:`~shieldpis.geometry.sat.separation`), every point p of one box and q of the other have
+    |(p - q).u| >= g_u and |(p - q).v| >= g_v, so for u perpendicular to v,
+    |p - q| >= hypot(max(g_u, 0), max(g_v, 0)). The bound is the larger of that over both boxes' frames and
+    the SAT separation (which it equals on overlap); it is the exact distance when the nearest features are
+    parallel edges or corners of aligned boxes, the common cases on a road."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    ca, sa, cb, sb = np.cos(a[..., 2]), np.sin(a[..., 2]), np.cos(b[..., 2]), np.sin(b[..., 2])
+    la, wa, lb, wb = a[..., 3] / 2, a[..., 4] / 2, b[..., 3] / 2, b[..., 4] / 2
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    cos_d = np.abs(ca * cb + sa * sb)
+    sin_d = np.abs(sa * cb - ca * sb)
+    gua = np.abs(dx * ca + dy * sa) - la - (lb * cos_d + wb * sin_d)
+    gva = np.abs(-dx * sa + dy * ca) - wa - (lb * sin_d + wb * cos_d)
+    gub = np.abs(dx * cb + dy * sb) - lb - (la * cos_d + wa * sin_d)
+    gvb = np.abs(-dx * sb + dy * cb) - wb - (la * sin_d + wa * cos_d)
+    sep = np.maximum(np.maximum(gua, gva), np.maximum(gub, gvb))
+    pos = lambda g: np.maximum(g, 0.0)  # noqa: E731
+    lower = np.where(sep <= 0, sep, np.maximum(np.hypot(pos(gua), pos(gva)), np.hypot(pos(gub), pos(gvb))))
+    return sep, lower
 
 
 # -------------------------------------------------------------------------------- broadphase
@@ -166,6 +195,12 @@ def near_pairs(boxes: np.ndarray, within: float = 0.0, queries=None) -> list[tup
 # ---------------------------------------------------------------------------- continuous time
 
 
+def _parallel(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Boxes whose edges are exactly parallel (heading difference a multiple of pi / 2, in floating point)."""
+    ca, sa, cb, sb = np.cos(a[..., 2]), np.sin(a[..., 2]), np.cos(b[..., 2]), np.sin(b[..., 2])
+    return ((sa * cb - ca * sb) == 0) | ((ca * cb + sa * sb) == 0)
+
+
 def _half_diagonal(boxes: np.ndarray) -> np.ndarray:
     return 0.5 * np.hypot(boxes[..., 3], boxes[..., 4])
 
@@ -207,10 +242,16 @@ def interval_clearance(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.nd
         am, bm = _interpolate(ea, da, sm), _interpolate(eb, db, sm)
         rho = motion_bound(_interpolate(ea, da, s0), _interpolate(ea, da, s1),
                            _interpolate(eb, db, s0), _interpolate(eb, db, s1))
-        ok = separation(am, bm) - rho > threshold  # SAT separation: a lower bound on the distance
-        rest = np.flatnonzero(~ok)
+        sep, lower = distance_bounds(am, bm)  # lower bounds on the distance; sep: minus the penetration on overlap
+        ok = lower - rho > threshold
+        witness[owner[sep < -TOUCH_TOL]] = True  # overlapping at the midpoint: a real conflict
+        rest = np.flatnonzero(~ok & ~witness[owner])
         if rest.size:
-            d = np.asarray(exact(am[rest], bm[rest]), dtype=float)
+            # boxes with parallel edges: the bound is the exact distance already (distance_bounds)
+            d = lower[rest].copy()
+            query = ~_parallel(am[rest], bm[rest])
+            if query.any():
+                d[query] = np.asarray(exact(am[rest][query], bm[rest][query]), dtype=float)
             ok[rest] = d - rho[rest] > threshold
             witness[owner[rest[d <= threshold]]] = True  # an instant within the threshold: a real conflict
         bad = ~ok & ~witness[owner]
