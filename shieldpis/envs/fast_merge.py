@@ -374,7 +374,9 @@ class FastMergeEnv(VectorEnv):
         resetting = self._needs_reset.copy() if self.autoreset_mode is AutoresetMode.NEXT_STEP else None
         shield_info = next_state = None
         if self.shield is not None:
-            codes, shield_info, next_state = self._shield(codes, keep_next=acc is None)
+            codes, shield_info, next_state, shield_acc = self._shield(codes, keep_next=acc is None)
+            if shield_acc is not None:  # the shield's overrides for this step's frames, the caller's elsewhere
+                acc = shield_acc if acc is None else np.where(np.isnan(shield_acc), acc, shield_acc)
         if next_state is not None:  # the first decision of the shield's final roll-out is this very step
             self.state = next_state
         else:
@@ -442,7 +444,13 @@ class FastMergeEnv(VectorEnv):
             "all_certified": (out.certified | ~mask).all(axis=1),
             "time_ms": 1000 * (time.perf_counter() - start),
         }
-        return executed, info, out.next_state
+        acc = None
+        if out.accelerations is not None:
+            acc = np.full((self.num_envs, self.max_cavs, self.frames), np.nan)
+            t = min(self.frames, out.accelerations.shape[2])
+            acc[:, :, :t] = np.where(mask[..., None], out.accelerations[:, :, :t], np.nan)
+            info["accelerations"] = acc
+        return executed, info, (out.next_state if acc is None else None), acc
 
     # ------------------------------------------------------------------ observation, reward, info
 

@@ -55,10 +55,15 @@ class BatchDecision:
     repaired: list[list[int]] | None = None
     trace: list[list[np.ndarray]] | None = None
     rollouts: np.ndarray | None = None  # (E,)
+    accelerations: np.ndarray | None = None  # (E, C, T) a shield's acceleration overrides [m/s2], NaN: none
 
     @property
     def intervened(self) -> np.ndarray:
-        return (self.actions != self.proposed) & self.valid
+        """(E, C): the action was changed, or the shield overrides the CAV's acceleration."""
+        changed = self.actions != self.proposed
+        if self.accelerations is not None:
+            changed = changed | ~np.isnan(self.accelerations).all(axis=-1)
+        return changed & self.valid
 
 
 def batchable(shield) -> bool:
@@ -142,17 +147,25 @@ def correct_state(shield, road: Road, state: TrafficState, n_cavs: np.ndarray, c
 
     actions = codes.copy()
     certified = np.zeros((e, c), dtype=bool)
+    overrides: dict[tuple[int, int], list[float]] = {}
     for k in range(e):
         n = int(n_cavs[k])
         scene = scene_of(road, state, k, n)
         result = shield.correct(scene, {f"cav{i}": int(codes[k, i]) for i in range(n)})
-        if result.accelerations:
-            raise ValueError(f"shield {shield.name!r} returns acceleration overrides; correct_state takes "
-                             "meta-action shields only")
         for i in range(n):
-            actions[k, i] = result.actions[f"cav{i}"]
-            certified[k, i] = result.certificates[f"cav{i}"].certified
-    return BatchDecision(actions, codes, certified, valid)
+            cid = f"cav{i}"
+            actions[k, i] = result.actions[cid]
+            certified[k, i] = result.certificates[cid].certified
+            if result.accelerations and cid in result.accelerations:
+                overrides[(k, i)] = list(result.accelerations[cid])
+    acc = None
+    if overrides:
+        t = max(len(values) for values in overrides.values())
+        acc = np.full((e, c, t), np.nan)
+        for (k, i), values in overrides.items():
+            acc[k, i, : len(values)] = values
+    decision = BatchDecision(actions, codes, certified, valid, accelerations=acc)
+    return decision
 
 
 # ---------------------------------------------------------------------------------- the batched SEM
