@@ -43,8 +43,7 @@ class KFAC(torch.optim.Optimizer):
         self.G: dict[int, torch.Tensor] = {}
         self._eig: dict[int, tuple] = {}
         for i, layer in enumerate(self.layers):
-            layer.register_forward_pre_hook(self._make_forward_hook(i))
-            layer.register_full_backward_hook(self._make_backward_hook(i))
+            layer.register_forward_hook(self._make_hook(i))
 
     # ------------------------------------------------------------------ statistics
 
@@ -68,22 +67,21 @@ class KFAC(torch.optim.Optimizer):
         else:
             store[i].mul_(self.stat_decay).add_(value, alpha=1 - self.stat_decay)
 
-    def _make_forward_hook(self, i: int):
-        def hook(module, inputs):
+    def _make_hook(self, i: int):
+        """Forward hook of layer i: A from its input; a gradient hook on its output gives G."""
+        def on_grad(g: torch.Tensor) -> None:
+            g = g.detach().reshape(-1, self.layers[i].out_features)
+            g = g * g.shape[0]  # per-sample gradients of a batch-mean loss
+            self._running(self.G, i, g.T @ g / g.shape[0])
+
+        def hook(module, inputs, output):
             if not self._capturing:
                 return
             a = inputs[0].detach().reshape(-1, module.in_features)
             a = torch.cat([a, torch.ones(a.shape[0], 1, dtype=a.dtype)], dim=1)
             self._running(self.A, i, a.T @ a / a.shape[0])
-        return hook
-
-    def _make_backward_hook(self, i: int):
-        def hook(module, grad_input, grad_output):
-            if not self._capturing:
-                return
-            g = grad_output[0].detach().reshape(-1, module.out_features)
-            g = g * g.shape[0]  # per-sample gradients of a batch-mean loss
-            self._running(self.G, i, g.T @ g / g.shape[0])
+            if output.requires_grad:
+                output.register_hook(on_grad)
         return hook
 
     # ------------------------------------------------------------------ step

@@ -75,8 +75,8 @@ def sample_masked(logits: np.ndarray, rng: np.random.Generator) -> tuple[np.ndar
 
     Inverse-CDF sampling on the float64 softmax: an action of probability 0 (masked) is never drawn, since
     it adds an empty interval to the CDF; a draw that rounding pushes past the total takes the last action
-    of positive probability. Returns (actions (N,), their log-probabilities (N,) from float32
-    log-softmax, as the update recomputes them)."""
+    of positive probability. Returns (actions (N,), their log-probabilities (N,) computed as the update
+    recomputes them, by ``torch.distributions.Categorical`` on the float32 logits)."""
     lg = np.asarray(logits, dtype=np.float64)
     p = np.exp(lg - lg.max(axis=-1, keepdims=True))
     cdf = np.cumsum(p, axis=-1)
@@ -84,8 +84,9 @@ def sample_masked(logits: np.ndarray, rng: np.random.Generator) -> tuple[np.ndar
     actions = (cdf <= u[:, None]).sum(axis=-1)
     last_positive = p.shape[-1] - 1 - np.argmax((p > 0)[:, ::-1], axis=-1)
     actions = np.minimum(actions, last_positive)
-    logp = torch.log_softmax(torch.as_tensor(logits, dtype=torch.float32), dim=-1).numpy()
-    return actions.astype(np.int64), logp[np.arange(len(actions)), actions]
+    actions = actions.astype(np.int64)
+    dist = torch.distributions.Categorical(logits=torch.as_tensor(logits, dtype=torch.float32))
+    return actions, dist.log_prob(torch.from_numpy(actions)).numpy()
 
 
 class ValueNorm(nn.Module):
