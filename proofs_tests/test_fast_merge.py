@@ -1,0 +1,309 @@
+"""Tests of the batched fast simulator (``shieldpis.envs.fast_merge``) and the batched shields
+(``shieldpis.shields.batch``), against the reference env on the real highway-env and the per-scene shields.
+
+Exact comparisons throughout (==): the fast simulator reproduces the reference env bit for bit.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode
+
+import shieldpis
+from shieldpis import ENV_ID, make_shield
+from shieldpis.envs import make_fast_merge
+from shieldpis.envs.fast_merge import FastMergeEnv
+from shieldpis.envs.fast_parity import run_parity
+from shieldpis.predict import joint_rollout
+from shieldpis.shields.batch import correct_batch, correct_state
+from shieldpis.wrappers import ShieldWrapper
+
+MODES = [("easy", "homogeneous"), ("hard", "homogeneous")]
+OTHER_TRAFFIC = [("easy", "heterogeneous"), ("hard", "heterogeneous"), ("easy", "released"), ("hard", "released")]
+
+
+def _random_actions(env: FastMergeEnv, seed: int, steps: int) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 5, size=(steps, env.num_envs, env.max_cavs))
+
+
+def _result_dict(result) -> dict:
+    d = result.to_dict()
+    d.pop("timing_ms")
+    return d
+
+
+# ------------------------------------------------------------------------------------------ parity
+
+
+@pytest.mark.parametrize(("mode", "traffic"), MODES)
+def test_same_seed_and_actions_give_the_reference_episode(mode, traffic):
+    report = run_parity(mode, traffic, episodes=20, seed=1000, steps=60)
+    assert report.decisions > 20 * 10
+    assert report.divergent == [], [d.line() for d in report.divergent]
+
+
+@pytest.mark.parametrize(("mode", "traffic"), OTHER_TRAFFIC)
+def test_every_traffic_mix_gives_the_reference_episode(mode, traffic):
+    report = run_parity(mode, traffic, episodes=5, seed=2000, steps=40)
+    assert report.divergent == [], [d.line() for d in report.divergent]
+
+
+def test_parity_check_sees_a_changed_reward_weight():
+    """The harness compares for real: a fast env with another collision weight diverges once a CAV crashes."""
+    from shieldpis.envs import fast_parity
+
+    original = fast_parity._reference_episode
+
+    def heavier(cfg, seed, actions):
+        return original({**cfg, "collision_reward": 201.0}, seed, actions)
+
+    fast_parity._reference_episode = heavier
+    try:
+        report = run_parity("hard", "homogeneous", episodes=4, seed=0, steps=40)
+    finally:
+        fast_parity._reference_episode = original
+    assert report.crashes > 0
+    assert len(report.divergent) == report.crashes
+    assert all("reward" in d.quantities for d in report.divergent)
+
+
+def test_initial_state_is_the_reference_scene():
+    from shieldpis import Scene
+
+    fast = FastMergeEnv(4, config={"mode": "hard", "traffic": "heterogeneous"})
+    fast.reset(seed=7)
+    for k in range(4):
+        env = gym.make(ENV_ID, config={"mode": "hard", "traffic": "heterogeneous"})
+        env.reset(seed=7 + k)
+        assert fast.scene(k) == Scene.from_highway_env(env)
+        assert fast.hv_styles[k] == env.unwrapped.hv_styles
+
+
+def test_acceleration_overrides_match_the_joint_rollout_and_the_reference_env():
+    fast = FastMergeEnv(1, config={"mode": "hard", "n_cavs": 4, "n_hvs": 4})
+    fast.reset(seed=3)
+    ref = gym.make(ENV_ID, config={"mode": "hard", "n_cavs": 4, "n_hvs": 4}).unwrapped
+    ref.reset(seed=3)
+    scene = fast.scene(0)
+    acc = np.full((1, 4, 3), np.nan)
+    acc[0, 1] = [-3.0, -2.0, -1.0]
+    acc[0, 3] = [2.0, 2.0, 2.0]
+    actions = np.array([[1, 3, 4, 0]])
+    traj = joint_rollout(scene, actions[0], horizon=1, accelerations={"cav1": [-3.0, -2.0, -1.0],
+                                                                     "cav3": [2.0, 2.0, 2.0]})
+    ref.set_acceleration_overrides({1: [-3.0, -2.0, -1.0], 3: [2.0, 2.0, 2.0]})
+    ref_obs, ref_reward, *_ = ref.step(tuple(actions[0]))
+    obs, reward, *_ = fast.step(actions, accelerations=acc)
+    st = fast.state
+    n = scene.n_vehicles
+    assert np.array_equal(np.stack([st.x[0, :n], st.y[0, :n], st.heading[0, :n], st.speed[0, :n]], -1),
+                          traj.states[:, -1])
+    assert np.array_equal(np.stack(ref_obs), obs[0]) and ref_reward == reward[0]
+
+
+# ------------------------------------------------------------------------------------------ shields
+
+
+def _scenes(mode: str, n_envs: int, steps: int, seed: int):
+    fast = FastMergeEnv(n_envs, config={"mode": mode, "traffic": "heterogeneous"})
+    fast.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    scenes, actions = [], []
+    for t, a in enumerate(_random_actions(fast, seed, steps)):
+        fast.step(a)
+        if t >= steps - 3:
+            for k in range(n_envs):
+                scene = fast.scene(k)
+                scenes.append(scene)
+                actions.append({cid: int(x) for cid, x in zip(scene.cav_ids, rng.integers(0, 5, scene.n_cavs))})
+    return scenes, actions
+
+
+@pytest.mark.parametrize("config", [{}, {"safety_distance": 0.5, "fallback": "max-margin"},
+                                    {"intent_model": "once", "horizon": 5}])
+def test_batched_sem_gives_the_per_scene_results(config):
+    scenes, actions = _scenes("hard", 12, 16, seed=11)
+    one, batch = make_shield("sem", seed=5, **config), make_shield("sem", seed=5, **config)
+    expected = [one.correct(s, a) for s, a in zip(scenes, actions)]
+    got = correct_batch(batch, scenes, actions)
+    assert [_result_dict(r) for r in got] == [_result_dict(r) for r in expected]
+    assert [r.extra for r in got] == [r.extra for r in expected]
+    assert sum(bool(r.intervened) for r in expected) >= 3  # the scenes exercise corrections
+    assert one.rng.random() == batch.rng.random()  # the generator advanced alike
+
+
+def test_batched_sem_with_mixed_scene_sizes_and_easy_scenes():
+    scenes, actions = _scenes("easy", 10, 14, seed=4)
+    scenes = scenes[::-1]
+    actions = actions[::-1]
+    one, batch = make_shield("sem", seed=1), make_shield("sem", seed=1)
+    assert [_result_dict(r) for r in correct_batch(batch, scenes, actions)] == [
+        _result_dict(one.correct(s, a)) for s, a in zip(scenes, actions)]
+
+
+def test_generic_path_is_one_correct_per_scene():
+    scenes, actions = _scenes("hard", 3, 5, seed=2)
+    got = correct_batch(make_shield("none"), scenes, actions)
+    assert [_result_dict(r) for r in got] == [_result_dict(make_shield("none").correct(s, a))
+                                              for s, a in zip(scenes, actions)]
+    with pytest.raises(ValueError, match="actions_list"):
+        correct_batch(make_shield("sem"), scenes, actions[:-1])
+
+
+@pytest.mark.parametrize("mode", ["easy", "hard"])
+def test_shielded_fast_env_is_the_shield_wrapper_on_the_reference_env(mode):
+    """E = 1: the same shield seed, the same proposals give the same executed actions, certificates,
+    observations and rewards as ShieldWrapper around the reference env."""
+    interventions = 0
+    for seed in range(2):
+        fast = FastMergeEnv(1, config={"mode": mode}, shield=make_shield("sem", seed=seed))
+        fast.reset(seed=seed)
+        ref = ShieldWrapper(gym.make(ENV_ID, config={"mode": mode}), make_shield("sem", seed=seed))
+        ref.reset(seed=seed)
+        for a in _random_actions(fast, seed, 40):
+            n = int(fast.n_cavs[0])
+            r_obs, r_reward, r_term, r_trunc, r_info = ref.step(tuple(int(x) for x in a[0, :n]))
+            obs, reward, term, trunc, info = fast.step(a)
+            ended = term[0] or trunc[0]
+            assert np.array_equal(np.stack(r_obs), (info["final_obs"][0] if ended else obs[0])[:n])
+            assert (r_reward, r_term, r_trunc) == (reward[0], term[0], trunc[0])
+            for key in ("executed", "intervened", "certified"):
+                assert tuple(info["shield"][key][0, :n]) == r_info["shield"][key]
+            interventions += sum(r_info["shield"]["intervened"])
+            if ended:
+                break
+    assert interventions > 0 or mode == "easy"
+
+
+def test_correct_state_next_state_is_the_env_step():
+    fast = FastMergeEnv(6, config={"mode": "hard"})
+    fast.reset(seed=9)
+    plain = FastMergeEnv(6, config={"mode": "hard"})
+    plain.reset(seed=9)
+    shield = make_shield("sem")
+    for a in _random_actions(fast, 9, 6):
+        out = correct_state(shield, fast.road, fast.state, fast.n_cavs, a, fast.sim)
+        fast.step(out.actions)
+        plain.step(out.actions)
+        for name in ("x", "y", "heading", "speed", "lane", "target_lane", "target_speed", "timer", "crashed"):
+            assert np.array_equal(getattr(out.next_state, name), getattr(plain.state, name), equal_nan=True)
+        assert np.array_equal(fast.state.x, plain.state.x)
+
+
+# ------------------------------------------------------------------------------------------ vector env API
+
+
+def test_spaces_and_shapes():
+    env = make_fast_merge(5, mode="hard", seed=0)
+    obs, info = env.reset()
+    assert env.num_envs == 5 and env.single_observation_space.shape == (6, 5, 5)
+    assert obs.shape == (5, 6, 5, 5) and obs.dtype == np.float32 and obs in env.observation_space
+    assert env.single_action_space.nvec.tolist() == [5] * 6
+    obs, rewards, terminated, truncated, info = env.step(env.action_space.sample())
+    assert rewards.shape == terminated.shape == truncated.shape == (5,)
+    assert info["agents_rewards"].shape == (5, 6) and info["action_mask"].shape == (5, 6, 5)
+    mask = info["agents_mask"]
+    assert (mask.sum(axis=1) == info["n_cavs"]).all()
+    assert (obs[~mask] == 0).all() and (info["agents_rewards"][~mask] == 0).all()
+    assert (info["action_mask"][~mask] == [0, 1, 0, 0, 0]).all()
+    assert env.metadata["autoreset_mode"] is AutoresetMode.SAME_STEP
+
+
+def test_registered_vector_entry_point():
+    env = gym.make_vec(shieldpis.FAST_ENV_ID, num_envs=3, config={"mode": "hard"})
+    assert isinstance(env, FastMergeEnv) and env.reset(seed=0)[0].shape == (3, 6, 5, 5)
+
+
+def test_same_seed_same_episodes_and_per_env_seeds():
+    a, b = FastMergeEnv(3, config={"mode": "hard"}), FastMergeEnv(3, config={"mode": "hard"})
+    c = FastMergeEnv(1, config={"mode": "hard"})
+    obs_a, _ = a.reset(seed=40)
+    obs_b, _ = b.reset(seed=[40, 41, 42])
+    obs_c, _ = c.reset(seed=42)
+    assert np.array_equal(obs_a, obs_b) and np.array_equal(obs_a[2], obs_c[0])
+    for actions in _random_actions(a, 0, 30):
+        out_a, out_b = a.step(actions), b.step(actions)
+        out_c = c.step(actions[2:])
+        assert np.array_equal(out_a[0], out_b[0]) and np.array_equal(out_a[1], out_b[1])
+        assert np.array_equal(out_a[0][2], out_c[0][0]) and out_a[1][2] == out_c[1][0]
+    other, _ = FastMergeEnv(3, config={"mode": "hard"}).reset(seed=41)
+    assert not np.array_equal(other, obs_a)
+
+
+def test_same_step_autoreset_returns_the_next_episode():
+    """An episode that ends is reset in the same step: obs is the next episode's first observation (the
+    reference env's seedless reset after it), final_obs the last one."""
+    cfg = {"mode": "hard", "duration": 5}
+    fast = FastMergeEnv(2, config=cfg)
+    fast.reset(seed=[5, 6])
+    ref = gym.make(ENV_ID, config=cfg).unwrapped
+    ref.reset(seed=5)
+    actions = np.ones((2, fast.max_cavs), dtype=np.int64)
+    taken = 0
+    for _ in range(5):
+        n = len(ref.controlled_vehicles)
+        r_obs, *_ = ref.step((1,) * n)
+        obs, rewards, terminated, truncated, info = fast.step(actions)
+        taken += 1
+        if terminated[0] or truncated[0]:
+            break
+    assert truncated[0] or terminated[0]
+    assert info["_final_obs"][0] and np.array_equal(info["final_obs"][0][:n], np.stack(r_obs))
+    next_obs, _ = ref.reset()
+    assert np.array_equal(obs[0, : len(next_obs)], np.stack(next_obs))
+    assert info["decisions"][0] == 0 and info["final_info"]["decisions"][0] == taken
+
+
+def test_next_step_autoreset_resets_on_the_following_step():
+    cfg = {"mode": "hard", "duration": 3}
+    fast = FastMergeEnv(2, config=cfg, autoreset_mode=AutoresetMode.NEXT_STEP)
+    same = FastMergeEnv(2, config=cfg)
+    fast.reset(seed=8)
+    same.reset(seed=8)
+    actions = np.ones((2, fast.max_cavs), dtype=np.int64)
+    for _ in range(3):
+        obs, rewards, terminated, truncated, info = fast.step(actions)
+        s_obs, _, _, _, s_info = same.step(actions)
+    assert truncated.all() and "final_obs" not in info
+    assert np.array_equal(obs, np.stack(s_info["final_obs"]))
+    obs, rewards, terminated, truncated, info = fast.step(actions)  # the reset step: actions ignored
+    assert (rewards == 0).all() and not terminated.any() and not truncated.any()
+    assert np.array_equal(obs, s_obs) and (info["decisions"] == 0).all()
+    assert fast.metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP
+
+
+def test_render_returns_an_rgb_image():
+    env = FastMergeEnv(3, config={"mode": "hard"}, render_mode="rgb_array")
+    env.reset(seed=0)
+    env.step(np.ones((3, 6), dtype=np.int64))
+    image = env.render(index=2)
+    assert image.ndim == 3 and image.shape[2] == 3 and image.dtype == np.uint8
+    assert image.shape[0] > 50 and image.shape[1] > 200 and image.std() > 0
+    assert FastMergeEnv(1).render() is None
+    with pytest.raises(ValueError, match="index"):
+        env.render(index=3)
+
+
+@pytest.mark.parametrize(("kwargs", "field"), [
+    ({"config": {"mode": "medium"}}, "mode"),
+    ({"config": {"observation": {}}}, "observation"),
+    ({"config": {"n_cavs": 9}}, "n_cavs"),
+    ({"num_envs": 0}, "num_envs"),
+    ({"render_mode": "human"}, "render_mode"),
+])
+def test_bad_config_names_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        FastMergeEnv(**{"num_envs": 1, **kwargs})
+
+
+def test_bad_actions_name_the_field():
+    env = FastMergeEnv(2, config={"mode": "hard", "n_cavs": 3})
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="actions"):
+        env.step(np.ones((2, 2), dtype=np.int64))
+    with pytest.raises(ValueError, match=r"actions\[1, 2\]"):
+        env.step(np.array([[1, 1, 1], [1, 1, 7]]))
+    with pytest.raises(ValueError, match="accelerations"):
+        env.step(np.ones((2, 3), dtype=np.int64), accelerations=np.zeros((2, 4)))
