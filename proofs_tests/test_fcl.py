@@ -398,3 +398,70 @@ def test_cli_verify_exit_codes(tmp_path):
     assert bad.returncode == 1 and json.loads(bad.stdout)["violations"]
     assert broken.returncode == 2 and broken.stderr.count("\n") == 1 and "result.schema" in broken.stderr
     assert "Traceback" not in broken.stderr
+
+
+def test_closed_loop_no_certified_cav_crashes_with_the_fcl_shield():
+    """In the reference env, wrapped with the fcl shield: a CAV certified at a decision never crashes in the
+    step that follows (the HVs move exactly as the idm-mobil prediction)."""
+    import gymnasium as gym
+
+    import shieldpis
+    from shieldpis.wrappers import ShieldWrapper
+
+    env = ShieldWrapper(gym.make(shieldpis.ENV_ID, config={"mode": "hard"}), "fcl")
+    rng = np.random.default_rng(1)
+    steps = certified_crashes = 0
+    for seed in range(2):
+        _, info = env.reset(seed=seed)
+        for _ in range(100):
+            action = tuple(int(rng.choice(np.flatnonzero(m))) for m in info["action_mask"])
+            _, _, terminated, truncated, info = env.step(action)
+            steps += 1
+            certified_crashes += sum(ok and crash for ok, crash in zip(info["shield"]["certified"],
+                                                                        info["agents_crashed"]))
+            if terminated or truncated:
+                break
+    assert steps > 100 and certified_crashes == 0
+
+
+def _replacements_checked(shield, scene, proposal) -> int:
+    """Re-state the replacement rule on every replacement of one decision (see the test below); returns
+    how many replacements were checked."""
+    from shieldpis.intent import available_actions
+    from shieldpis.shields.sem import CANDIDATE_ORDER
+
+    result = shield.correct(scene, proposal)
+    order = [scene.cav_ids.index(cid) for cid in result.extra["priority_order"]]
+    before = np.array([result.proposed[cid] for cid in scene.cav_ids])
+    available = available_actions(scene)
+    replaced = 0
+    for step, c in enumerate(order):
+        after = np.array(result.extra["trace"][step])
+        if after[c] != before[c] and result.certificates[scene.cav_ids[c]].fallback is None:
+            states, crashed, _ = shield._rollouts(scene, before[None])
+            conflict_before = shield._conflicts(scene, states, crashed)[0][0]
+            keep = [h for h in order[:step] if not conflict_before[h]]
+            cands = np.array([a for a in CANDIDATE_ORDER if available[c, a]])
+            sets = np.repeat(before[None], len(cands), axis=0)
+            sets[:, c] = cands
+            states, crashed, _ = shield._rollouts(scene, sets)
+            conflict, checks = shield._conflicts(scene, states, crashed)
+            ok = ~conflict[:, c] & ~conflict[:, keep].any(axis=1)
+            clearance = np.array([ch.min_distance(c) for ch in checks])
+            best = np.flatnonzero(ok)[np.argmax(clearance[ok])]
+            assert after[c] == cands[best], f"{scene.cav_ids[c]}: took {after[c]}, the rule gives {cands[best]}"
+            replaced += 1
+        before = after
+    return replaced
+
+
+def test_every_replacement_has_the_largest_clearance_among_acceptable_candidates():
+    """On seeded hard-mode decisions with random proposals, every replacement (fallbacks aside): given the
+    actions before it, the chosen action leaves the CAV and every higher-priority conflict-free CAV
+    conflict-free, and no such candidate has a larger smallest FCL distance over the horizon (ties: the
+    first in [IDLE, LEFT, RIGHT, FASTER, SLOWER])."""
+    from shieldpis.bench import _decision_scenes
+
+    shield = make_shield("fcl")
+    checked = sum(_replacements_checked(shield, scene, proposal) for _, scene, proposal, _ in _decision_scenes(30, 0))
+    assert checked >= 3

@@ -23,7 +23,8 @@ the simulator's collision rule, and, with ``continuous=True``, every interval be
 clear. ``min_margin`` is the smallest FCL distance over the horizon minus the safety distance. The result's
 ``extra["continuous_time"]`` (and ``"continuous_time"`` in ``to_dict``) is true only when the option is on
 and every CAV's certificate covers the intervals; ``extra["continuous_time_certified"]`` lists the CAVs it
-covers. ``shieldpis.verify.verify`` re-checks the result with the independent SAT / polygon kernel.
+covers; ``extra["geometry_ms"]`` the time spent on geometry (the rest is the roll-outs, as in the SEM).
+``shieldpis.verify.verify`` re-checks the result with the independent SAT / polygon kernel.
 """
 
 from __future__ import annotations
@@ -101,6 +102,7 @@ class FCLShield(SEMShield):
         super().__init__(horizon, safety_distance, intent_model, prediction_model, fallback, alpha, noise_std,
                          headway_time, seed, frames_per_decision, dt)
         self.continuous = bool(continuous)
+        self._geometry_ms = 0.0
 
     # ------------------------------------------------------------------ geometry of roll-outs
 
@@ -154,13 +156,18 @@ class FCLShield(SEMShield):
     # ------------------------------------------------------------------ hooks of the SEM's procedure
 
     def _conflicts(self, scene: Scene, states: np.ndarray, crashed: np.ndarray):
-        checks = self.check(scene, states, crashed)
-        out = np.array([ch.cav_conflicts() for ch in checks], dtype=bool).reshape(len(checks), scene.n_cavs)
+        with Timer() as timer:
+            checks = self.check(scene, states, crashed)
+            out = np.array([ch.cav_conflicts() for ch in checks], dtype=bool).reshape(len(checks), scene.n_cavs)
+        self._geometry_ms += timer.ms
         return out, checks
 
     def _margins(self, scene, c, cands, states, targets, checks) -> np.ndarray:
         """Largest minimum FCL distance over the horizon: CAV ``c``'s clearance in each candidate roll-out."""
-        return np.array([ch.min_distance(c) for ch in checks])
+        with Timer() as timer:
+            out = np.array([ch.min_distance(c) for ch in checks])
+        self._geometry_ms += timer.ms
+        return out
 
     # ------------------------------------------------------------------ the result
 
@@ -196,6 +203,7 @@ class FCLShield(SEMShield):
         return out
 
     def correct(self, scene: Scene, actions=None) -> FCLResult:
+        self._geometry_ms = 0.0  # time in the geometry (checks, margins, certificates) of this decision
         with Timer() as timer:
             proposed = cav_actions(scene, actions)
             final, states, crashed, targets, fallbacks, order, n_rollouts, check = self._correct(scene, proposed)
@@ -205,12 +213,14 @@ class FCLShield(SEMShield):
             lanes[:, 0] = scene.lane
             lanes[:, 1:] = scene.road.closest_lane(states[:, 1:, :2], states[:, 1:, 2])
             traj = Trajectories(scene.ids, states, crashed, lanes, targets, self.dt, self.prediction_model)
-            certs = self.certificates(scene, check, fallbacks)
+            with Timer() as cert_timer:
+                certs = self.certificates(scene, check, fallbacks)
+            self._geometry_ms += cert_timer.ms
             covered = [cid for cid, cert in certs.items() if cert.certified] if self.continuous else []
             extra = {"priority_order": [scene.cav_ids[c] for c in order], "rollouts": n_rollouts,
                      "trace": [t.tolist() for t in getattr(self, "last_trace", [])], "kernel": "fcl",
                      "continuous": self.continuous, "continuous_time": self.continuous and len(covered) == len(certs),
-                     "continuous_time_certified": covered}
+                     "continuous_time_certified": covered, "geometry_ms": self._geometry_ms}
             ids = scene.cav_ids
             result = FCLResult(
                 shield=self.name, actions={cid: int(a) for cid, a in zip(ids, final)},
