@@ -81,7 +81,11 @@ def test_overlap_at_sample_zero_is_never_certified(scene, codes, data):
 def test_lower_priority_corrections_never_change_higher_priority_actions(scene, codes):
     result = assert_priority_respected(make_shield("sem"), scene, _proposal(scene, codes))
     trace = np.array(result.extra["trace"])
-    assert [result.actions[cid] for cid in scene.cav_ids] == trace[-1].tolist()
+    repaired = set(result.extra["repaired"])
+    for c, cid in enumerate(scene.cav_ids):  # the pass's last row is final, but for CAVs the repair pass fixed
+        assert result.actions[cid] == trace[-1][c] or cid in repaired
+    for cid in repaired:  # a repair gives a certificate
+        assert result.certificates[cid].certified
 
 
 class _LyingShield:

@@ -264,6 +264,8 @@ class Scene:
                 text, where = Path(source).read_text(), str(source)
             except OSError as err:
                 raise SceneError("scene", f"cannot read {source}: {err.strerror or err}") from None
+            except ValueError:  # an embedded null byte, which no file name holds
+                raise SceneError("scene", f"not a file name: {source!r}") from None
             except UnicodeDecodeError:
                 raise SceneError("scene", f"{source} is not UTF-8 text") from None
         try:

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import strategies as st
 
-from shieldpis.road import Road
+from shieldpis.road import PRESETS, Road
 from shieldpis.scene import CAV_TARGET_SPEEDS, SCHEMA, STYLES, Scene
 
 
@@ -86,6 +86,112 @@ def scenes(**kwargs) -> st.SearchStrategy[Scene]:
     return scene_dicts(**kwargs).map(Scene.from_dict)
 
 
+def proposals(scene: Scene) -> st.SearchStrategy[dict[str, int]]:
+    """Proposed actions for ``scene``: one action code 0-4 per CAV (any code, available or not)."""
+    return st.fixed_dictionaries({cid: st.integers(0, 4) for cid in scene.cav_ids})
+
+
+_GAPS = st.one_of(  # [m] bumper-to-bumper gaps: touching, within rounding of touching, tight, ordinary
+    st.sampled_from([0.0, 1e-12, 1e-9, 1e-6, 1e-3, 0.01]),
+    _finite(0.0, 2.0),
+    _finite(2.0, 30.0),
+)
+
+
+@st.composite
+def dense_scene_dicts(draw, road: str = "paper-merge", max_cavs: int = 4, max_hvs: int = 6,
+                      speeds: tuple[float, float] = (0.0, 40.0), window: float = 90.0) -> dict:
+    """Dense traffic near the end of the merge lane: vehicles queued on the merge lane and on the main lane
+    beside it within ``window`` m of the merge end, bumper to bumper with gaps that are often exactly zero or
+    within rounding of zero (near-touching boxes), at any speed."""
+    from shieldpis.shields.sem import merge_lanes
+
+    road_obj = Road.preset(road)
+    merge = int(np.flatnonzero(merge_lanes(road_obj))[0])
+    beside = [merge, *road_obj.side_lanes(merge)]
+    n_cavs = draw(st.integers(1, max_cavs))
+    n_hvs = draw(st.integers(0, max_hvs))
+    kinds = ["cav"] * n_cavs + ["hv"] * n_hvs
+    kinds = [kinds[i] for i in draw(st.permutations(range(len(kinds))))]
+    end = float(road_obj.length[merge])
+    cursor = {lane: end - draw(_finite(0.0, window / 3)) for lane in beside}  # front of the next vehicle [m]
+    vehicles, counts = [], {"cav": 0, "hv": 0}
+    for kind in kinds:
+        lane = draw(st.sampled_from(beside))
+        d = draw(vehicle_dicts(road_obj, f"{kind}{counts[kind]}", kind, speeds))
+        counts[kind] += 1
+        s = cursor[lane] - d["length"] / 2
+        cursor[lane] = s - d["length"] / 2 - draw(_GAPS)
+        x, y = (float(c) for c in road_obj.position(lane, s, 0.0))
+        key = list(road_obj.lane_keys[lane])
+        d.update(x=x, y=y, heading=float(road_obj.heading_at(lane, s)), lane=key, target_lane=key, crashed=False)
+        d.pop("impact", None)
+        vehicles.append(d)
+    actions = {f"cav{i}": draw(st.integers(0, 4)) for i in range(n_cavs)}
+    return {"schema": SCHEMA, "road": road, "vehicles": vehicles, "actions": actions}
+
+
+def dense_scenes(**kwargs) -> st.SearchStrategy[Scene]:
+    """Valid :class:`Scene` objects from :func:`dense_scene_dicts`."""
+    return dense_scene_dicts(**kwargs).map(Scene.from_dict)
+
+
+def any_scenes(max_cavs: int = 5, max_hvs: int = 6) -> st.SearchStrategy[Scene]:
+    """Every kind of scene the suite uses: anywhere on the road, dense near the merge end, and reference-env
+    snapshots (requires highway-env)."""
+    return st.one_of(scenes(min_cavs=1, max_cavs=max_cavs, max_hvs=max_hvs),
+                     dense_scenes(max_cavs=min(max_cavs, 4), max_hvs=max_hvs), env_scenes())
+
+
+_JUNK = st.one_of(st.none(), st.booleans(), st.text(max_size=6), st.lists(st.integers(), max_size=3),
+                  st.dictionaries(st.text(max_size=3), st.integers(), max_size=2),
+                  st.sampled_from([float("nan"), float("inf"), -float("inf"), 1e300, -1e300, 10**400]))
+_NUMERIC = ("x", "y", "heading", "speed", "length", "width", "target_speed")
+
+
+@st.composite
+def invalid_scene_dicts(draw) -> tuple[dict, str]:
+    """A scene dict made invalid in one place, and the field path the error must name: a required field
+    missing, a number replaced by junk (NaN, infinities, huge values, strings, bools, None, containers), a
+    wrong schema, an unknown lane or road, an action out of range. Feed ``d`` to ``Scene.from_dict`` (or
+    write it to a file for the CLI) and expect a ``SceneError`` whose ``field`` is the returned path."""
+    d = draw(scene_dicts(min_cavs=1, max_cavs=2, max_hvs=2))
+    i = draw(st.integers(0, len(d["vehicles"]) - 1))
+    veh, f = d["vehicles"][i], f"vehicles[{i}]"
+    case = draw(st.sampled_from(["missing", "junk number", "schema", "lane", "road", "action", "vehicles", "top"]))
+    if case == "missing":
+        key = draw(st.sampled_from(["id", "kind", "x", "y", "heading", "speed", "lane"]))
+        del veh[key]
+        return d, f"{f}.{key}"
+    if case == "junk number":
+        key = draw(st.sampled_from(_NUMERIC))
+        veh[key] = draw(_JUNK)  # none of them is a finite number within the field's range
+        return d, f"{f}.{key}"
+    if case == "schema":
+        d["schema"] = draw(st.one_of(st.text(max_size=12).filter(lambda t: t != SCHEMA), _JUNK))
+        return d, "schema"
+    if case == "lane":
+        key = draw(st.sampled_from(["lane", "target_lane"]))
+        veh[key] = draw(st.one_of(st.just(["b", "c", 9]), st.just(["z", "q", 0]), st.just(["b", "c"]), _JUNK))
+        return d, f"{f}.{key}"
+    if case == "road":
+        d["road"] = draw(st.one_of(st.text(max_size=10).filter(lambda t: t not in PRESETS),
+                                   st.none(), st.integers()))
+        return d, "road"
+    if case == "action":
+        cav = next(v["id"] for v in d["vehicles"] if v["kind"] == "cav")
+        d["actions"] = {cav: draw(st.one_of(st.integers(5, 10**6), st.integers(-10**6, -1), st.floats(),
+                                            st.text(max_size=3), st.booleans()))}
+        return d, f"actions.{cav}"
+    if case == "vehicles":
+        d["vehicles"] = draw(st.one_of(st.none(), st.integers(), st.text(max_size=3),
+                                       st.dictionaries(st.text(max_size=3), st.integers(), max_size=2)))
+        return d, "vehicles"
+    del d[draw(st.sampled_from(["schema", "road", "vehicles"]))]
+    missing = [k for k in ("schema", "road", "vehicles") if k not in d][0]
+    return d, missing
+
+
 def lane_change_free(scene: Scene) -> bool:
     """True when no vehicle of ``scene`` is mid lane change (``lane == target_lane``)."""
     return bool(np.all(scene.lane == scene.target_lane))
@@ -126,6 +232,7 @@ def env_scenes(draw, modes=("easy", "hard"), traffic=("homogeneous", "heterogene
 #         actions = {cid: codes[k] for k, cid in enumerate(scene.cav_ids)}
 #         assert_sound(my_shield, scene, actions)
 
+SAFE_BAND = 1e-6  # [m] how far every box is grown before a proposal counts as clearly safe
 SPEED_BOUND = 40.0 + 1.0  # [m/s] highway-env's MAX_SPEED, with room for one step past it
 
 
@@ -173,12 +280,14 @@ def assert_idempotent(shield, scene: Scene, actions=None):
 
 
 def assert_safe_input_unchanged(shield, scene: Scene, actions):
-    """When the proposal's own joint roll-out is conflict-free by python-fcl, the shield must keep it."""
+    """When the proposal's own joint roll-out is clearly conflict-free by python-fcl (every box grown by
+    ``SAFE_BAND`` = 1e-6 m on each side still touches nothing, so every gap exceeds 2e-6 m, far above the
+    1e-9 m band certificates keep for rounding), the shield must keep it. Returns None when it is not."""
     from shieldpis.predict import joint_rollout
 
     traj = joint_rollout(scene, actions)
-    for i in scene.cav_indices:
-        if traj.crashed[i].any() or _fcl_first_contact(scene, traj.states, i) is not None:
+    for i in scene.cav_indices:  # safe: no FCL contact even with every box grown by SAFE_BAND on each side
+        if traj.crashed[i].any() or _fcl_first_contact(scene, traj.states, i, grow=SAFE_BAND) is not None:
             return None
     result = shield.correct(scene, actions)
     expected = {cid: int(a) for cid, a in zip(scene.cav_ids, _codes(scene, actions))}
@@ -197,16 +306,17 @@ def assert_priority_respected(shield, scene: Scene, actions=None):
     return result
 
 
-def _fcl_first_contact(scene: Scene, states: np.ndarray, i: int):
+def _fcl_first_contact(scene: Scene, states: np.ndarray, i: int, grow: float = 0.0):
     """(other id, sample) of the first contact python-fcl finds between vehicle ``i``'s boxes along
-    ``states (V, T + 1, 4)`` and any other vehicle's or obstacle's, or None."""
+    ``states (V, T + 1, 4)`` and any other vehicle's or obstacle's (every box grown by ``grow`` m on each
+    side), or None."""
     from shieldpis.geometry import fcl as gfcl
     from shieldpis.geometry.sat import boxes_from_states
 
-    boxes = boxes_from_states(states, scene.length[:, None], scene.width[:, None])
+    boxes = boxes_from_states(states, scene.length[:, None] + 2 * grow, scene.width[:, None] + 2 * grow)
     others = [(scene.ids[j], boxes[j]) for j in range(scene.n_vehicles) if j != i]
-    others += [(f"obstacle{k}", np.repeat(o[None], states.shape[1], axis=0))
-               for k, o in enumerate(scene.road.obstacle_boxes)]
+    obstacles = scene.road.obstacle_boxes + np.array([0, 0, 0, 2 * grow, 2 * grow])
+    others += [(f"obstacle{k}", np.repeat(o[None], states.shape[1], axis=0)) for k, o in enumerate(obstacles)]
     for name, other in others:
         hit = gfcl.trajectories_collide(boxes[i], other)
         if hit.any():
@@ -218,3 +328,65 @@ def _codes(scene: Scene, actions):
     from shieldpis.predict import cav_actions
 
     return cav_actions(scene, actions)
+
+
+# ------------------------------------------------------------------------------------------ closed loop
+
+
+def scene_from_state(scene: Scene, state, row: int = 0) -> Scene:
+    """The scene of ``scene``'s vehicles at row ``row`` of a :class:`~shieldpis.models.state.TrafficState`
+    (same ids, road and proposed actions)."""
+    from shieldpis.scene import _replace
+
+    n = scene.n_vehicles
+    values = {name: np.asarray(getattr(state, name)[row, :n]) for name in
+              ("x", "y", "heading", "speed", "lane", "target_lane", "target_speed", "crashed", "impact_x",
+               "impact_y", "delta")}
+    values["lane_change_timer"] = np.where(scene.is_cav, np.nan, np.asarray(state.timer[row, :n]))
+    values["delta"] = np.where(scene.is_cav, np.nan, values["delta"])
+    return _replace(scene, **values)
+
+
+def closed_loop(shield, scene: Scene, decisions: int, rng: np.random.Generator, frames_per_decision: int = 3,
+                dt: float = 1 / 15) -> dict:
+    """Drive ``scene`` for ``decisions`` decisions with our models (exactly the ``idm-mobil`` prediction: the
+    HVs move as the shield predicts them), a random policy over each CAV's available actions, and
+    ``shield`` correcting it; the final actions (and any acceleration overrides) are executed.
+
+    Returns counts: ``steps``, ``certified`` (CAV-steps certified), ``certified_crashes`` (a CAV certified at a
+    decision that is crashed after the step), ``mismatches`` (steps where a result of an ``idm-mobil``
+    shield predicted the step differently from what happened), ``crashes`` (CAV-steps ending crashed)."""
+    from shieldpis.intent import available_actions
+    from shieldpis.models import Simulator
+    from shieldpis.models.state import TrafficState
+
+    sim = Simulator(scene.road, scene.cav_target_speeds, dt)
+    out = {"steps": 0, "certified": 0, "certified_crashes": 0, "mismatches": 0, "crashes": 0}
+    cav = scene.cav_indices
+    for _ in range(decisions):
+        mask = available_actions(scene)
+        proposal = {cid: int(rng.choice(np.flatnonzero(mask[c]))) for c, cid in enumerate(scene.cav_ids)}
+        result = shield.correct(scene, proposal)
+        codes = np.full((1, scene.n_vehicles), -1, dtype=np.int64)
+        codes[0, cav] = [result.actions[cid] for cid in scene.cav_ids]
+        state = TrafficState.from_scene(scene)
+        for k in range(frames_per_decision):
+            override = None
+            if result.accelerations:
+                override = np.full((1, scene.n_vehicles), np.nan)
+                for c, cid in zip(cav, scene.cav_ids):
+                    if cid in result.accelerations:
+                        override[0, c] = result.accelerations[cid][k]
+            state = sim.frame(state, codes if k == 0 else None, override)
+        scene = scene_from_state(scene, state)
+        out["steps"] += 1
+        crashed = scene.crashed[cav]
+        certified = np.array([result.certificates[cid].certified for cid in scene.cav_ids], dtype=bool)
+        out["certified"] += int(certified.sum())
+        out["certified_crashes"] += int((certified & crashed).sum())
+        out["crashes"] += int(crashed.sum())
+        if result.prediction_model == "idm-mobil" and result.trajectories.n_samples > frames_per_decision:
+            predicted = result.trajectories.states[:, frames_per_decision]
+            actual = np.stack([scene.x, scene.y, scene.heading, scene.speed], axis=-1)
+            out["mismatches"] += int(not np.array_equal(predicted, actual))
+    return out
