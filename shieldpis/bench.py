@@ -299,3 +299,32 @@ def format_shield(figures: dict) -> list[str]:
         lines.append(f"{name:<28} {s['median_ms']:>12.2f} {s['p99_ms']:>10.2f} "
                      f"{look['median_ms'] / s['median_ms']:>15.1f}x")
     return lines
+
+
+def bench_sim(seconds: float = 3.0, seed: int = 0, steps: int | None = None, progress=None) -> dict:
+    """``shieldpis bench sim``: env-steps/s of the reference env and of the fast simulator (E = 1, 16, 64,
+    256), without and with the SEM, hard mode, one core; memory per scene; optionally a long run
+    (:mod:`shieldpis.envs.fast_bench`)."""
+    from shieldpis.envs import fast_bench
+
+    return fast_bench.bench_sim(seconds=seconds, seed=seed, steps=steps, progress=progress)
+
+
+def format_sim(figures: dict) -> list[str]:
+    from shieldpis.envs import fast_bench
+
+    return fast_bench.format_sim(figures)
+
+
+def bench_parity_sim(episodes: int = 1000, seed: int = 0) -> list[dict]:
+    """``shieldpis bench parity-sim``: reference env vs fast simulator, episode by episode, every mode and
+    traffic mix (:func:`shieldpis.envs.fast_parity.run_parity`)."""
+    from shieldpis.envs import fast_bench
+
+    return fast_bench.bench_parity_sim(episodes, seed)
+
+
+def format_parity_sim(reports: list[dict]) -> list[str]:
+    from shieldpis.envs import fast_bench
+
+    return fast_bench.format_parity_sim(reports)

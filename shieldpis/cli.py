@@ -77,15 +77,20 @@ def build_parser() -> argparse.ArgumentParser:
     scene.add_argument("--seed", type=_seed, default=0, help="reset seed (default: 0)")
     scene.add_argument("-o", "--output", metavar="FILE", help="output file (default: standard output)")
 
-    bench = sub.add_parser("bench", help="rerunnable benchmarks: models, parity, shield, episodes")
-    bench.add_argument("what", choices=("models", "parity", "shield", "episodes"), help="which benchmark")
+    bench = sub.add_parser("bench", help="rerunnable benchmarks: models, parity, shield, episodes, sim, parity-sim")
+    bench.add_argument("what", choices=("models", "parity", "shield", "episodes", "sim", "parity-sim"),
+                       help="which benchmark")
     bench.add_argument("--shield", action="append", help="episodes: shields to compare (default: none and sem)")
     bench.add_argument("--json", action="store_true", help="shield / episodes: print one JSON object")
     bench.add_argument("--no-progress", action="store_true", help="no progress bar")
     bench.add_argument("--scenes", type=_positive, default=None,
                        help="models / shield: hard-mode scenes (default: 5 / 50)")
     bench.add_argument("--repeats", type=_positive, default=15, help="models: runs per scene (default: 15)")
-    bench.add_argument("--episodes", type=_positive, default=100, help="parity: episodes (default: 100)")
+    bench.add_argument("--episodes", type=_positive, default=100,
+                       help="parity / parity-sim: episodes (per mode and traffic mix for parity-sim; default: 100)")
+    bench.add_argument("--steps", type=_positive, default=None,
+                       help="sim: also a long run of the fast simulator (E = 256) for this many env-steps")
+    bench.add_argument("--seconds", type=_positive, default=3, help="sim: timing per figure [s] (default: 3)")
     bench.add_argument("--seed", type=_seed, default=0, help="first seed (default: 0)")
 
     certify = sub.add_parser("certify", help="correct a scene's proposed actions with a shield; print the result")
@@ -185,6 +190,12 @@ def _cmd_bench(args) -> int:
         lines = bench.bench_models(args.scenes or 5, args.repeats, args.seed)
     elif args.what == "parity":
         lines = bench.bench_parity(args.episodes, args.seed)
+    elif args.what == "sim":
+        figures = bench.bench_sim(args.seconds, args.seed, args.steps)
+        lines = [json.dumps(figures)] if args.json else bench.format_sim(figures)
+    elif args.what == "parity-sim":
+        reports = bench.bench_parity_sim(args.episodes, args.seed)
+        lines = [json.dumps(reports)] if args.json else bench.format_parity_sim(reports)
     elif args.what == "shield":
         figures = bench.bench_shield(args.scenes or 50, args.seed)
         lines = [json.dumps(figures)] if args.json else bench.format_shield(figures)

@@ -1,0 +1,209 @@
+"""``shieldpis bench sim`` and ``shieldpis bench parity-sim``: the fast simulator's speed, memory and parity.
+
+``sim`` measures, side by side in one run on one core (the process pinned to one CPU), hard-mode
+episodes with seeded random actions (resets included, as training sees them):
+
+- the reference env (``shieldpis/Merge-v0`` on highway-env) and the reference env in ``ShieldWrapper``
+  with the SEM: env-steps/s;
+- the fast simulator with E = 1, 16, 64, 256 scenes, without and with the SEM (batched): env-steps/s
+  (E scene-steps per ``step`` call);
+- the memory of the fast simulator per scene: the state arrays, and the process's resident-set growth
+  when building and running E = 256;
+- with ``steps``: a long run of E = 256 scenes for that many env-steps, the resident set sampled ten
+  times (after a warm-up), to show that it does not grow.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+
+import numpy as np
+
+SIZES = (1, 16, 64, 256)
+
+
+def _rss_bytes() -> int:
+    """Resident set size of this process [bytes] (Linux /proc; 0 elsewhere)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+@contextlib.contextmanager
+def _one_core():
+    """Pin this process (all its threads) to one CPU while timing (Linux; elsewhere nothing is pinned)."""
+    try:
+        old = os.sched_getaffinity(0)
+    except AttributeError:  # pragma: no cover
+        yield None
+        return
+    core = min(old)
+    os.sched_setaffinity(0, {core})
+    try:
+        yield core
+    finally:
+        os.sched_setaffinity(0, old)
+
+
+def _reference_rate(shield: str | None, seconds: float, seed: int, mode: str) -> float:
+    import gymnasium as gym
+
+    from shieldpis import ENV_ID, make_shield
+    from shieldpis.wrappers import ShieldWrapper
+
+    env = gym.make(ENV_ID, config={"mode": mode})
+    if shield is not None:
+        env = ShieldWrapper(env, make_shield(shield, seed=seed))
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    steps, start = 0, time.perf_counter()
+    while True:
+        n = len(env.unwrapped.controlled_vehicles)
+        _, _, terminated, truncated, _ = env.step(tuple(int(a) for a in rng.integers(0, 5, size=n)))
+        steps += 1
+        if terminated or truncated:
+            env.reset()
+        elapsed = time.perf_counter() - start
+        if elapsed >= seconds and steps >= 10:
+            return steps / elapsed
+
+
+def _fast_rate(e: int, shield: str | None, seconds: float, seed: int, mode: str) -> float:
+    from shieldpis import make_shield
+    from shieldpis.envs.fast_merge import FastMergeEnv
+
+    env = FastMergeEnv(e, config={"mode": mode}, shield=make_shield(shield, seed=seed) if shield else None)
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    for _ in range(2):  # warm-up: caches, first allocations
+        env.step(rng.integers(0, 5, size=(e, env.max_cavs)))
+    calls, start = 0, time.perf_counter()
+    while True:
+        env.step(rng.integers(0, 5, size=(e, env.max_cavs)))
+        calls += 1
+        elapsed = time.perf_counter() - start
+        if elapsed >= seconds and calls >= 3:
+            return e * calls / elapsed
+
+
+def memory_per_env(e: int = 256, seed: int = 0, mode: str = "hard") -> dict:
+    """Memory per scene of E scenes [bytes]: the state arrays; what the env holds after 20 steps and the
+    peak while stepping (Python allocations, numpy's included, traced by tracemalloc)."""
+    import tracemalloc
+
+    from shieldpis.envs.fast_merge import FastMergeEnv
+
+    tracemalloc.start()
+    try:
+        env = FastMergeEnv(e, config={"mode": mode})
+        env.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        for _ in range(20):
+            env.step(rng.integers(0, 5, size=(e, env.max_cavs)))
+        held, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    state = sum(getattr(env.state, name).nbytes for name in env.state.__dataclass_fields__)
+    return {"num_envs": e, "state_bytes_per_env": state / e, "held_bytes_per_env": held / e,
+            "peak_bytes_per_env": peak / e}
+
+
+def long_run(steps: int, e: int = 256, seed: int = 0, mode: str = "hard", shield: str | None = None,
+             samples: int = 10) -> dict:
+    """Run ``steps`` env-steps of E scenes; the resident set [bytes] at ``samples`` points after a warm-up."""
+    from shieldpis import make_shield
+    from shieldpis.envs.fast_merge import FastMergeEnv
+
+    env = FastMergeEnv(e, config={"mode": mode}, shield=make_shield(shield, seed=seed) if shield else None)
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    calls = max(steps // e, samples)
+    warm = max(calls // 20, 5)
+    for _ in range(warm):
+        env.step(rng.integers(0, 5, size=(e, env.max_cavs)))
+    rss, episodes = [], 0
+    every = max(calls // samples, 1)
+    start = time.perf_counter()
+    for k in range(calls):
+        _, _, terminated, truncated, _ = env.step(rng.integers(0, 5, size=(e, env.max_cavs)))
+        episodes += int((terminated | truncated).sum())
+        if (k + 1) % every == 0 or k == calls - 1:
+            rss.append(_rss_bytes())
+    elapsed = time.perf_counter() - start
+    return {"num_envs": e, "env_steps": calls * e, "episodes": episodes, "seconds": elapsed,
+            "steps_per_s": calls * e / elapsed, "rss_bytes": rss, "rss_growth_bytes": rss[-1] - rss[0]}
+
+
+def bench_sim(sizes=SIZES, seconds: float = 3.0, seed: int = 0, mode: str = "hard", steps: int | None = None,
+              progress=None) -> dict:
+    """The ``shieldpis bench sim`` figures (module docstring); ``seconds`` of timing per measurement."""
+    say = progress or (lambda text: None)
+    memory = memory_per_env(max(sizes), seed, mode)
+    with _one_core() as core:
+        figures = {"reference": {}, "fast": {}, "core": core}
+        say("reference env")
+        figures["reference"]["none"] = _reference_rate(None, seconds, seed, mode)
+        say("reference env + SEM")
+        figures["reference"]["sem"] = _reference_rate("sem", seconds, seed, mode)
+        for e in sizes:
+            say(f"fast simulator, E = {e}")
+            figures["fast"][str(e)] = {"none": _fast_rate(e, None, seconds, seed, mode),
+                                       "sem": _fast_rate(e, "sem", seconds, seed, mode)}
+        figures["speedup"] = {str(e): {k: figures["fast"][str(e)][k] / figures["reference"][k] for k in ("none", "sem")}
+                              for e in sizes}
+        figures["memory"] = memory
+        if steps:
+            say(f"long run, {steps} env-steps")
+            figures["long_run"] = long_run(steps, max(sizes), seed, mode)
+    figures["mode"], figures["seconds_per_measurement"] = mode, seconds
+    return figures
+
+
+def format_sim(figures: dict) -> list[str]:
+    ref = figures["reference"]
+    lines = [f"shieldpis bench sim: env-steps/s, {figures['mode']} mode, random actions, one core "
+             f"({figures['seconds_per_measurement']:.0f} s per figure)",
+             f"{'simulator':<28}{'no shield':>12}{'x ref':>8}{'SEM':>12}{'x ref+SEM':>11}",
+             f"{'reference env (highway-env)':<28}{ref['none']:>12.0f}{1:>8.1f}{ref['sem']:>12.1f}{1:>11.1f}"]
+    for e, row in figures["fast"].items():
+        up = figures["speedup"][e]
+        lines.append(f"{'fast, E = ' + e:<28}{row['none']:>12.0f}{up['none']:>8.1f}{row['sem']:>12.1f}"
+                     f"{up['sem']:>11.1f}")
+    mem = figures["memory"]
+    lines.append(f"memory per scene (E = {mem['num_envs']}): state {mem['state_bytes_per_env'] / 1024:.2f} KiB, "
+                 f"held by the env {mem['held_bytes_per_env'] / 1024:.1f} KiB, peak while stepping "
+                 f"{mem['peak_bytes_per_env'] / 1024:.1f} KiB")
+    run = figures.get("long_run")
+    if run:
+        lines.append(f"long run: {run['env_steps']} env-steps ({run['episodes']} episodes) of E = {run['num_envs']} "
+                     f"in {run['seconds']:.0f} s ({run['steps_per_s']:.0f} steps/s); resident set "
+                     f"{run['rss_bytes'][0] / 2**20:.1f} -> {run['rss_bytes'][-1] / 2**20:.1f} MiB "
+                     f"(growth {run['rss_growth_bytes'] / 2**20:+.2f} MiB; samples "
+                     f"{', '.join(f'{b / 2**20:.1f}' for b in run['rss_bytes'])})")
+    return lines
+
+
+def bench_parity_sim(episodes: int = 1000, seed: int = 0, configs=None, steps: int = 100) -> list[dict]:
+    """``shieldpis bench parity-sim``: :func:`~shieldpis.envs.fast_parity.run_parity` per (mode, traffic)."""
+    from shieldpis.envs.fast_parity import run_parity
+
+    configs = configs or [("easy", "homogeneous"), ("hard", "homogeneous"), ("easy", "heterogeneous"),
+                          ("hard", "heterogeneous"), ("easy", "released"), ("hard", "released")]
+    return [run_parity(mode, traffic, episodes, seed, steps).to_dict() for mode, traffic in configs]
+
+
+def format_parity_sim(reports: list[dict]) -> list[str]:
+    lines = ["shieldpis bench parity-sim: reference env vs fast simulator, same seeds and random actions, exact ==",
+             f"{'mode':<6}{'traffic':<15}{'episodes':>9}{'decisions':>10}{'crashed':>9}{'identical':>10}{'share':>8}"]
+    for r in reports:
+        lines.append(f"{r['mode']:<6}{r['traffic']:<15}{r['episodes']:>9}{r['decisions']:>10}"
+                     f"{r['crashed_episodes']:>9}{r['identical']:>10}{r['identical_fraction']:>8.1%}")
+        lines += [f"  divergent: {d}" for d in r["divergent"]]
+    return lines
+
+
+__all__ = ["bench_parity_sim", "bench_sim", "format_parity_sim", "format_sim", "long_run", "memory_per_env"]
