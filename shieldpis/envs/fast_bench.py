@@ -97,6 +97,9 @@ def memory_per_env(e: int = 256, seed: int = 0, mode: str = "hard") -> dict:
 
     from shieldpis.envs.fast_merge import FastMergeEnv
 
+    warm = FastMergeEnv(1, config={"mode": mode})  # imports and module-level caches, outside the trace
+    warm.reset(seed=seed)
+    warm.step(np.ones((1, warm.max_cavs), dtype=np.int64))
     tracemalloc.start()
     try:
         env = FastMergeEnv(e, config={"mode": mode})
