@@ -248,6 +248,33 @@ def test_intents_are_shared_after_the_first_decision():
         assert (intents[1, 0, :n, 0] == 1).all()  # presence flag of the nearest neighbour
 
 
+@pytest.mark.parametrize("shield, intents", [("off", False), ("sem", True)])
+def test_fast_backend_gives_the_reference_batch_for_one_env(shield, intents):
+    spec = EnvSpec(seed=2, shield=shield, intents=intents)
+    torch.manual_seed(0)
+    weights = Actor(spec.obs_dim, spec.hidden).state_dict()
+    ref = LocalRollouts(spec, 1).collect(weights, 30)
+    fast = LocalRollouts(dataclasses.replace(spec, sim="fast"), 1).collect(weights, 30)
+    for k in ("actions", "executed", "active", "terminated", "truncated"):
+        np.testing.assert_array_equal(fast[k], ref[k], err_msg=k)
+    for k in ("obs", "share_obs", "avail", "logp", "intervened", "rewards"):
+        np.testing.assert_allclose(fast[k], ref[k], rtol=1e-5, atol=1e-5, err_msg=k)
+
+
+def test_fast_backend_state_restores_exactly():
+    spec = EnvSpec(seed=4, shield="sem", intents=True, sim="fast")
+    weights = Actor(spec.obs_dim, spec.hidden).state_dict()
+    a = LocalRollouts(spec, 4)
+    a.collect(weights, 5)
+    state = a.get_state()
+    first = a.collect(weights, 8)
+    b = LocalRollouts(spec, 4)
+    b.set_state(state)
+    again = b.collect(weights, 8)
+    for k in ("obs", "actions", "executed", "rewards", "logp"):
+        np.testing.assert_array_equal(again[k], first[k], err_msg=k)
+
+
 # ------------------------------------------------------------------ runs: resume, algorithms, CLI
 
 

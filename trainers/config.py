@@ -24,6 +24,7 @@ from trainers.algos import ALGOS
 MODES = ("easy", "hard")
 TRAFFIC = ("homogeneous", "heterogeneous", "released")
 REWARDS = ("global", "agent")
+SIMS = ("reference", "fast")
 
 ALGO_DEFAULTS = {
     "mappo": {"shield": "off", "intents": False, "lr": 5e-4, "critic_lr": 5e-4, "value_coef": 1.0},
@@ -47,6 +48,8 @@ class TrainConfig:
     """easy (1-3 CAVs + 1-3 HVs) | hard (3-6 + 3-6)"""
     traffic: str = "homogeneous"
     """homogeneous | heterogeneous | released (HV styles)"""
+    sim: str = "reference"
+    """reference (highway-env) | fast (shieldpis.envs.fast_merge, batched; evaluation stays on reference)"""
     steps: int = 2_000_000
     """env steps to train for (the run stops at the first update that reaches it)"""
     shield: str | None = None
@@ -129,7 +132,7 @@ class TrainConfig:
     def validate(self) -> None:
         from shieldpis.shields import registered_shields
 
-        for name, allowed in (("mode", MODES), ("traffic", TRAFFIC), ("reward", REWARDS)):
+        for name, allowed in (("mode", MODES), ("traffic", TRAFFIC), ("reward", REWARDS), ("sim", SIMS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: must be one of {list(allowed)}, got {getattr(self, name)!r}")
         if self.shield != "off" and self.shield not in registered_shields():

@@ -284,7 +284,7 @@ def evaluate(run: str | Path, episodes: int = 30, macro: bool = True, macro_step
     run = Path(run)
     cfg = load_run_config(run).resolved()
     state = load_checkpoint(run)
-    spec = env_spec(cfg)
+    spec = dataclasses.replace(env_spec(cfg), sim="reference")
     actor = Actor(spec.obs_dim, spec.hidden)
     actor.load_state_dict(state["learner"]["actor"])
     actor.eval()

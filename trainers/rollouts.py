@@ -64,6 +64,7 @@ class EnvSpec:
     intervention_penalty: float = 0.0  # subtracted from the reward (before scaling) of a CAV the shield corrected
     duration: int = 100  # [decisions] episode length
     hidden: tuple[int, ...] = (128, 128)
+    sim: str = "reference"  # "reference" (highway-env, one env at a time) | "fast" (shieldpis.envs.fast_merge)
 
     @property
     def obs_dim(self) -> int:
@@ -272,11 +273,215 @@ class EnvWorker:
         return ep
 
 
+class FastWorker:
+    """Steps its envs as the scenes of one :class:`shieldpis.envs.fast_merge.FastMergeEnv` (batched simulation
+    and, for the SEM, batched shielding), with the same observation encoding and batch layout as
+    :class:`EnvWorker`. Shared intents are the IGM roll-outs (:func:`shieldpis.intent.rollout_cavs`) of the
+    executed actions from the state they were decided in (a CAV's intent in the shield's joint roll-out is
+    the same unless it crashes within the horizon). The shield is one object for the worker's scenes, so its
+    tie-noise draws depend on how scenes are grouped: the same seed and worker count give the same run."""
+
+    def __init__(self, spec: EnvSpec, env_indices: list[int]) -> None:
+        from shieldpis import make_shield
+        from shieldpis.envs import make_fast_merge
+
+        torch.set_num_threads(1)
+        self.spec = spec
+        self.indices = [int(k) for k in env_indices]
+        shield = None
+        if spec.shield != "off":
+            try:
+                shield = make_shield(spec.shield, seed=_seed(spec.seed, self.indices[0], 7), **spec.shield_config)
+            except ValueError as err:
+                if not str(err).startswith("seed"):
+                    raise
+                shield = make_shield(spec.shield, **spec.shield_config)
+        self.env = make_fast_merge(num_envs=len(self.indices), mode=spec.mode, traffic=spec.traffic, shield=shield,
+                                   config={"duration": spec.duration})
+        obs, info = self.env.reset(seed=[_seed(spec.seed, k, 0) % 2 ** 31 for k in self.indices])
+        self.rngs = [np.random.default_rng(_seed(spec.seed, k, 3)) for k in self.indices]
+        self.intent_xy = None  # (K, C, S, 2) the latest shared intents, NaN rows where none
+        self.cur = self._encode(obs, info["agents_mask"], info["action_mask"])
+        self.stats = [self._fresh_stats() for _ in self.indices]
+        self.actor = Actor(spec.obs_dim, spec.hidden)
+
+    @staticmethod
+    def _fresh_stats() -> dict:
+        return {"reward": 0.0, "length": 0, "speed": 0.0, "interventions": 0, "uncertified": 0, "decisions": 0,
+                "crashed": False}
+
+    def get_state(self) -> list[bytes]:
+        return [pickle.dumps((self.env, self.rngs, self.intent_xy, self.cur, self.stats))]
+
+    def set_state(self, states: list[bytes]) -> None:
+        if len(states) != 1:
+            raise ValueError(f"state: {len(states)} states for one fast-sim worker")
+        self.env, self.rngs, self.intent_xy, self.cur, self.stats = pickle.loads(states[0])
+
+    def _encode(self, obs: np.ndarray, agents_mask: np.ndarray, action_mask: np.ndarray) -> dict:
+        s = self.spec
+        k, c = obs.shape[:2]
+        if c > s.n_slots:
+            raise ValueError(f"n_slots: the env has {c} CAV slots but the run has {s.n_slots}")
+        kin = np.zeros((k, s.n_slots, KIN_DIM), np.float32)
+        kin[:, :c] = obs.reshape(k, c, KIN_DIM)
+        active = np.zeros((k, s.n_slots), np.float32)
+        active[:, :c] = agents_mask
+        eye = np.broadcast_to(np.eye(s.n_slots, dtype=np.float32), (k, s.n_slots, s.n_slots))
+        parts = [kin] + ([eye] if s.agent_id else [])
+        if s.intents:
+            parts.append(self._intent_features(agents_mask))
+        flat = np.broadcast_to(kin.reshape(k, 1, -1), (k, s.n_slots, s.n_slots * KIN_DIM))
+        avail = np.ones((k, s.n_slots, N_ACTIONS), np.float32)
+        avail[:, :c] = np.where(agents_mask[..., None], action_mask, 1)
+        return {"obs": np.concatenate(parts, -1), "share_obs": np.concatenate([flat, eye, kin], -1),
+                "active": active, "avail": avail}
+
+    def _intent_features(self, valid: np.ndarray) -> np.ndarray:
+        """(K, N, INTENT_DIM), as :meth:`Encoder.intent_features` on the batch."""
+        k, c = valid.shape
+        out = np.zeros((k, self.spec.n_slots, INTENT_DIM), np.float32)
+        if self.intent_xy is None or c < 2:
+            return out
+        st = self.env.state
+        pos = np.stack([st.x[:, :c], st.y[:, :c]], -1)  # (K, C, 2)
+        have = valid & ~np.isnan(self.intent_xy[:, :, 0, 0])  # (K, C) neighbours with a shared intent
+        dist = np.linalg.norm(pos[:, :, None] - pos[:, None], axis=-1)  # (K, C, C)
+        dist = np.where(have[:, None, :] & valid[:, :, None], dist, np.inf)
+        dist[:, np.arange(c), np.arange(c)] = np.inf
+        order = np.argsort(dist, axis=-1, kind="stable")[:, :, :INTENT_NEIGHBOURS]  # (K, C, M)
+        m = order.shape[-1]
+        present = np.take_along_axis(dist, order, -1) < np.inf  # (K, C, M)
+        xy = self.intent_xy[np.arange(k)[:, None, None], order]  # (K, C, M, S, 2)
+        rel = (xy - pos[:, :, None, None, :]) / np.array(INTENT_SCALE)
+        w = 1 + 2 * len(INTENT_SAMPLES)
+        feats = np.zeros((k, c, INTENT_NEIGHBOURS, w), np.float32)
+        feats[:, :, :m, 0] = present
+        feats[:, :, :m, 1:] = np.where(present[..., None], rel.reshape(k, c, m, -1), 0.0)
+        out[:, :c] = feats.reshape(k, c, -1)
+        return out
+
+    def _igm(self, state, executed: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """Intent positions (K, C, S, 2) of the executed actions from ``state`` (NaN for invalid slots)."""
+        from shieldpis.intent import DEFAULT_HORIZON, action_schedule, rollout_cavs
+        from shieldpis.scene import CAV_TARGET_SPEEDS
+
+        k, c = executed.shape
+        out = np.full((k, c, len(INTENT_SAMPLES), 2), np.nan)
+        e_idx, c_idx = np.nonzero(valid)
+        if not len(e_idx):
+            return out
+
+        def col(a):
+            return a[e_idx, c_idx]
+
+        env = self.env
+        states, _, _ = rollout_cavs(env.road, col(state.x), col(state.y), col(state.heading), col(state.speed),
+                                    col(state.length), col(state.target_lane), col(state.target_speed),
+                                    col(state.crashed), np.asarray(CAV_TARGET_SPEEDS),
+                                    action_schedule(executed[e_idx, c_idx], DEFAULT_HORIZON, "repeat"),
+                                    env.frames, env.dt, impact_x=col(state.impact_x), impact_y=col(state.impact_y))
+        samples = [min(t, states.shape[1] - 1) for t in INTENT_SAMPLES]
+        out[e_idx, c_idx] = states[:, samples, :2]
+        return out
+
+    @torch.no_grad()
+    def collect(self, actor_state: dict, n_steps: int) -> dict:
+        s = self.spec
+        self.actor.load_state_dict(actor_state)
+        k, n = len(self.indices), s.n_slots
+        c = self.env.max_cavs
+        b = {
+            "obs": np.zeros((n_steps, k, n, s.obs_dim), np.float32),
+            "share_obs": np.zeros((n_steps, k, n, s.share_dim), np.float32),
+            "avail": np.zeros((n_steps, k, n, N_ACTIONS), np.float32),
+            "actions": np.zeros((n_steps, k, n), np.int64),
+            "logp": np.zeros((n_steps, k, n), np.float32),
+            "executed": np.zeros((n_steps, k, n), np.int64),
+            "intervened": np.zeros((n_steps, k, n), np.float32),
+            "uncertified": np.zeros((n_steps, k, n), np.float32),
+            "rewards": np.zeros((n_steps, k, n), np.float32),
+            "active": np.zeros((n_steps, k, n), np.float32),
+            "terminated": np.zeros((n_steps, k), np.float32),
+            "truncated": np.zeros((n_steps, k), np.float32),
+            "trunc_share_obs": np.zeros((n_steps, k, n, s.share_dim), np.float32),
+        }
+        episodes = []
+        for t in range(n_steps):
+            cur = self.cur
+            for key in ("obs", "share_obs", "avail", "active"):
+                b[key][t] = cur[key]
+            logits = self.actor(torch.from_numpy(cur["obs"]), torch.from_numpy(cur["avail"])).numpy()  # (K, N, 5)
+            for j in range(k):
+                b["actions"][t, j], b["logp"][t, j] = sample_masked(logits[j], self.rngs[j])
+            valid = cur["active"][:, :c] > 0
+            before = self.env.state
+            obs, reward, terminated, truncated, info = self.env.step(b["actions"][t, :, :c])
+            sh = info.get("shield")
+            if sh is not None:
+                executed, intervened = sh["executed"], sh["intervened"].astype(np.float32)
+                uncertified = (~sh["certified"]).astype(np.float32)
+            else:
+                executed = b["actions"][t, :, :c]
+                intervened, uncertified = np.zeros((k, c), np.float32), np.ones((k, c), np.float32)
+            b["executed"][t, :, :c] = np.where(valid, executed, 0)
+            b["intervened"][t, :, :c] = intervened * valid
+            b["uncertified"][t, :, :c] = uncertified * valid
+            done = terminated | truncated
+            final = info.get("final_info")
+            agents_rewards = np.where(done[:, None], final["agents_rewards"], info["agents_rewards"]) if done.any() \
+                else info["agents_rewards"]
+            avg_speed = np.where(done, final["average_speed"], info["average_speed"]) if done.any() \
+                else info["average_speed"]
+            base = np.repeat(np.asarray(reward, np.float64)[:, None], c, 1) if s.reward == "global" else agents_rewards
+            b["rewards"][t, :, :c] = np.where(valid, (base - s.intervention_penalty * intervened) * s.reward_scale, 0)
+            b["terminated"][t], b["truncated"][t] = terminated, truncated & ~terminated
+            if s.intents:
+                self.intent_xy = self._igm(before, executed, valid)
+                self.intent_xy[done] = np.nan
+            self.cur = self._encode(obs, info["agents_mask"], info["action_mask"])
+            for j in range(k):
+                st = self.stats[j]
+                nj = int(valid[j].sum())
+                st["reward"] += float(reward[j])
+                st["length"] += 1
+                st["speed"] += float(avg_speed[j])
+                st["interventions"] += int(intervened[j].sum())
+                st["uncertified"] += int((uncertified[j] * valid[j]).sum())
+                st["decisions"] += nj
+                st["crashed"] = st["crashed"] or bool(terminated[j])
+                if not done[j]:
+                    continue
+                if truncated[j] and not terminated[j]:
+                    fo = info["final_obs"][j][None]
+                    b["trunc_share_obs"][t, j] = self._encode_final(fo, final["agents_mask"][j][None])
+                episodes.append(dict(st, env=self.indices[j], n_cavs=nj, speed=st["speed"] / st["length"]))
+                self.stats[j] = self._fresh_stats()
+        b["last_share_obs"] = self.cur["share_obs"].copy()
+        b["last_active"] = self.cur["active"].copy()
+        b["episodes"] = episodes
+        return b
+
+    def _encode_final(self, obs: np.ndarray, agents_mask: np.ndarray) -> np.ndarray:
+        s = self.spec
+        kin = np.zeros((1, s.n_slots, KIN_DIM), np.float32)
+        kin[:, : obs.shape[1]] = obs.reshape(1, obs.shape[1], KIN_DIM) * agents_mask[..., None]
+        eye = np.eye(s.n_slots, dtype=np.float32)[None]
+        flat = np.broadcast_to(kin.reshape(1, 1, -1), (1, s.n_slots, s.n_slots * KIN_DIM))
+        return np.concatenate([flat, eye, kin], -1)[0]
+
+
+def _worker_class(spec: EnvSpec):
+    if spec.sim not in ("reference", "fast"):
+        raise ValueError(f"sim: must be reference or fast, got {spec.sim!r}")
+    return FastWorker if spec.sim == "fast" else EnvWorker
+
+
 class LocalRollouts:
     """All envs in this process."""
 
     def __init__(self, spec: EnvSpec, n_envs: int) -> None:
-        self.worker = EnvWorker(spec, list(range(n_envs)))
+        self.worker = _worker_class(spec)(spec, list(range(n_envs)))
 
     def collect(self, actor_state: dict, n_steps: int) -> dict:
         return self.worker.collect({k: v.cpu() for k, v in actor_state.items()}, n_steps)
@@ -306,8 +511,9 @@ class RayRollouts:
                 ray.init(num_cpus=n_workers, include_dashboard=False, log_to_driver=False)
         n_workers = max(1, min(n_workers, n_envs))
         groups = np.array_split(np.arange(n_envs), n_workers)
-        remote = ray.remote(num_cpus=1)(EnvWorker)
+        remote = ray.remote(num_cpus=1)(_worker_class(spec))
         self.sizes = [len(g) for g in groups]
+        self.fast = spec.sim == "fast"
         self.workers = [remote.remote(spec, [int(k) for k in g]) for g in groups]
         self.ray = ray
 
@@ -319,9 +525,10 @@ class RayRollouts:
         return [b for part in self.ray.get([w.get_state.remote() for w in self.workers]) for b in part]
 
     def set_state(self, states: list[bytes]) -> None:
-        if len(states) != sum(self.sizes):
-            raise ValueError(f"state: {len(states)} env states for {sum(self.sizes)} envs")
-        offsets = np.cumsum([0] + self.sizes)
+        sizes = [1] * len(self.sizes) if self.fast else self.sizes  # fast sim: one state per worker
+        if len(states) != sum(sizes):
+            raise ValueError(f"state: {len(states)} states for {sum(sizes)} (envs or fast-sim workers)")
+        offsets = np.cumsum([0] + sizes)
         self.ray.get([w.set_state.remote(states[offsets[i]: offsets[i + 1]]) for i, w in enumerate(self.workers)])
 
     def close(self) -> None:
@@ -337,4 +544,5 @@ def make_rollouts(spec: EnvSpec, n_envs: int, ray: bool = False, n_workers: int 
     return LocalRollouts(spec, n_envs)
 
 
-__all__ = ["BATCH_KEYS_T", "EnvSpec", "EnvWorker", "LocalRollouts", "RayRollouts", "make_env", "make_rollouts"]
+__all__ = ["BATCH_KEYS_T", "EnvSpec", "EnvWorker", "FastWorker", "LocalRollouts", "RayRollouts", "make_env",
+           "make_rollouts"]

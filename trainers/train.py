@@ -34,7 +34,7 @@ CHECKPOINT_DIR = "checkpoints"
 def env_spec(cfg: TrainConfig) -> EnvSpec:
     return EnvSpec(seed=cfg.seed, mode=cfg.mode, traffic=cfg.traffic, shield=cfg.shield, intents=cfg.intents,
                    agent_id=cfg.agent_id, reward=cfg.reward, reward_scale=cfg.reward_scale,
-                   intervention_penalty=cfg.intervention_penalty, hidden=tuple(cfg.hidden))
+                   intervention_penalty=cfg.intervention_penalty, hidden=tuple(cfg.hidden), sim=cfg.sim)
 
 
 def checkpoints(run: str | Path) -> list[Path]:
