@@ -8,7 +8,7 @@ TORCH  := torch==2.13.0
 EXTRAS := train,ray,dev
 PYTEST_WORKERS ?= 2
 
-.PHONY: demo test proofs lint install clean
+.PHONY: demo test proofs mutation lint install clean
 
 install: $(STAMP)
 
@@ -28,8 +28,13 @@ test: $(STAMP)
 proofs: $(STAMP)
 	HYPOTHESIS_PROFILE=thorough $(BIN)/python -m pytest -n $(PYTEST_WORKERS) proofs_tests
 
+# mutation testing of shields/, geometry/ and intent.py (config in setup.cfg); resumes where it stopped
+mutation: $(STAMP)
+	HYPOTHESIS_PROFILE=mutation $(BIN)/mutmut run --max-children $(PYTEST_WORKERS)
+	$(BIN)/python scripts/mutation_report.py
+
 lint: $(STAMP)
 	$(BIN)/ruff check shieldpis trainers proofs_tests examples
 
 clean:
-	rm -rf $(VENV) .pytest_cache .hypothesis .ruff_cache *.egg-info
+	rm -rf $(VENV) .pytest_cache .hypothesis .ruff_cache *.egg-info mutants

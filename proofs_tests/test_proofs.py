@@ -15,7 +15,7 @@ import pytest
 from hypothesis import assume, event, given, settings
 from hypothesis import strategies as st
 
-from proofs_tests.conftest import at_least
+from proofs_tests.conftest import at_least, scale
 from shieldpis import Scene, make_shield
 from shieldpis._validate import SceneError
 from shieldpis.cli import main
@@ -131,7 +131,7 @@ def test_closed_loop_no_certified_step_ends_in_a_crash(name):
 
     shield = make_shield(name)
     rng = np.random.default_rng(0)
-    episodes, decisions = (50, 40) if at_least(0) < 1000 else (500, 40)
+    episodes, decisions = scale(50, 500, 2), scale(40, 40, 15)
     totals = {}
     for seed in range(episodes):
         env = gym.make(shieldpis.ENV_ID, config={"mode": ("easy", "hard")[seed % 2]})

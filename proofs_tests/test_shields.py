@@ -11,7 +11,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import shieldpis
-from proofs_tests.conftest import at_least
+from proofs_tests.conftest import at_least, scale
 from shieldpis import Scene, make_shield
 from shieldpis.predict import joint_rollout
 from shieldpis.shields.base import RESULT_SCHEMA, registered_shields
@@ -279,9 +279,9 @@ def test_closed_loop_no_certified_cav_crashes():
     env = ShieldWrapper(gym.make(shieldpis.ENV_ID, config={"mode": "hard"}), "sem")
     rng = np.random.default_rng(0)
     steps = certified_crashes = 0
-    for seed in range(6):
+    for seed in range(scale(6, 30, 1)):
         _, info = env.reset(seed=seed)
-        for _ in range(100):
+        for _ in range(scale(100, 100, 20)):
             action = tuple(int(rng.choice(np.flatnonzero(m))) for m in info["action_mask"])
             _, _, terminated, truncated, info = env.step(action)
             steps += 1
@@ -289,4 +289,4 @@ def test_closed_loop_no_certified_cav_crashes():
                                                                         info["agents_crashed"]))
             if terminated or truncated:
                 break
-    assert steps > 300 and certified_crashes == 0
+    assert steps > scale(300, 1500, 10) and certified_crashes == 0
