@@ -177,6 +177,27 @@ def test_shielded_fast_env_is_the_shield_wrapper_on_the_reference_env(mode):
     assert interventions > 0 or mode == "easy"
 
 
+def test_correct_state_decides_and_certifies_as_the_per_scene_sem():
+    """correct_state (no Scene objects, far pairs pruned) gives the actions and certificates of correct."""
+    fast = FastMergeEnv(10, config={"mode": "hard", "traffic": "heterogeneous"})
+    fast.reset(seed=21)
+    fast_shield, one = make_shield("sem", seed=2, safety_distance=0.3), make_shield("sem", seed=2,
+                                                                                 safety_distance=0.3)
+    changed = uncertified = 0
+    for a in _random_actions(fast, 21, 15):
+        scenes = [fast.scene(k) for k in range(fast.num_envs)]
+        out = correct_state(fast_shield, fast.road, fast.state, fast.n_cavs, a, fast.sim)
+        for k, scene in enumerate(scenes):
+            n = scene.n_cavs
+            result = one.correct(scene, {f"cav{i}": int(a[k, i]) for i in range(n)})
+            assert [result.actions[f"cav{i}"] for i in range(n)] == out.actions[k, :n].tolist()
+            assert [result.certificates[f"cav{i}"].certified for i in range(n)] == out.certified[k, :n].tolist()
+        changed += int(out.intervened.sum())
+        uncertified += int((~out.certified & out.valid).sum())
+        fast.step(a)  # unshielded, so that scenes get into trouble
+    assert changed > 0 and uncertified > 0
+
+
 def test_correct_state_next_state_is_the_env_step():
     fast = FastMergeEnv(6, config={"mode": "hard"})
     fast.reset(seed=9)

@@ -49,7 +49,7 @@ class BatchDecision:
     states: np.ndarray | None = None  # (E, V, T + 1, 4)
     crashed: np.ndarray | None = None  # (E, V, T + 1)
     targets: np.ndarray | None = None  # (E, V, T + 1)
-    separation: np.ndarray | None = None  # (E, C, V + O, T + 1)
+    separation: np.ndarray | None = None  # (E, C, V + O, T + 1); from correct_state +inf where far beyond
     order: list[list[int]] | None = None
     fallbacks: list[dict[int, str]] | None = None
     repaired: list[list[int]] | None = None
@@ -142,7 +142,8 @@ def correct_state(shield, road: Road, state: TrafficState, n_cavs: np.ndarray, c
         cav_cols = np.broadcast_to(np.arange(c), (e, c))
         sim = sim if sim is not None and sim.dt == shield.dt else _simulator(shield, road, tuple(sim.grid) if sim
                                                                               else None)
-        return _sem_batch(shield, road, state, cav_cols, valid, codes, sim, keep_next=keep_next)
+        return _sem_batch(shield, road, state, cav_cols, valid, codes, sim, keep_next=keep_next,
+                          full_separation=False)
     from shieldpis.envs.fast_merge import scene_of
 
     actions = codes.copy()
@@ -213,20 +214,62 @@ def _rollout(sim: Simulator, state: TrafficState, schedule: np.ndarray, frames: 
     return states, crashed, targets, kept
 
 
+PRUNE_MARGIN = 1e-6  # [m] slack of the far-pair bound over the SAT kernel's rounding (~1e-12 m at |x| < 1e3 m)
+
+
 def _separation(road: Road, state: TrafficState, rows: np.ndarray, cav_cols: np.ndarray, valid: np.ndarray,
-                states: np.ndarray) -> np.ndarray:
+                states: np.ndarray, threshold: float | None = None) -> np.ndarray:
     """``pairwise_separation`` of roll-outs ``states (K, V, T + 1, 4)`` of the scenes ``rows (K,)``:
-    ``(K, C, V + O, T + 1)``, +inf against itself, padded vehicles and padded CAV slots."""
+    ``(K, C, V + O, T + 1)``, +inf against itself, padded vehicles and padded CAV slots.
+
+    With ``threshold``, only pairs that may be within it are computed, the others are +inf: the SAT
+    separation is at least ``|c_b - c_a| / sqrt(2) - R_a - R_b`` (R the half-diagonals; of two orthogonal
+    edge axes one carries at least ``1/sqrt(2)`` of the centre offset, and a box projects to at most R), so a
+    pair with ``|c_b - c_a|^2 > 2 (R_a + R_b + threshold + PRUNE_MARGIN)^2`` is beyond it. Every comparison
+    with the threshold is the same as on the full array."""
     k, v, t1, _ = states.shape
-    length = state.length[rows][:, :, None]  # (K, V, 1)
-    width = state.width[rows][:, :, None]
-    boxes = np.stack([states[..., 0], states[..., 1], states[..., 2], np.broadcast_to(length, (k, v, t1)),
-                      np.broadcast_to(width, (k, v, t1))], axis=-1)  # (K, V, T + 1, 5)
     obst = road.obstacle_boxes
-    others = np.concatenate([boxes, np.broadcast_to(obst[None, :, None, :], (k, len(obst), t1, 5))], axis=1)
+    o = len(obst)
     cols = cav_cols[rows]  # (K, C)
-    mine = boxes[np.arange(k)[:, None], cols]  # (K, C, T + 1, 5)
-    sep = separation(mine[:, :, None], others[:, None])  # (K, C, V + O, T + 1)
+    ks = np.arange(k)[:, None]
+    length, width = state.length[rows], state.width[rows]  # (K, V)
+    if threshold is None:
+        boxes = np.stack([states[..., 0], states[..., 1], states[..., 2],
+                          np.broadcast_to(length[:, :, None], (k, v, t1)),
+                          np.broadcast_to(width[:, :, None], (k, v, t1))], axis=-1)  # (K, V, T + 1, 5)
+        others = np.concatenate([boxes, np.broadcast_to(obst[None, :, None, :], (k, o, t1, 5))], axis=1)
+        sep = separation(boxes[ks, cols][:, :, None], others[:, None])  # (K, C, V + O, T + 1)
+    else:
+        x = np.concatenate([states[..., 0], np.broadcast_to(obst[None, :, None, 0], (k, o, t1))], axis=1)
+        y = np.concatenate([states[..., 1], np.broadcast_to(obst[None, :, None, 1], (k, o, t1))], axis=1)
+        half_diag = np.concatenate([np.hypot(length, width), np.broadcast_to(np.hypot(obst[:, 3], obst[:, 4]),
+                                                                             (k, o))], axis=1) / 2  # (K, V + O)
+        reach = half_diag[ks, cols][:, :, None] + half_diag[:, None, :] + (threshold + PRUNE_MARGIN)  # (K, C, V+O)
+        # pairs whose trajectories' x / y ranges are too far apart at every sample, then sample by sample
+        lo_x, hi_x, lo_y, hi_y = x.min(-1), x.max(-1), y.min(-1), y.max(-1)  # (K, V + O)
+        mx_lo, mx_hi, my_lo, my_hi = lo_x[ks, cols], hi_x[ks, cols], lo_y[ks, cols], hi_y[ks, cols]  # (K, C)
+        gx = np.maximum(np.maximum(lo_x[:, None, :] - mx_hi[..., None], mx_lo[..., None] - hi_x[:, None, :]), 0.0)
+        gy = np.maximum(np.maximum(lo_y[:, None, :] - my_hi[..., None], my_lo[..., None] - hi_y[:, None, :]), 0.0)
+        present = np.concatenate([state.active[rows], np.ones((k, o), dtype=bool)], axis=1)  # (K, V + O)
+        pairs = (gx * gx + gy * gy <= 2 * reach * reach) & present[:, None, :] & valid[rows][:, :, None]
+        pairs[ks, np.arange(cols.shape[1])[None, :], cols] = False  # not against itself
+        sep = np.full((k, cols.shape[1], v + o, t1), np.inf)
+        pk, pc, pj = np.nonzero(pairs)
+        if pk.size:
+            mj = cols[pk, pc]
+            dx, dy = x[pk, pj] - x[pk, mj], y[pk, pj] - y[pk, mj]  # (P, T + 1)
+            near = dx * dx + dy * dy <= 2 * (reach[pk, pc, pj] ** 2)[:, None]
+            pp, tt = np.nonzero(near)
+            if pp.size:
+                kk, cc, jj, mm = pk[pp], pc[pp], pj[pp], mj[pp]
+                heading = np.concatenate([states[..., 2], np.broadcast_to(obst[None, :, None, 2], (k, o, t1))],
+                                         axis=1)
+                size_l = np.concatenate([length, np.broadcast_to(obst[:, 3], (k, o))], axis=1)
+                size_w = np.concatenate([width, np.broadcast_to(obst[:, 4], (k, o))], axis=1)
+                a = np.stack([x[kk, mm, tt], y[kk, mm, tt], heading[kk, mm, tt], size_l[kk, mm], size_w[kk, mm]], -1)
+                b = np.stack([x[kk, jj, tt], y[kk, jj, tt], heading[kk, jj, tt], size_l[kk, jj], size_w[kk, jj]], -1)
+                sep[kk, cc, jj, tt] = separation(a, b)
+        return sep
     present = np.concatenate([state.active[rows], np.ones((k, len(obst)), dtype=bool)], axis=1)  # (K, V + O)
     sep = np.where(present[:, None, :, None], sep, np.inf)
     sep[np.arange(k)[:, None], np.arange(cols.shape[1])[None, :], cols] = np.inf
@@ -344,8 +387,9 @@ def _set_points(state: TrafficState, e: int, i: int, cands: np.ndarray, grid: np
 class _Batch:
     """The running decision of every scene: actions, conflict flags and the current final roll-out."""
 
-    def __init__(self, shield, road, state, cav_cols, valid, codes, sim, keep_next):
+    def __init__(self, shield, road, state, cav_cols, valid, codes, sim, keep_next, full_separation):
         self.shield, self.road, self.state, self.sim = shield, road, state, sim
+        self.threshold = None if full_separation else shield.safety_distance + TOUCH_TOL
         self.cav_cols, self.valid, self.keep_next = cav_cols, valid, keep_next
         self.current = codes.copy()
         self.e, self.c = codes.shape
@@ -366,7 +410,7 @@ class _Batch:
         schedule[kk, :, self.cav_cols[rows][kk, jj]] = sched[kk, :, jj]
         start = self.state if k == self.e and np.array_equal(rows, self.rows_all) else _take(self.state, rows)
         states, crashed, targets, kept = _rollout(self.sim, start, schedule, self.frames, self.keep_next)
-        sep = _separation(self.road, self.state, rows, self.cav_cols, self.valid, states)
+        sep = _separation(self.road, self.state, rows, self.cav_cols, self.valid, states, self.threshold)
         conflict = _conflicts(self.shield, sep, crashed, self.cav_cols, rows, self.valid)
         return states, crashed, targets, kept, sep, conflict
 
@@ -377,9 +421,11 @@ class _Batch:
 
 
 def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, valid: np.ndarray,
-               codes: np.ndarray, sim: Simulator, keep_next: bool) -> BatchDecision:
-    """``SEMShield._correct`` for every scene of a batch (see the module docstring)."""
-    b = _Batch(shield, road, state, cav_cols, valid, codes, sim, keep_next)
+               codes: np.ndarray, sim: Simulator, keep_next: bool, full_separation: bool = True) -> BatchDecision:
+    """``SEMShield._correct`` for every scene of a batch (see the module docstring). Without
+    ``full_separation`` the separations far beyond the safety distance are left +inf (the decisions and
+    certificates are the same; the margins' values are not kept)."""
+    b = _Batch(shield, road, state, cav_cols, valid, codes, sim, keep_next, full_separation)
     e, c = codes.shape
     rows_all = np.arange(e)
     states, crashed, targets, kept, sep, conflict = b.rollouts(rows_all, b.current)
