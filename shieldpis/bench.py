@@ -263,7 +263,7 @@ def _lookahead(env, scene, proposal: dict) -> None:
             rollout_env_deepcopy(env, actions, HORIZON)
 
 
-def bench_shield(n_scenes: int = 50, seed: int = 0, shields=("sem", "fcl")) -> dict:
+def bench_shield(n_scenes: int = 50, seed: int = 0, shields=("sem", "fcl", "qp")) -> dict:
     """Decision time of each shield and of the paper-style look-ahead on the same scenes, interleaved."""
     from shieldpis.shields import make_shield
 
