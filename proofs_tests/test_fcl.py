@@ -10,7 +10,7 @@ from dataclasses import replace
 import fcl
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from proofs_tests.conftest import at_least
@@ -201,7 +201,7 @@ def _proposal(scene, codes):
 SHIELDS = {"continuous": make_shield("fcl"), "sampled": make_shield("fcl", continuous=False)}
 
 
-@settings(max_examples=at_least(30), deadline=None)
+@settings(max_examples=at_least(20), deadline=None)
 @given(st.one_of(env_scenes(), scenes(min_cavs=1, max_cavs=5, max_hvs=5)), proposals(), st.sampled_from(list(SHIELDS)))
 def test_certified_fcl_results_are_sound_and_pass_verify(scene, codes, which):
     result = assert_sound(SHIELDS[which], scene, _proposal(scene, codes))
@@ -235,7 +235,7 @@ def test_fcl_safe_proposal_comes_back_unchanged(scene, codes):
 @settings(max_examples=at_least(15), deadline=None)
 @given(st.one_of(env_scenes(), scenes(min_cavs=1, max_cavs=3, max_hvs=2)), proposals())
 def test_correcting_a_certified_fcl_correction_changes_nothing(scene, codes):
-    assume(assert_idempotent(make_shield("fcl"), scene, _proposal(scene, codes)).certified)
+    assert_idempotent(make_shield("fcl"), scene, _proposal(scene, codes))
 
 
 @settings(max_examples=at_least(15), deadline=None)

@@ -29,7 +29,7 @@ covers; ``extra["geometry_ms"]`` the time spent on geometry (the rest is the rol
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -228,5 +228,4 @@ class FCLShield(SEMShield):
                 obstacles=scene.road.obstacle_boxes, prediction_model=self.prediction_model,
                 intent_model=self.intent_model, horizon=self.horizon, safety_distance=self.safety_distance,
                 timing_ms=0.0, extra=extra)
-        object.__setattr__(result, "timing_ms", timer.ms)  # the certificate's own computation included
-        return result
+        return replace(result, timing_ms=timer.ms)  # the certificate's own computation included
