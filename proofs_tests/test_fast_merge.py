@@ -328,3 +328,17 @@ def test_bad_actions_name_the_field():
         env.step(np.array([[1, 1, 1], [1, 1, 7]]))
     with pytest.raises(ValueError, match="accelerations"):
         env.step(np.ones((2, 3), dtype=np.int64), accelerations=np.zeros((2, 4)))
+
+
+def test_reset_count_options_hold_for_the_episodes_of_that_reset_only():
+    cfg = {"mode": "hard", "duration": 2}
+    fast = FastMergeEnv(1, config=cfg)
+    ref = gym.make(ENV_ID, config=cfg).unwrapped
+    obs, info = fast.reset(seed=3, options={"n_cavs": 4, "n_hvs": 3})
+    r_obs, _ = ref.reset(seed=3, options={"n_cavs": 4, "n_hvs": 3})
+    assert info["n_cavs"][0] == 4 and info["n_hvs"][0] == 3 and np.array_equal(np.stack(r_obs), obs[0, :4])
+    for _ in range(2):
+        obs, *_ = fast.step(np.ones((1, 6), dtype=np.int64))
+        ref.step((1,) * 4)
+    r_obs, _ = ref.reset()  # a seedless reset draws the counts from the config again, as the autoreset does
+    assert np.array_equal(np.stack(r_obs), obs[0, : len(r_obs)])

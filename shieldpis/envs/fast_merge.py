@@ -209,20 +209,22 @@ class FastMergeEnv(VectorEnv):
     def reset(self, *, seed: int | Sequence[int] | None = None, options: dict | None = None):
         """Start a new episode in every env. ``seed``: int s (env k gets s + k), one seed per env, or None
         (each env goes on with its own generator). ``options``: ``{"n_cavs": k, "n_hvs": m}`` override the
-        counts (every episode from now on), as the reference env's reset options; ``{"mask": (E,) bool}``
-        resets only those envs."""
+        counts of the episodes this call starts (as the reference env's reset options; autoresets draw from
+        the config again); ``{"mask": (E,) bool}`` resets only those envs."""
         options = dict(options or {})
         mask = options.pop("mask", None)
         ref = self._ref
+        counts = {}
         for key, low, high in (("n_cavs", 1, self.max_cavs), ("n_hvs", 0, ref.MAX_HVS)):
             if key in options:
                 value = options.pop(key)
                 if value is not None and (not _is_int(value) or not low <= value <= high):
                     raise ValueError(f"options[{key!r}] must be None or an integer in [{low}, {high}], got {value!r}")
-                if value is None:
-                    self._episode_counts.pop(key, None)
-                else:
-                    self._episode_counts[key] = int(value)
+                if value is not None:
+                    counts[key] = int(value)
+        hv_slots = self.max_vehicles - self.max_cavs - (2 if self.config["traffic"] == "released" else 0)
+        if counts.get("n_hvs", 0) > hv_slots:
+            raise ValueError(f"options['n_hvs']: this env has {hv_slots} HV slots (set config n_hvs for more)")
         if options:
             raise ValueError(f"options: unknown key {sorted(options)[0]!r} (known: n_cavs, n_hvs, mask)")
         if seed is None and self._initial_seed is not None and self.state is None:
@@ -237,7 +239,11 @@ class FastMergeEnv(VectorEnv):
         for k in np.flatnonzero(which):
             if seeds[k] is not None or self._rngs[k] is None:
                 self._rngs[k], _ = seeding.np_random(seeds[k])
-        self._reset_rows(which)
+        self._episode_counts = counts
+        try:
+            self._reset_rows(which)
+        finally:
+            self._episode_counts = {}
         self._needs_reset[which] = False
         obs = self._observe()
         return obs, self._info(None)
