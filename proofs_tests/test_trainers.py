@@ -193,6 +193,27 @@ def test_kfac_step_is_the_damped_kronecker_inverse():
                                    atol=1e-6)
 
 
+def test_kfac_layernorm_diagonal_fisher_is_the_mean_squared_per_sample_gradient():
+    torch.manual_seed(1)
+    net = torch.nn.Sequential(torch.nn.LayerNorm(3), torch.nn.Linear(3, 2))
+    with torch.no_grad():
+        net[0].weight.uniform_(0.5, 1.5)
+        net[0].bias.uniform_(-0.5, 0.5)
+    x = torch.randn(5, 3)
+    targets = torch.distributions.Categorical(logits=net(x)).sample()
+    opt = KFAC([net])
+    _capture(opt, net, x, targets)
+    per_sample = []
+    for i in range(len(x)):
+        net.zero_grad()
+        torch.nn.functional.cross_entropy(net(x[i: i + 1]), targets[i: i + 1]).backward()
+        per_sample.append((net[0].weight.grad.clone(), net[0].bias.grad.clone()))
+    f_gamma = torch.stack([g ** 2 for g, _ in per_sample]).mean(0)
+    f_beta = torch.stack([b ** 2 for _, b in per_sample]).mean(0)
+    torch.testing.assert_close(opt.D[0][0], f_gamma, rtol=1e-5, atol=1e-8)
+    torch.testing.assert_close(opt.D[0][1], f_beta, rtol=1e-5, atol=1e-8)
+
+
 def test_kfac_step_respects_the_kl_clip():
     """nu = min(1, sqrt(kl_clip / (lr^2 <nat, grad>))) scales the unclipped step lr * nat."""
     deltas = {}

@@ -15,8 +15,9 @@ Common to all three (one call of :meth:`Learner.update` per batch):
   max(huber(R~ - V), huber(R~ - V_clip)) on normalised targets R~, V_clip = V_old + clip(V - V_old, +-eps);
   entropy bonus; separate Adam optimisers and gradient-norm clipping for actor and critic.
 - **MAA2C**: one gradient step per batch, -log pi(a|o) A - c_H H + c_V huber(R~ - V), RMSprop.
-- **MAACKTR**: the MAA2C loss with the K-FAC natural gradient (:mod:`trainers.kfac`); the Fisher statistics
-  come from actions sampled from the current policy and a value target perturbed by unit Gaussian noise.
+- **MAACKTR**: the MAA2C loss with the K-FAC natural gradient (:mod:`trainers.kfac`), one K-FAC per network
+  (so the KL trust region bounds the policy's step by itself); the Fisher statistics come from actions
+  sampled from the current policy and a value target perturbed by unit Gaussian noise.
 """
 
 from __future__ import annotations
@@ -61,8 +62,10 @@ class Learner:
                            "critic": torch.optim.RMSprop(self.critic.parameters(), lr=cfg.critic_lr, alpha=0.99,
                                                          eps=1e-5)}
         elif self.kind == "maacktr":
-            self.optims = {"kfac": KFAC([self.actor, self.critic], lr=cfg.lr, kl_clip=cfg.kfac_kl_clip,
-                                        damping=cfg.kfac_damping)}
+            # one K-FAC per network: each step's predicted-KL bound holds for the policy on its own
+            self.optims = {"actor": KFAC([self.actor], lr=cfg.lr, kl_clip=cfg.kfac_kl_clip, damping=cfg.kfac_damping),
+                           "critic": KFAC([self.critic], lr=cfg.critic_lr, kl_clip=cfg.kfac_kl_clip,
+                                          damping=cfg.kfac_damping)}
         else:
             raise ValueError(f"algo: must be one of {list(ALGOS)}, got {cfg.algo!r}")
 
@@ -181,10 +184,12 @@ class Learner:
     def _a2c(self, f: dict, kfac: bool) -> dict:
         cfg = self.cfg
         if kfac:
-            opt: KFAC = self.optims["kfac"]
-            if opt.capture_due:
-                opt.zero_grad()
-                with opt.capture():
+            a_opt: KFAC = self.optims["actor"]
+            c_opt: KFAC = self.optims["critic"]
+            if a_opt.capture_due:
+                a_opt.zero_grad()
+                c_opt.zero_grad()
+                with a_opt.capture(), c_opt.capture():
                     logits = self.actor(f["obs"], f["avail"])
                     dist = torch.distributions.Categorical(logits=logits)
                     sampled = dist.sample()
@@ -200,9 +205,11 @@ class Learner:
         value_loss = self._value_loss(values, f["v_norm"], f["returns"], None)
         loss = policy_loss - cfg.entropy_coef * entropy + cfg.value_coef * value_loss
         if kfac:
-            opt.zero_grad()
+            a_opt.zero_grad()
+            c_opt.zero_grad()
             loss.backward()
-            opt.step()
+            a_opt.step()
+            c_opt.step()
         else:
             for o in self.optims.values():
                 o.zero_grad()

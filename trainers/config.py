@@ -7,7 +7,7 @@ algorithm (``None`` below) are resolved by :meth:`TrainConfig.resolved`:
     mappo      off     False    5e-4    5e-4       1.0
     mappo-pis  sem     True     5e-4    5e-4       1.0
     maa2c      off     False    7e-4    7e-4       0.5
-    maacktr    off     False    0.25    (K-FAC: one optimiser, lr)  0.5
+    maacktr    off     False    0.25    0.25       0.5     (K-FAC learning rates, one K-FAC per network)
 """
 
 from __future__ import annotations

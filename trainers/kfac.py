@@ -12,8 +12,9 @@ and G = Q_G diag(d_G) Q_G^T (eigendecompositions refreshed every ``Tf`` steps),
 
     V = Q_G [ (Q_G^T D Q_A) / (d_G d_A^T + damping) ] Q_A^T   =  unvec((A (x) G + damping I)^-1 vec(D))
 
-(column-major vec), exactly the damped Kronecker inverse. Parameters outside linear layers (LayerNorm
-gains) keep their plain gradient. The step is then scaled so that the predicted KL stays below
+(column-major vec), exactly the damped Kronecker inverse. LayerNorm gains and biases (y = x_hat gamma + beta)
+get the damped diagonal Fisher, F_gamma = E[(g x_hat)^2], F_beta = E[g^2], from the same statistics pass;
+any other parameter keeps its plain gradient. The step is then scaled so that the predicted KL stays below
 ``kl_clip``:  nu = min(1, sqrt(kl_clip / (lr^2 sum_l <V_l, D_l>))), and applied by SGD with momentum.
 """
 
@@ -37,6 +38,9 @@ class KFAC(torch.optim.Optimizer):
         super().__init__(params, dict(lr=lr, momentum=momentum))
         self.stat_decay, self.kl_clip, self.damping, self.Ts, self.Tf = stat_decay, kl_clip, damping, Ts, Tf
         self.layers: list[nn.Linear] = [m for mod in modules for m in mod.modules() if isinstance(m, nn.Linear)]
+        self.norms: list[nn.LayerNorm] = [m for mod in modules for m in mod.modules()
+                                          if isinstance(m, nn.LayerNorm) and m.elementwise_affine]
+        self.D: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # LayerNorm diagonal Fishers (gamma, beta)
         self._capturing = False
         self.steps = 0
         self.A: dict[int, torch.Tensor] = {}
@@ -44,6 +48,8 @@ class KFAC(torch.optim.Optimizer):
         self._eig: dict[int, tuple] = {}
         for i, layer in enumerate(self.layers):
             layer.register_forward_hook(self._make_hook(i))
+        for i, norm in enumerate(self.norms):
+            norm.register_forward_hook(self._make_norm_hook(i))
 
     # ------------------------------------------------------------------ statistics
 
@@ -84,6 +90,27 @@ class KFAC(torch.optim.Optimizer):
                 output.register_hook(on_grad)
         return hook
 
+    def _make_norm_hook(self, i: int):
+        """Forward hook of LayerNorm i: x_hat from its input; a gradient hook on its output gives F_gamma, F_beta."""
+        def hook(module, inputs, output):
+            if not self._capturing or not output.requires_grad:
+                return
+            x_hat = nn.functional.layer_norm(inputs[0].detach(), module.normalized_shape, eps=module.eps)
+            d = module.weight.numel()
+            x_hat = x_hat.reshape(-1, d)
+
+            def on_grad(g: torch.Tensor) -> None:
+                g = g.detach().reshape(-1, d) * x_hat.shape[0]
+                f_gamma, f_beta = ((g * x_hat) ** 2).mean(0), (g * g).mean(0)
+                if i not in self.D:
+                    self.D[i] = (f_gamma.clone(), f_beta.clone())
+                else:
+                    for old, new in zip(self.D[i], (f_gamma, f_beta)):
+                        old.mul_(self.stat_decay).add_(new, alpha=1 - self.stat_decay)
+
+            output.register_hook(on_grad)
+        return hook
+
     # ------------------------------------------------------------------ step
 
     def precondition(self, i: int, grad: torch.Tensor) -> torch.Tensor:
@@ -107,6 +134,12 @@ class KFAC(torch.optim.Optimizer):
             grad = torch.cat([layer.weight.grad, layer.bias.grad[:, None]], dim=1)
             nat = self.precondition(i, grad)
             updates[layer.weight], updates[layer.bias] = nat[:, :-1], nat[:, -1]
+        for i, norm in enumerate(self.norms):
+            if norm.weight.grad is None or i not in self.D:
+                continue
+            f_gamma, f_beta = self.D[i]
+            updates[norm.weight] = norm.weight.grad / (f_gamma + self.damping)
+            updates[norm.bias] = norm.bias.grad / (f_beta + self.damping)
         params = [p for g in self.param_groups for p in g["params"] if p.grad is not None]
         for p in params:
             updates.setdefault(p, p.grad)
@@ -130,7 +163,8 @@ class KFAC(torch.optim.Optimizer):
 
     def state_dict(self) -> dict:
         d = super().state_dict()
-        d["kfac"] = {"steps": self.steps, "A": dict(self.A), "G": dict(self.G), "eig": dict(self._eig)}
+        d["kfac"] = {"steps": self.steps, "A": dict(self.A), "G": dict(self.G), "eig": dict(self._eig),
+                     "D": dict(self.D)}
         return d
 
     def load_state_dict(self, state_dict: dict) -> None:
@@ -138,4 +172,4 @@ class KFAC(torch.optim.Optimizer):
         k = state_dict.pop("kfac")
         super().load_state_dict(state_dict)
         self.steps = k["steps"]
-        self.A, self.G, self._eig = dict(k["A"]), dict(k["G"]), dict(k["eig"])
+        self.A, self.G, self._eig, self.D = dict(k["A"]), dict(k["G"]), dict(k["eig"]), dict(k["D"])
