@@ -218,3 +218,16 @@ def test_arbitrary_command_lines_give_a_result_or_a_one_line_error(command, rest
     assert rc in (0, 2), (argv, rc, err)
     if rc == 2:
         assert len(err.strip().splitlines()) == 1, (argv, err)
+
+
+def test_the_walk_through_in_docs_testing_runs():
+    """docs/testing.md's example of testing a user-written shield runs as written."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / "docs" / "testing.md").read_text()
+    code = re.findall(r"```python\n(.*?)```", text, re.S)[0].replace('"always-slower"', '"always-slower-doc"')
+    namespace: dict = {}
+    exec(compile(code, "docs/testing.md", "exec"), namespace)
+    namespace["test_sound"]()
+    namespace["test_idempotent"]()

@@ -1,16 +1,27 @@
-"""Hypothesis strategies for scenes, public so that anyone can property-test code that reads scenes.
+"""Property-test any shield: Hypothesis strategies for scenes and proposals, and the soundness assertions.
 
-    from hypothesis import given
-    from shieldpis.testing import scenes
+    from hypothesis import given, settings, strategies as st
+    from shieldpis.testing import any_scenes, proposals, assert_sound, assert_safe_input_unchanged
 
-    @given(scenes(max_cavs=4))
-    def test_my_shield_keeps_ids(scene):
-        result = my_shield.correct(scene, scene.actions)
-        assert set(result.actions) == set(scene.cav_ids)
+    @settings(deadline=None)
+    @given(scene=any_scenes(), data=st.data())
+    def test_my_shield_is_sound(scene, data):
+        actions = data.draw(proposals(scene))
+        assert_sound(my_shield, scene, actions)               # certified => no overlap, by python-fcl
+        assert_safe_input_unchanged(my_shield, scene, actions)
 
-Strategies build *valid* scenes (every vehicle on a lane of the road, lane coordinates within the lane
-plus a margin, headings near the lane's) through :meth:`Scene.from_dict`, so they also exercise the parser.
-Requires ``hypothesis`` (the ``dev`` extra).
+Strategies: :func:`scenes` (vehicles anywhere on valid lanes of a road, any speed 0-40 m/s, mid lane
+changes, crashes, pending impacts), :func:`dense_scenes` (queues near the merge end with gaps of exactly 0
+and within rounding of 0), :func:`env_scenes` (reference-env snapshots), :func:`any_scenes` (all three),
+:func:`proposals` (one action per CAV), :func:`invalid_scene_dicts` (a scene dict broken in one place, with
+the field its error must name). They build scenes through :meth:`Scene.from_dict`, so they also exercise
+the parser.
+
+Assertions (each raises ``AssertionError`` with the reason): :func:`assert_sound`,
+:func:`assert_idempotent`, :func:`assert_safe_input_unchanged`, :func:`assert_priority_respected`; and
+:func:`closed_loop`, which drives a scene with our models (exactly the ``idm-mobil`` prediction) under a
+shield and counts certified CAVs that crash. docs/testing.md has the walk-through. Requires ``hypothesis``
+(the ``dev`` extra).
 """
 
 from __future__ import annotations
