@@ -50,6 +50,12 @@ def test_every_traffic_mix_gives_the_reference_episode(mode, traffic):
     assert report.divergent == [], [d.line() for d in report.divergent]
 
 
+def test_paper_reward_and_other_weights_give_the_reference_episode():
+    config = {"reward": "paper", "headway_time": 1.5, "MERGING_LANE_COST": 2.0}
+    report = run_parity("hard", "heterogeneous", episodes=5, seed=3000, steps=40, config=config)
+    assert report.divergent == [], [d.line() for d in report.divergent]
+
+
 def test_parity_check_sees_a_changed_reward_weight():
     """The harness compares for real: a fast env with another collision weight diverges once a CAV crashes."""
     from shieldpis.envs import fast_parity

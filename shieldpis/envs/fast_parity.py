@@ -72,11 +72,12 @@ def _reference_episode(cfg: dict, seed: int, actions: np.ndarray):
 
 
 def run_parity(mode: str = "hard", traffic: str = "homogeneous", episodes: int = 20, seed: int = 0,
-               steps: int = 100, progress=None) -> ParityReport:
-    """Compare ``episodes`` episodes of the reference env and the fast simulator (module docstring)."""
+               steps: int = 100, progress=None, config: dict | None = None) -> ParityReport:
+    """Compare ``episodes`` episodes of the reference env and the fast simulator (module docstring);
+    ``config``: further reference-env keys for both (e.g. ``{"reward": "paper"}``)."""
     from shieldpis.envs.fast_merge import FastMergeEnv
 
-    cfg = {"mode": mode, "traffic": traffic, "duration": steps}
+    cfg = {**(config or {}), "mode": mode, "traffic": traffic, "duration": steps}
     fast = FastMergeEnv(episodes, config=cfg)
     c = fast.max_cavs
     actions = np.stack([np.random.default_rng(seed + k).integers(0, 5, size=(steps, c)) for k in range(episodes)],
