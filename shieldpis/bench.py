@@ -145,7 +145,7 @@ def bench_parity(episodes: int = 100, seed: int = 0, idle_bias: float = 0.75) ->
 
 
 def run_episodes(shield: str = "sem", episodes: int = 1000, seed: int = 0, mode: str = "hard",
-                 traffic: str = "homogeneous", progress: bool = True, **shield_config) -> dict:
+                 traffic: str = "homogeneous", progress: bool = True, on_step=None, **shield_config) -> dict:
     """Seeded episodes of the reference env with a random policy (uniform over each CAV's available
     actions), wrapped in ``shield``. Metrics:
 
@@ -155,7 +155,10 @@ def run_episodes(shield: str = "sem", episodes: int = 1000, seed: int = 0, mode:
     - ``uncertified_step_fraction``: steps where some CAV was not certified;
     - ``certified_step_collisions``: CAVs that crashed in a step whose certificate covered them (each is a
       deviation of the real env from the prediction model, or a bug);
-    - intervention rate, mean CAV speed, shield time."""
+    - intervention rate, mean CAV speed, shield time.
+
+    ``on_step(env, info)``, when given, is called after every step with the wrapped env (its
+    ``last_scene`` / ``last_result``: the state the shield saw and what it returned) and the step's info."""
     import gymnasium as gym
 
     from shieldpis import ENV_ID
@@ -173,6 +176,8 @@ def run_episodes(shield: str = "sem", episodes: int = 1000, seed: int = 0, mode:
         while True:
             action = tuple(int(rng.choice(np.flatnonzero(m))) for m in info["action_mask"])
             _, _, terminated, truncated, info = env.step(action)
+            if on_step is not None:
+                on_step(env, info)
             report = info["shield"]
             base = env.unwrapped
             n += 1

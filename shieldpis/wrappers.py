@@ -54,7 +54,7 @@ class ShieldWrapper(gym.Wrapper):
         self.shield = make_shield(shield, **shield_config) if isinstance(shield, str) else shield
         if not hasattr(self.shield, "correct"):
             raise ValueError("shield: must have a correct(scene, actions) method")
-        self.last_result = None
+        self.last_scene, self.last_result = None, None  # the state the shield last saw, what it returned
         base = self.env.unwrapped
         _meta_action_types(base)
         self._match_timing(base)
@@ -88,7 +88,7 @@ class ShieldWrapper(gym.Wrapper):
         ids = [f"cav{k}" for k in range(len(proposed))]
         result = self.shield.correct(scene, dict(zip(ids, proposed)))
         executed = [int(result.actions[cid]) for cid in ids]
-        self.last_result = result
+        self.last_scene, self.last_result = scene, result
         overrides = self._overrides(result, ids)
         step_action = tuple(executed) if multi else executed[0]
         obs, reward, terminated, truncated, info = self._step_with(step_action, overrides)
