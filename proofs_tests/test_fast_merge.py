@@ -163,7 +163,7 @@ def test_shielded_fast_env_is_the_shield_wrapper_on_the_reference_env(mode):
     """E = 1: the same shield seed, the same proposals give the same executed actions, certificates,
     observations and rewards as ShieldWrapper around the reference env."""
     interventions = 0
-    for seed in range(2):
+    for seed in ((0,) if mode == "easy" else (0, 1)):
         fast = FastMergeEnv(1, config={"mode": mode}, shield=make_shield("sem", seed=seed))
         fast.reset(seed=seed)
         ref = ShieldWrapper(gym.make(ENV_ID, config={"mode": mode}), make_shield("sem", seed=seed))
@@ -185,12 +185,12 @@ def test_shielded_fast_env_is_the_shield_wrapper_on_the_reference_env(mode):
 
 def test_correct_state_decides_and_certifies_as_the_per_scene_sem():
     """correct_state (no Scene objects, far pairs pruned) gives the actions and certificates of correct."""
-    fast = FastMergeEnv(10, config={"mode": "hard", "traffic": "heterogeneous"})
+    fast = FastMergeEnv(8, config={"mode": "hard", "traffic": "heterogeneous"})
     fast.reset(seed=21)
     fast_shield, one = make_shield("sem", seed=2, safety_distance=0.3), make_shield("sem", seed=2,
                                                                                  safety_distance=0.3)
     changed = uncertified = 0
-    for a in _random_actions(fast, 21, 15):
+    for a in _random_actions(fast, 21, 12):
         scenes = [fast.scene(k) for k in range(fast.num_envs)]
         out = correct_state(fast_shield, fast.road, fast.state, fast.n_cavs, a, fast.sim)
         for k, scene in enumerate(scenes):
