@@ -185,12 +185,12 @@ def test_shielded_fast_env_is_the_shield_wrapper_on_the_reference_env(mode):
 
 def test_correct_state_decides_and_certifies_as_the_per_scene_sem():
     """correct_state (no Scene objects, far pairs pruned) gives the actions and certificates of correct."""
-    fast = FastMergeEnv(8, config={"mode": "hard", "traffic": "heterogeneous"})
+    fast = FastMergeEnv(10, config={"mode": "hard", "traffic": "heterogeneous"})
     fast.reset(seed=21)
     fast_shield, one = make_shield("sem", seed=2, safety_distance=0.3), make_shield("sem", seed=2,
                                                                                  safety_distance=0.3)
     changed = uncertified = 0
-    for a in _random_actions(fast, 21, 12):
+    for a in _random_actions(fast, 21, 15):
         scenes = [fast.scene(k) for k in range(fast.num_envs)]
         out = correct_state(fast_shield, fast.road, fast.state, fast.n_cavs, a, fast.sim)
         for k, scene in enumerate(scenes):
