@@ -242,7 +242,8 @@ def test_correcting_a_certified_fcl_correction_changes_nothing(scene, codes):
 @given(st.one_of(env_scenes(), scenes(min_cavs=2, max_cavs=5, max_hvs=5)), proposals())
 def test_fcl_lower_priority_corrections_never_change_higher_priority_actions(scene, codes):
     result = assert_priority_respected(make_shield("fcl"), scene, _proposal(scene, codes))
-    assert [result.actions[cid] for cid in scene.cav_ids] == result.extra["trace"][-1]
+    if not result.extra["repaired"]:  # the repair pass may change CAVs still in conflict after the trace
+        assert [result.actions[cid] for cid in scene.cav_ids] == result.extra["trace"][-1]
 
 
 def _head_on_scene():
@@ -425,8 +426,8 @@ def test_closed_loop_no_certified_cav_crashes_with_the_fcl_shield():
 
 
 def _replacements_checked(shield, scene, proposal) -> int:
-    """Re-state the replacement rule on every replacement of one decision (see the test below); returns
-    how many replacements were checked."""
+    """Re-state the replacement rule on every replacement of one decision's priority pass (see the test
+    below; fallbacks and the repair pass aside); returns how many replacements were checked."""
     from shieldpis.intent import available_actions
     from shieldpis.shields.sem import CANDIDATE_ORDER
 
@@ -437,7 +438,8 @@ def _replacements_checked(shield, scene, proposal) -> int:
     replaced = 0
     for step, c in enumerate(order):
         after = np.array(result.extra["trace"][step])
-        if after[c] != before[c] and result.certificates[scene.cav_ids[c]].fallback is None:
+        cid = scene.cav_ids[c]
+        if after[c] != before[c] and result.certificates[cid].fallback is None and cid not in result.extra["repaired"]:
             states, crashed, _ = shield._rollouts(scene, before[None])
             conflict_before = shield._conflicts(scene, states, crashed)[0][0]
             keep = [h for h in order[:step] if not conflict_before[h]]
@@ -449,7 +451,7 @@ def _replacements_checked(shield, scene, proposal) -> int:
             ok = ~conflict[:, c] & ~conflict[:, keep].any(axis=1)
             clearance = np.array([ch.min_distance(c) for ch in checks])
             best = np.flatnonzero(ok)[np.argmax(clearance[ok])]
-            assert after[c] == cands[best], f"{scene.cav_ids[c]}: took {after[c]}, the rule gives {cands[best]}"
+            assert after[c] == cands[best], f"{cid}: took {after[c]}, the rule gives {cands[best]}"
             replaced += 1
         before = after
     return replaced

@@ -2,7 +2,8 @@
 
 Same procedure as :mod:`shieldpis.shields.sem` (priority of paper eq. 2-5, CAVs checked in descending priority
 on joint roll-outs, a conflicting CAV replaced by the best of its available actions that leaves it and every
-higher-priority conflict-free CAV conflict-free, ``brake`` / ``max-margin`` fallback), with three changes:
+higher-priority conflict-free CAV conflict-free, ``brake`` / ``max-margin`` fallback, the repair pass), with
+three changes:
 
 - **Conflicts** are judged on the exact 2-D distance between oriented boxes (``length x width`` at
   ``(x, y, heading)``), by python-fcl: at a sample, a CAV is in conflict with another box when their distance
@@ -218,7 +219,8 @@ class FCLShield(SEMShield):
             self._geometry_ms += cert_timer.ms
             covered = [cid for cid, cert in certs.items() if cert.certified] if self.continuous else []
             extra = {"priority_order": [scene.cav_ids[c] for c in order], "rollouts": n_rollouts,
-                     "trace": [t.tolist() for t in getattr(self, "last_trace", [])], "kernel": "fcl",
+                     "trace": [t.tolist() for t in getattr(self, "last_trace", [])],
+                     "repaired": list(getattr(self, "last_repaired", [])), "kernel": "fcl",
                      "continuous": self.continuous, "continuous_time": self.continuous and len(covered) == len(certs),
                      "continuous_time_certified": covered, "geometry_ms": self._geometry_ms}
             ids = scene.cav_ids
