@@ -235,6 +235,19 @@ def test_kfac_step_respects_the_kl_clip():
         torch.testing.assert_close(c, nu * f, rtol=1e-4, atol=1e-7)  # float32 rounding of p - (p - d)
 
 
+def test_kfac_clip_step_bounds_the_momentum_step():
+    net, x, targets = _kfac_net()
+    opt = KFAC([net], lr=0.25, momentum=0.9, kl_clip=1e-4)
+    for _ in range(4):  # the same gradient four times: momentum alone would grow the step ~3.4x
+        _capture(opt, net, x, targets)
+        opt.zero_grad()
+        torch.nn.functional.cross_entropy(net(x), targets).backward()
+        before = {p: p.detach().clone() for p in net.parameters()}
+        opt.step()
+        step = {p: (before[p] - p.detach()) / 0.25 for p in net.parameters()}  # the momentum buffer
+        assert 0.25 ** 2 * opt.fisher_product(step) <= 1e-4 * (1 + 1e-4)
+
+
 # ------------------------------------------------------------------ the shield contract of the batch
 
 

@@ -63,9 +63,9 @@ class Learner:
                                                          eps=1e-5)}
         elif self.kind == "maacktr":
             # one K-FAC per network: each step's predicted-KL bound holds for the policy on its own
-            self.optims = {"actor": KFAC([self.actor], lr=cfg.lr, kl_clip=cfg.kfac_kl_clip, damping=cfg.kfac_damping),
-                           "critic": KFAC([self.critic], lr=cfg.critic_lr, kl_clip=cfg.kfac_kl_clip,
-                                          damping=cfg.kfac_damping)}
+            kfac = dict(kl_clip=cfg.kfac_kl_clip, damping=cfg.kfac_damping, stat_decay=cfg.kfac_stat_decay)
+            self.optims = {"actor": KFAC([self.actor], lr=cfg.lr, **kfac),
+                           "critic": KFAC([self.critic], lr=cfg.critic_lr, **kfac)}
         else:
             raise ValueError(f"algo: must be one of {list(ALGOS)}, got {cfg.algo!r}")
 

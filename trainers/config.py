@@ -96,6 +96,8 @@ class TrainConfig:
     """K-FAC trust region on the predicted KL"""
     kfac_damping: float = 0.01
     """K-FAC Tikhonov damping"""
+    kfac_stat_decay: float = 0.0
+    """K-FAC running-average weight of old factor statistics (ACKTR's 0.99 lags the policy, see docs/training.md)"""
     hidden: list[int] = field(default_factory=lambda: [128, 128])
     """hidden layer widths"""
     ray: bool = False
@@ -143,7 +145,8 @@ class TrainConfig:
                 raise ValueError(f"{name}: must be a positive integer, got {getattr(self, name)}")
         if self.num_minibatch > self.n_envs * self.n_steps:
             raise ValueError(f"num_minibatch: more mini-batches ({self.num_minibatch}) than samples per update")
-        for name, low, high in (("gamma", 0.0, 1.0), ("gae_lambda", 0.0, 1.0), ("clip", 0.0, 10.0)):
+        for name, low, high in (("gamma", 0.0, 1.0), ("gae_lambda", 0.0, 1.0), ("clip", 0.0, 10.0),
+                                ("kfac_stat_decay", 0.0, 1.0)):
             v = getattr(self, name)
             if not low <= v <= high:
                 raise ValueError(f"{name}: must be in [{low}, {high}], got {v}")

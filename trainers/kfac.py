@@ -16,6 +16,11 @@ and G = Q_G diag(d_G) Q_G^T (eigendecompositions refreshed every ``Tf`` steps),
 get the damped diagonal Fisher, F_gamma = E[(g x_hat)^2], F_beta = E[g^2], from the same statistics pass;
 any other parameter keeps its plain gradient. The step is then scaled so that the predicted KL stays below
 ``kl_clip``:  nu = min(1, sqrt(kl_clip / (lr^2 sum_l <V_l, D_l>))), and applied by SGD with momentum.
+
+``clip_step`` (default on; off is the ACKTR reference optimiser): the momentum buffer b, i.e. the step
+actually taken (lr b), is scaled down as well whenever its own predicted KL lr^2 <b, F b> (F the factored
+Fisher) exceeds ``kl_clip``. Without it the momentum (0.9) adds up steps of 1x ... 10x the bound; on the merge
+task the policy then collapsed to a single action within 10 updates.
 """
 
 from __future__ import annotations
@@ -30,13 +35,16 @@ class KFAC(torch.optim.Optimizer):
     """K-FAC over every ``nn.Linear`` of ``modules`` (other parameters: plain gradient).
 
     Defaults are the ACKTR reference values: lr 0.25, momentum 0.9, stat_decay 0.99, kl_clip 0.001,
-    damping 1e-2, Ts 1 (statistics every step), Tf 10 (eigendecompositions every 10 steps)."""
+    damping 1e-2, Ts 1 (statistics every step), Tf 10 (eigendecompositions every 10 steps); ``clip_step``
+    (see the module docstring) is ours."""
 
     def __init__(self, modules: list[nn.Module], lr: float = 0.25, momentum: float = 0.9, stat_decay: float = 0.99,
-                 kl_clip: float = 0.001, damping: float = 1e-2, Ts: int = 1, Tf: int = 10) -> None:
+                 kl_clip: float = 0.001, damping: float = 1e-2, Ts: int = 1, Tf: int = 10,
+                 clip_step: bool = True) -> None:
         params = [p for m in modules for p in m.parameters()]
         super().__init__(params, dict(lr=lr, momentum=momentum))
         self.stat_decay, self.kl_clip, self.damping, self.Ts, self.Tf = stat_decay, kl_clip, damping, Ts, Tf
+        self.clip_step = clip_step
         self.layers: list[nn.Linear] = [m for mod in modules for m in mod.modules() if isinstance(m, nn.Linear)]
         self.norms: list[nn.LayerNorm] = [m for mod in modules for m in mod.modules()
                                           if isinstance(m, nn.LayerNorm) and m.elementwise_affine]
@@ -145,6 +153,7 @@ class KFAC(torch.optim.Optimizer):
             updates.setdefault(p, p.grad)
         vg = sum(float((updates[p] * p.grad).sum()) for p in params) * lr * lr
         nu = min(1.0, (self.kl_clip / vg) ** 0.5) if vg > 0 else 1.0
+        bufs = {}
         for group in self.param_groups:
             for p in group["params"]:
                 if p.grad is None:
@@ -156,8 +165,35 @@ class KFAC(torch.optim.Optimizer):
                     buf = state["momentum_buffer"] = d.clone()
                 else:
                     buf.mul_(group["momentum"]).add_(d)
-                p.add_(buf, alpha=-group["lr"])
+                bufs[p] = buf
+        if self.clip_step and bufs:  # the trust region on the step actually taken, momentum included
+            kl = lr * lr * self.fisher_product(bufs)
+            if kl > self.kl_clip:
+                scale = (self.kl_clip / kl) ** 0.5
+                for buf in bufs.values():
+                    buf.mul_(scale)
+        for p, buf in bufs.items():
+            p.add_(buf, alpha=-lr)
         self.steps += 1
+
+    @torch.no_grad()
+    def fisher_product(self, vectors: dict) -> float:
+        """sum_l <v_l, F_l v_l> under the factored Fisher (Linear: vec(G V A); LayerNorm: diagonal; other
+        parameters: identity) for ``vectors`` keyed by parameter."""
+        total = 0.0
+        done = set()
+        for i, layer in enumerate(self.layers):
+            if layer.weight in vectors and i in self.A:
+                v = torch.cat([vectors[layer.weight], vectors[layer.bias][:, None]], dim=1).double()
+                total += float((v * (self.G[i].double() @ v @ self.A[i].double())).sum())
+                done |= {layer.weight, layer.bias}
+        for i, norm in enumerate(self.norms):
+            if norm.weight in vectors and i in self.D:
+                f_gamma, f_beta = self.D[i]
+                total += float((vectors[norm.weight] ** 2 * f_gamma).sum() + (vectors[norm.bias] ** 2 * f_beta).sum())
+                done |= {norm.weight, norm.bias}
+        total += sum(float((v * v).sum()) for p, v in vectors.items() if p not in done)
+        return total
 
     # ------------------------------------------------------------------ checkpoints
 
