@@ -293,13 +293,16 @@ def assert_idempotent(shield, scene: Scene, actions=None):
 def assert_safe_input_unchanged(shield, scene: Scene, actions):
     """When the proposal's own joint roll-out is clearly conflict-free by python-fcl (every box grown by
     ``SAFE_BAND`` = 1e-6 m on each side still touches nothing, so every gap exceeds 2e-6 m, far above the
-    1e-9 m band certificates keep for rounding), the shield must keep it. Returns None when it is not."""
+    1e-9 m band certificates keep for rounding; for a shield with ``continuous`` on, also every interval
+    between samples proved clear), the shield must keep it. Returns None when it is not."""
     from shieldpis.predict import joint_rollout
 
     traj = joint_rollout(scene, actions)
     for i in scene.cav_indices:  # safe: no FCL contact even with every box grown by SAFE_BAND on each side
         if traj.crashed[i].any() or _fcl_first_contact(scene, traj.states, i, grow=SAFE_BAND) is not None:
             return None
+    if getattr(shield, "continuous", False) and not _intervals_clear(scene, traj.states):
+        return None  # a shield that certifies between samples may rightly change what is clear only at samples
     result = shield.correct(scene, actions)
     expected = {cid: int(a) for cid, a in zip(scene.cav_ids, _codes(scene, actions))}
     assert result.actions == expected, f"a safe proposal {expected} was changed to {result.actions}"
@@ -333,6 +336,21 @@ def _fcl_first_contact(scene: Scene, states: np.ndarray, i: int, grow: float = 0
         if hit.any():
             return name, int(np.argmax(hit))
     return None
+
+
+def _intervals_clear(scene: Scene, states: np.ndarray) -> bool:
+    """Every interval between samples of every CAV against every other box proved clear by python-fcl
+    (:func:`shieldpis.geometry.fcl.continuous_conflicts`, threshold ``2 * SAFE_BAND``)."""
+    from shieldpis.geometry import fcl as gfcl
+    from shieldpis.geometry.sat import boxes_from_states
+
+    boxes = boxes_from_states(states, scene.length[:, None], scene.width[:, None])
+    obstacles = [np.repeat(o[None], states.shape[1], axis=0) for o in scene.road.obstacle_boxes]
+    for i in scene.cav_indices:
+        others = [boxes[j] for j in range(scene.n_vehicles) if j != i] + obstacles
+        if others and gfcl.continuous_conflicts(boxes[i][None], np.stack(others), 2 * SAFE_BAND).any():
+            return False
+    return True
 
 
 def _codes(scene: Scene, actions):
