@@ -408,9 +408,9 @@ class FastMergeEnv(VectorEnv):
         if self.autoreset_mode is AutoresetMode.NEXT_STEP:
             if resetting.any():
                 self._reset_rows(resetting)
-                fresh_obs, fresh_info = self._observe(), self._info(None)
-                obs[resetting] = fresh_obs[resetting]
-                _merge_rows(info, fresh_info, resetting)
+                rows = np.flatnonzero(resetting)
+                obs[rows] = self._observe(rows)
+                _merge_rows(info, self._info(None, rows), rows)
                 rewards[resetting], terminated[resetting], truncated[resetting] = 0.0, False, False
             self._needs_reset = terminated | truncated
             return obs, rewards, terminated, truncated, info
@@ -418,12 +418,12 @@ class FastMergeEnv(VectorEnv):
         if done.any():
             final_obs = np.full(self.num_envs, None, dtype=object)
             for k in np.flatnonzero(done):
-                final_obs[k] = obs[k]
+                final_obs[k] = obs[k].copy()
             final_info = _select_rows(info, done)
             self._reset_rows(done)
-            fresh_obs, fresh_info = self._observe(), self._info(None)
-            obs = np.where(done[:, None, None, None], fresh_obs, obs)
-            _merge_rows(info, fresh_info, done)
+            rows = np.flatnonzero(done)
+            obs[rows] = self._observe(rows)
+            _merge_rows(info, self._info(None, rows), rows)
             info["final_obs"], info["_final_obs"] = final_obs, done.copy()
             info["final_info"], info["_final_info"] = final_info, done.copy()
         return obs, rewards, terminated, truncated, info
@@ -460,15 +460,25 @@ class FastMergeEnv(VectorEnv):
 
     # ------------------------------------------------------------------ observation, reward, info
 
-    def _observe(self) -> np.ndarray:
-        return observe(self.road, self.state, self.max_cavs, self.agents_mask, self._ref.PERCEPTION_DISTANCE)
+    def _rows(self, rows):
+        """(state, agents_mask, n_cavs, n_hvs, decisions) of the envs ``rows`` (all when None)."""
+        if rows is None:
+            return self.state, self.agents_mask, self.n_cavs, self.n_hvs, self.decisions
+        st = TrafficState(**{name: getattr(self.state, name)[rows] for name in self.state.__dataclass_fields__})
+        return st, self.agents_mask[rows], self.n_cavs[rows], self.n_hvs[rows], self.decisions[rows]
+
+    def _observe(self, rows=None) -> np.ndarray:
+        st, mask, *_ = self._rows(rows)
+        return observe(self.road, st, self.max_cavs, mask, self._ref.PERCEPTION_DISTANCE)
 
     def action_masks(self) -> np.ndarray:
         """(E, C, 5) int8: the reference env's ``action_masks`` per env (padded slots: IDLE only)."""
         return action_masks(self.road, self.state, self.max_cavs, self.agents_mask, self.grid)
 
-    def _info(self, codes) -> dict:
-        st, c, mask = self.state, self.max_cavs, self.agents_mask
+    def _info(self, codes, rows=None) -> dict:
+        """The info arrays of the envs ``rows`` (all when None); ``codes``: the executed actions (None: a reset)."""
+        st, mask, n, n_hvs, decisions = self._rows(rows)
+        c = self.max_cavs
         terms = reward_terms(self.road, st, c, self.config, self._merge_lane)
         cfg = self.config
         total = 0.0 + cfg["collision_reward"] * terms["collision_reward"]  # Python sum's order
@@ -477,22 +487,21 @@ class FastMergeEnv(VectorEnv):
         total = np.where(mask, total, 0.0)
         crashed = st.crashed[:, :c] & mask
         speeds = np.where(mask, st.speed[:, :c], 0.0)
-        n = self.n_cavs
         info = {
             "speed": st.speed[:, 0].copy(),
             "crashed": crashed.any(axis=1),
-            "action": codes.copy() if codes is not None else np.full((self.num_envs, c), control.IDLE),
+            "action": codes.copy() if codes is not None else np.full((len(n), c), control.IDLE),
             "rewards": {name: _row_mean(np.where(mask, terms[name], 0.0), n) for name in _REWARD_TERMS},
             "agents_rewards": total,
             "agents_terminated": crashed,
             "agents_crashed": crashed.copy(),
             "agents_speeds": speeds,
-            "action_mask": self.action_masks(),
+            "action_mask": action_masks(self.road, st, c, mask, self.grid),
             "average_speed": _row_mean(speeds, n),
             "n_cavs": n.copy(),
-            "n_hvs": self.n_hvs.copy(),
+            "n_hvs": n_hvs.copy(),
             "agents_mask": mask,
-            "decisions": self.decisions.copy(),
+            "decisions": decisions.copy(),
             "_reward": _row_mean(total, n),
         }
         if codes is None:
@@ -652,16 +661,16 @@ def _select_rows(info: dict, which: np.ndarray) -> dict:
     return out
 
 
-def _merge_rows(info: dict, fresh: dict, which: np.ndarray) -> None:
-    """Write the rows ``which`` of ``fresh`` into ``info`` (keys of both)."""
+def _merge_rows(info: dict, fresh: dict, rows: np.ndarray) -> None:
+    """Write ``fresh`` (the info of the envs ``rows``, in that order) into those rows of ``info``."""
     for key, value in fresh.items():
         if key not in info:
             continue
         if isinstance(value, dict):
-            _merge_rows(info[key], value, which)
+            _merge_rows(info[key], value, rows)
         else:
             target = np.array(info[key], copy=True)
-            target[which] = value[which]
+            target[rows] = value
             info[key] = target
 
 
