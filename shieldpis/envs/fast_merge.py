@@ -77,6 +77,10 @@ _KEYS = ("mode", "traffic", "reward", "n_cavs", "n_hvs", "duration", "simulation
 _ALIASES = {"COLLISION_REWARD": "collision_reward", "HIGH_SPEED_REWARD": "high_speed_reward",
             "MERGING_LANE_COST": "merging_lane_cost", "HEADWAY_COST": "headway_cost", "HEADWAY_TIME": "headway_time"}
 _REWARD_TERMS = ("collision_reward", "high_speed_reward", "merging_lane_cost", "headway_cost")
+# the values of an empty vehicle slot (TrafficState.from_scenes pads with the same)
+_PAD = {"x": 0.0, "y": 0.0, "heading": 0.0, "speed": 0.0, "length": 5.0, "width": 2.0, "lane": 0, "target_lane": 0,
+        "target_speed": 0.0, "crashed": False, "timer": 0.0, "delta": 4.0, "impact_x": np.nan, "impact_y": np.nan,
+        "is_cav": False, "style": 0, "active": False}
 
 
 def _reference():
@@ -253,20 +257,14 @@ class FastMergeEnv(VectorEnv):
         rows = {k: self._spawn(self._rngs[k]) for k in np.flatnonzero(which)}
         e, v = self.num_envs, self.max_vehicles
         if self.state is None:
-            fill = {"x": 0.0, "y": 0.0, "heading": 0.0, "speed": 0.0, "length": 5.0, "width": 2.0, "lane": 0,
-                    "target_lane": 0, "target_speed": 0.0, "crashed": False, "timer": 0.0, "delta": 4.0,
-                    "impact_x": np.nan, "impact_y": np.nan, "is_cav": False, "style": 0, "active": False}
             arrays = {name: np.full((e, v), value, dtype=np.float64 if isinstance(value, float) else
-                                    np.asarray(value).dtype) for name, value in fill.items()}
+                                    np.asarray(value).dtype) for name, value in _PAD.items()}
         else:
             arrays = {name: getattr(self.state, name).copy() for name in self.state.__dataclass_fields__}
-        pad = {"x": 0.0, "y": 0.0, "heading": 0.0, "speed": 0.0, "length": 5.0, "width": 2.0, "lane": 0,
-               "target_lane": 0, "target_speed": 0.0, "crashed": False, "timer": 0.0, "delta": 4.0,
-               "impact_x": np.nan, "impact_y": np.nan, "is_cav": False, "style": 0, "active": False}
         for k, (columns, n_cavs, styles) in rows.items():
             n = len(columns["x"])
             for name, arr in arrays.items():
-                arr[k] = pad[name]
+                arr[k] = _PAD[name]
                 arr[k, :n] = columns[name]
             self.n_cavs[k], self.n_hvs[k], self.hv_styles[k] = n_cavs, n - n_cavs, styles
             self.decisions[k] = 0
