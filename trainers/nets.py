@@ -70,8 +70,10 @@ class Critic(nn.Module):
         return self.net(share_obs).squeeze(-1)
 
 
-def sample_masked(logits: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Sample one action per row of masked ``logits (N, A)`` (float32, from :class:`Actor`) with ``rng``.
+def sample_masked(logits: np.ndarray, rng: np.random.Generator | None = None,
+                  uniforms: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Sample one action per row of masked ``logits (N, A)`` (float32, from :class:`Actor`) with ``rng``
+    (``N`` uniform draws), or from given ``uniforms (N,)`` in [0, 1).
 
     Inverse-CDF sampling on the float64 softmax: an action of probability 0 (masked) is never drawn, since
     it adds an empty interval to the CDF; a draw that rounding pushes past the total takes the last action
@@ -80,7 +82,7 @@ def sample_masked(logits: np.ndarray, rng: np.random.Generator) -> tuple[np.ndar
     lg = np.asarray(logits, dtype=np.float64)
     p = np.exp(lg - lg.max(axis=-1, keepdims=True))
     cdf = np.cumsum(p, axis=-1)
-    u = rng.random(lg.shape[0]) * cdf[:, -1]
+    u = (rng.random(lg.shape[0]) if uniforms is None else np.asarray(uniforms, np.float64)) * cdf[:, -1]
     actions = (cdf <= u[:, None]).sum(axis=-1)
     last_positive = p.shape[-1] - 1 - np.argmax((p > 0)[:, ::-1], axis=-1)
     actions = np.minimum(actions, last_positive)

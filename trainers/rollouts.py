@@ -412,8 +412,9 @@ class FastWorker:
             for key in ("obs", "share_obs", "avail", "active"):
                 b[key][t] = cur[key]
             logits = self.actor(torch.from_numpy(cur["obs"]), torch.from_numpy(cur["avail"])).numpy()  # (K, N, 5)
-            for j in range(k):
-                b["actions"][t, j], b["logp"][t, j] = sample_masked(logits[j], self.rngs[j])
+            u = np.stack([rng.random(n) for rng in self.rngs])  # (K, N): each env's own draws, as EnvWorker
+            a, lp = sample_masked(logits.reshape(k * n, N_ACTIONS), uniforms=u.reshape(-1))
+            b["actions"][t], b["logp"][t] = a.reshape(k, n), lp.reshape(k, n)
             valid = cur["active"][:, :c] > 0
             before = self.env.state
             obs, reward, terminated, truncated, info = self.env.step(b["actions"][t, :, :c])
