@@ -503,7 +503,10 @@ class RayRollouts:
     ``num_cpus = n_workers``; "auto" joins a running cluster."""
 
     def __init__(self, spec: EnvSpec, n_envs: int, n_workers: int, address: str | None = None) -> None:
-        import ray
+        try:
+            import ray
+        except ImportError:
+            raise ValueError("ray: not installed (pip install -e '.[ray]')") from None
 
         if not ray.is_initialized():
             if address:
