@@ -253,7 +253,7 @@ def _plots(out: Path, results: dict, tms: np.ndarray | None) -> None:
     if tms is not None:
         steps = np.arange(MACRO_DISCARD, tms.shape[1])
         cs = ax.contourf(steps, COILS, tms[:, MACRO_DISCARD:], levels=np.arange(12, 30, 2), extend="both")
-        fig.colorbar(cs, ax=ax, label="time-mean speed [m/s] (cumulative mean, as coded)")
+        fig.colorbar(cs, ax=ax, label="TMS [m/s] (cumulative mean)")
     ax.set_xlabel("decision")
     ax.set_ylabel("coil position x [m]")
     fig.tight_layout()
