@@ -5,6 +5,8 @@ episodes with seeded random actions (resets included, as training sees them):
 
 - the reference env (``shieldpis/Merge-v0`` on highway-env) and the reference env in ``ShieldWrapper``
   with the SEM: env-steps/s;
+- every simulator is timed in interleaved slices (all of them in turn, ten rounds), so that the load of
+  the machine changing during the run hits them alike;
 - the fast simulator with E = 1, 16, 64, 256 scenes, without and with the SEM (batched): env-steps/s
   (E scene-steps per ``step`` call);
 - the memory of the fast simulator per scene: the state arrays, and the process's resident-set growth
@@ -49,45 +51,69 @@ def _one_core():
         os.sched_setaffinity(0, old)
 
 
-def _reference_rate(shield: str | None, seconds: float, seed: int, mode: str) -> float:
-    import gymnasium as gym
+class _Reference:
+    """The reference env (optionally in ShieldWrapper) stepped with seeded random actions, resets included."""
 
-    from shieldpis import ENV_ID, make_shield
-    from shieldpis.wrappers import ShieldWrapper
+    def __init__(self, shield: str | None, seed: int, mode: str) -> None:
+        import gymnasium as gym
 
-    env = gym.make(ENV_ID, config={"mode": mode})
-    if shield is not None:
-        env = ShieldWrapper(env, make_shield(shield, seed=seed))
-    rng = np.random.default_rng(seed)
-    env.reset(seed=seed)
-    steps, start = 0, time.perf_counter()
-    while True:
-        n = len(env.unwrapped.controlled_vehicles)
-        _, _, terminated, truncated, _ = env.step(tuple(int(a) for a in rng.integers(0, 5, size=n)))
-        steps += 1
-        if terminated or truncated:
-            env.reset()
-        elapsed = time.perf_counter() - start
-        if elapsed >= seconds and steps >= 10:
-            return steps / elapsed
+        from shieldpis import ENV_ID, make_shield
+        from shieldpis.wrappers import ShieldWrapper
+
+        self.env = gym.make(ENV_ID, config={"mode": mode})
+        if shield is not None:
+            self.env = ShieldWrapper(self.env, make_shield(shield, seed=seed))
+        self.rng = np.random.default_rng(seed)
+        self.env.reset(seed=seed)
+
+    def advance(self, seconds: float) -> tuple[int, float]:
+        """Step for about ``seconds``; (env-steps, elapsed seconds)."""
+        steps, start = 0, time.perf_counter()
+        while True:
+            n = len(self.env.unwrapped.controlled_vehicles)
+            _, _, terminated, truncated, _ = self.env.step(tuple(int(a) for a in self.rng.integers(0, 5, size=n)))
+            steps += 1
+            if terminated or truncated:
+                self.env.reset()
+            elapsed = time.perf_counter() - start
+            if elapsed >= seconds:
+                return steps, elapsed
 
 
-def _fast_rate(e: int, shield: str | None, seconds: float, seed: int, mode: str) -> float:
-    from shieldpis import make_shield
-    from shieldpis.envs.fast_merge import FastMergeEnv
+class _Fast:
+    """The fast simulator with E scenes (optionally the batched SEM), seeded random actions."""
 
-    env = FastMergeEnv(e, config={"mode": mode}, shield=make_shield(shield, seed=seed) if shield else None)
-    env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    for _ in range(2):  # warm-up: caches, first allocations
-        env.step(rng.integers(0, 5, size=(e, env.max_cavs)))
-    calls, start = 0, time.perf_counter()
-    while True:
-        env.step(rng.integers(0, 5, size=(e, env.max_cavs)))
-        calls += 1
-        elapsed = time.perf_counter() - start
-        if elapsed >= seconds and calls >= 3:
-            return e * calls / elapsed
+    def __init__(self, e: int, shield: str | None, seed: int, mode: str) -> None:
+        from shieldpis import make_shield
+        from shieldpis.envs.fast_merge import FastMergeEnv
+
+        self.e = e
+        self.env = FastMergeEnv(e, config={"mode": mode}, shield=make_shield(shield, seed=seed) if shield else None)
+        self.env.reset(seed=seed)
+        self.rng = np.random.default_rng(seed)
+        self.advance(0.0)  # warm-up: caches, first allocations
+
+    def advance(self, seconds: float) -> tuple[int, float]:
+        calls, start = 0, time.perf_counter()
+        while True:
+            self.env.step(self.rng.integers(0, 5, size=(self.e, self.env.max_cavs)))
+            calls += 1
+            elapsed = time.perf_counter() - start
+            if elapsed >= seconds:
+                return self.e * calls, elapsed
+
+
+def _rates(runners: dict, seconds: float, rounds: int) -> dict:
+    """env-steps/s of every runner, timed in ``rounds`` interleaved slices of ``seconds / rounds`` each, so
+    that changes in the machine's load hit every runner alike."""
+    steps = dict.fromkeys(runners, 0)
+    spent = dict.fromkeys(runners, 0.0)
+    for _ in range(rounds):
+        for key, runner in runners.items():
+            n, t = runner.advance(seconds / rounds)
+            steps[key] += n
+            spent[key] += t
+    return {key: steps[key] / spent[key] for key in runners}
 
 
 def memory_per_env(e: int = 256, seed: int = 0, mode: str = "hard") -> dict:
@@ -142,34 +168,36 @@ def long_run(steps: int, e: int = 256, seed: int = 0, mode: str = "hard", shield
 
 
 def bench_sim(sizes=SIZES, seconds: float = 3.0, seed: int = 0, mode: str = "hard", steps: int | None = None,
-              progress=None) -> dict:
-    """The ``shieldpis bench sim`` figures (module docstring); ``seconds`` of timing per measurement."""
+              progress=None, rounds: int = 10) -> dict:
+    """The ``shieldpis bench sim`` figures (module docstring): ``seconds`` of timing per simulator, in
+    ``rounds`` interleaved slices."""
     say = progress or (lambda text: None)
     memory = memory_per_env(max(sizes), seed, mode)
     with _one_core() as core:
-        figures = {"reference": {}, "fast": {}, "core": core}
-        say("reference env")
-        figures["reference"]["none"] = _reference_rate(None, seconds, seed, mode)
-        say("reference env + SEM")
-        figures["reference"]["sem"] = _reference_rate("sem", seconds, seed, mode)
+        say("setting up")
+        runners = {("reference", "none"): _Reference(None, seed, mode),
+                   ("reference", "sem"): _Reference("sem", seed, mode)}
         for e in sizes:
-            say(f"fast simulator, E = {e}")
-            figures["fast"][str(e)] = {"none": _fast_rate(e, None, seconds, seed, mode),
-                                       "sem": _fast_rate(e, "sem", seconds, seed, mode)}
+            for shield in ("none", "sem"):
+                runners[(str(e), shield)] = _Fast(e, None if shield == "none" else shield, seed, mode)
+        say(f"timing {len(runners)} simulators, interleaved")
+        rates = _rates(runners, seconds, rounds)
+        figures = {"reference": {k: rates[("reference", k)] for k in ("none", "sem")},
+                   "fast": {str(e): {k: rates[(str(e), k)] for k in ("none", "sem")} for e in sizes}, "core": core}
         figures["speedup"] = {str(e): {k: figures["fast"][str(e)][k] / figures["reference"][k] for k in ("none", "sem")}
                               for e in sizes}
         figures["memory"] = memory
         if steps:
             say(f"long run, {steps} env-steps")
             figures["long_run"] = long_run(steps, max(sizes), seed, mode)
-    figures["mode"], figures["seconds_per_measurement"] = mode, seconds
+    figures["mode"], figures["seconds_per_measurement"], figures["rounds"] = mode, seconds, rounds
     return figures
 
 
 def format_sim(figures: dict) -> list[str]:
     ref = figures["reference"]
     lines = [f"shieldpis bench sim: env-steps/s, {figures['mode']} mode, random actions, one core "
-             f"({figures['seconds_per_measurement']:.0f} s per figure)",
+             f"({figures['seconds_per_measurement']:.0f} s per figure in {figures['rounds']} interleaved slices)",
              f"{'simulator':<28}{'no shield':>12}{'x ref':>8}{'SEM':>12}{'x ref+SEM':>11}",
              f"{'reference env (highway-env)':<28}{ref['none']:>12.0f}{1:>8.1f}{ref['sem']:>12.1f}{1:>11.1f}"]
     for e, row in figures["fast"].items():
