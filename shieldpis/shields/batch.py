@@ -140,8 +140,8 @@ def correct_state(shield, road: Road, state: TrafficState, n_cavs: np.ndarray, c
     codes = np.where(valid, codes, control.IDLE).astype(np.int64)
     if batchable(shield):
         cav_cols = np.broadcast_to(np.arange(c), (e, c))
-        sim = sim if sim is not None and sim.dt == shield.dt else _simulator(shield, road, tuple(sim.grid) if sim
-                                                                              else None)
+        if sim is None or sim.dt != shield.dt:  # the caller's simulator when it steps as the shield predicts
+            sim = _simulator(shield, road, None if sim is None else tuple(sim.grid))
         return _sem_batch(shield, road, state, cav_cols, valid, codes, sim, keep_next=keep_next,
                           full_separation=False)
     from shieldpis.envs.fast_merge import scene_of
@@ -570,19 +570,5 @@ def _candidate_order() -> tuple[int, ...]:
 _CANDIDATE_ORDER = _candidate_order()
 
 
-def results_summary(results: Sequence[ShieldResult], cav_ids: Sequence[Sequence[str]]) -> dict[str, np.ndarray]:
-    """Per-scene shield facts as arrays ``(E, C)``: executed actions, intervened, certified (for reports)."""
-    e = len(results)
-    c = max((len(ids) for ids in cav_ids), default=0)
-    out = {"executed": np.full((e, c), control.IDLE), "intervened": np.zeros((e, c), bool),
-           "certified": np.zeros((e, c), bool)}
-    for k, (res, ids) in enumerate(zip(results, cav_ids)):
-        for i, cid in enumerate(ids):
-            out["executed"][k, i] = res.actions[cid]
-            out["intervened"][k, i] = cid in res.intervened
-            out["certified"][k, i] = res.certificates[cid].certified
-    return out
-
-
-__all__ = ["BatchDecision", "batchable", "correct_batch", "correct_state", "results_summary"]
+__all__ = ["BatchDecision", "batchable", "correct_batch", "correct_state"]
 
