@@ -348,3 +348,18 @@ def test_reset_count_options_hold_for_the_episodes_of_that_reset_only():
         ref.step((1,) * 4)
     r_obs, _ = ref.reset()  # a seedless reset draws the counts from the config again, as the autoreset does
     assert np.array_equal(np.stack(r_obs), obs[0, : len(r_obs)])
+
+
+def test_any_other_shield_goes_scene_by_scene_in_the_env():
+    """The generic path (here the none shield) gives ShieldWrapper's decisions on the reference env."""
+    fast = FastMergeEnv(1, config={"mode": "hard"}, shield=make_shield("none"))
+    fast.reset(seed=4)
+    ref = ShieldWrapper(gym.make(ENV_ID, config={"mode": "hard"}), make_shield("none"))
+    ref.reset(seed=4)
+    for a in _random_actions(fast, 4, 6):
+        n = int(fast.n_cavs[0])
+        r_obs, r_reward, *_, r_info = ref.step(tuple(int(x) for x in a[0, :n]))
+        obs, reward, *_, info = fast.step(a)
+        assert np.array_equal(np.stack(r_obs), obs[0, :n]) and r_reward == reward[0]
+        for key in ("executed", "intervened", "certified"):
+            assert tuple(info["shield"][key][0, :n]) == r_info["shield"][key]
