@@ -272,6 +272,16 @@ def test_batch_stores_the_proposed_action_and_what_the_shield_executed():
     assert (b["avail"][act][np.arange(act.sum()), b["actions"][act]] == 1).all()
 
 
+def test_the_none_shield_gives_the_unshielded_batch():
+    spec = EnvSpec(seed=6, shield="off")
+    weights = Actor(spec.obs_dim, spec.hidden).state_dict()
+    off = LocalRollouts(spec, 2).collect(weights, 15)
+    none = LocalRollouts(dataclasses.replace(spec, shield="none"), 2).collect(weights, 15)
+    for k, v in off.items():
+        if k != "episodes":
+            np.testing.assert_array_equal(none[k], v, err_msg=k)
+
+
 def test_intents_are_shared_after_the_first_decision():
     spec = EnvSpec(seed=1, shield="sem", intents=True)
     b = LocalRollouts(spec, 1).collect(Actor(spec.obs_dim, spec.hidden).state_dict(), 3)
