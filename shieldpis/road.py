@@ -161,6 +161,9 @@ class Road:
         object.__setattr__(self, "_any_sine", bool(sine.any()))
         object.__setattr__(self, "_along_x", bool(np.all(direction == np.array([1.0, 0.0]))))
         object.__setattr__(self, "_all_lanes", np.arange(len(self.lanes)))
+        object.__setattr__(self, "_sine_lanes", np.flatnonzero(sine))
+        # amplitude * pulsation, the factor of heading_at's slope (the product it forms first, left to right)
+        object.__setattr__(self, "_slope_scale", values["amplitude"] * values["pulsation"])
         for name, value in (("_sx", start[:, 0]), ("_sy", start[:, 1]), ("_dx", direction[:, 0]),
                             ("_dy", direction[:, 1]), ("_nx", -direction[:, 1]), ("_ny", direction[:, 0])):
             object.__setattr__(self, name, value.copy())
@@ -371,11 +374,22 @@ class Road:
         """Lane heading [rad] at longitudinal coordinate ``s`` (broadcast)."""
         lane = np.asarray(lane)
         s = np.asarray(s, dtype=float)
+        if lane is self._all_lanes:
+            if not self._any_sine:  # straight lanes: a constant heading
+                return np.broadcast_to(self.heading, np.broadcast_shapes(lane.shape, s.shape)).copy()
+            if s.ndim and s.shape[-1] == lane.size:  # every lane: evaluate the sine lanes' columns only
+                cols = self._sine_lanes
+                out = np.broadcast_to(self.heading, s.shape).copy()
+                slope = self._slope_scale[cols] * np.cos(self.pulsation[cols] * s[..., cols] + self.phase[cols])
+                out[..., cols] = self.heading[cols] + np.arctan(slope)
+                return out
         sine = self._sine[lane]
         if not (self._any_sine if lane is self._all_lanes else sine.any()):  # straight lanes: a constant heading
             return np.broadcast_to(self.heading[lane], np.broadcast_shapes(lane.shape, s.shape)).copy()
-        slope = self.amplitude[lane] * self.pulsation[lane] * np.cos(self.pulsation[lane] * s + self.phase[lane])
-        return np.where(sine, self.heading[lane] + np.arctan(slope), self.heading[lane])
+        pulsation = self.pulsation[lane]
+        slope = self._slope_scale[lane] * np.cos(pulsation * s + self.phase[lane])
+        heading = self.heading[lane]
+        return np.where(sine, heading + np.arctan(slope), heading)
 
     def lane_coordinates(self, lane, x, y) -> tuple[np.ndarray, np.ndarray]:
         """``(s, r)`` of points with coordinates ``x, y`` on lanes ``lane`` (all broadcast together)."""

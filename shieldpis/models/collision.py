@@ -110,10 +110,10 @@ def handle_collisions(objects, n_vehicles: int, dt: float):
     if len(first) == 0:
         return crashed, impact_x, impact_y
     x, y = objects.x, objects.y
-    dist = np.hypot(x[:, second] - x[:, first], y[:, second] - y[:, first])
-    diag = np.sqrt(objects.length**2 + objects.width**2)
-    reach = (diag[:, first] + diag[:, second]) / 2 + objects.speed[:, first] * dt
-    close = (dist <= reach) & objects.present[:, first] & objects.present[:, second]
+    dist = np.hypot(x.take(second, axis=1) - x.take(first, axis=1), y.take(second, axis=1) - y.take(first, axis=1))
+    half_diag, both_present = _pair_constants(objects, first, second)
+    reach = half_diag + objects.speed.take(first, axis=1) * dt
+    close = (dist <= reach) & both_present
     if not close.any():
         return crashed, impact_x, impact_y
     ee, pp = np.nonzero(close)  # (K,) the candidate pairs, in (scene, pair) order
@@ -144,6 +144,25 @@ def handle_collisions(objects, n_vehicles: int, dt: float):
     impact_x[rows[last], cols[last]] = value[last, 0]
     impact_y[rows[last], cols[last]] = value[last, 1]
     return crashed, impact_x, impact_y
+
+
+_PAIR_CONSTANTS: dict = {}
+
+
+def _pair_constants(objects, first: np.ndarray, second: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(diag_A + diag_B) / 2 and "both present" of every pair, (E, P): sizes and presence do not change during
+    a roll-out (their arrays are the same objects frame after frame), so they are computed once per arrays."""
+    key = (id(objects.length), id(objects.width), id(objects.present), id(first))
+    hit = _PAIR_CONSTANTS.get(key)
+    if hit is not None and hit[0] is objects.length and hit[1] is objects.width and hit[2] is objects.present \
+            and hit[3] is first:
+        return hit[4]
+    diag = np.sqrt(objects.length**2 + objects.width**2)
+    value = ((diag[:, first] + diag[:, second]) / 2, objects.present[:, first] & objects.present[:, second])
+    if len(_PAIR_CONSTANTS) > 64:
+        _PAIR_CONSTANTS.clear()
+    _PAIR_CONSTANTS[key] = (objects.length, objects.width, objects.present, first, value)
+    return value
 
 
 def _last_per_cell(cells: np.ndarray, rank: np.ndarray) -> np.ndarray:

@@ -44,6 +44,12 @@ def _take(values: np.ndarray, index: np.ndarray, rows=None) -> np.ndarray:
     return values[_rows(index, rows), np.where(index == NONE, 0, index)]
 
 
+def _flat(values: np.ndarray, rows: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """Flat positions ``rows * N + index`` into ``values (E, N)`` (NONE gives column 0), for ``ndarray.take``:
+    the same elements as ``values[rows, index]``, with one index computation shared by several arrays."""
+    return rows * values.shape[1] + np.where(index == NONE, 0, index)
+
+
 def desired_gap(ego_speed, ego_heading, front_speed, front_heading, time_wanted) -> np.ndarray:
     """IDMVehicle.desired_gap (projected): d_0 + v T + v dv / (2 sqrt(a_max b))."""
     c, s = np.cos(ego_heading), np.sin(ego_heading)
@@ -70,13 +76,15 @@ def acceleration(road: Road, objects: Objects, ego: np.ndarray, front: np.ndarra
     time_wanted`` (same shape) and ``theta`` (..., 3) are the evaluating vehicles' parameters."""
     rows = _rows(ego, rows)
     has_ego, has_front = ego != NONE, front != NONE
-    ego_is_vehicle = has_ego & _take(objects.is_vehicle, ego, rows)
-    v = _take(objects.speed, ego, rows)
-    v0 = _take(objects.target_speed, ego, rows)
-    heading = _take(objects.heading, ego, rows)
-    lane = _take(objects.lane, ego, rows)
-    d = lane_distance(objects, ego, front, rows)
-    v_front = _take(objects.speed, front, rows)
+    ego_at, front_at = _flat(objects.speed, rows, ego), _flat(objects.speed, rows, front)
+    ego_is_vehicle = has_ego & objects.is_vehicle.take(ego_at)
+    v = objects.speed.take(ego_at)
+    v0 = objects.target_speed.take(ego_at)
+    heading = objects.heading.take(ego_at)
+    lane = objects.lane.take(ego_at)
+    n_lanes = objects.s.shape[2]
+    d = objects.s.take(front_at * n_lanes + lane) - objects.s.take(ego_at * n_lanes + lane)  # lane_distance
+    v_front = objects.speed.take(front_at)
 
     any_linear = bool(linear.any())
     all_linear = any_linear and bool(linear.all())
@@ -84,7 +92,7 @@ def acceleration(road: Road, objects: Objects, ego: np.ndarray, front: np.ndarra
     if not all_linear:  # IDM
         v0_idm = control_clip(np.where(ego_is_vehicle, v0, 0.0), 0, road.speed_limit[lane])
         free = COMFORT_ACC_MAX * (1 - np.power(np.maximum(v, 0) / np.abs(not_zero(v0_idm)), delta))
-        gap = desired_gap(v, heading, v_front, _take(objects.heading, front, rows), time_wanted)
+        gap = desired_gap(v, heading, v_front, objects.heading.take(front_at), time_wanted)
         interaction = COMFORT_ACC_MAX * np.power(gap / not_zero(d), 2)
         idm = np.where(has_front, free - interaction, free)
         idm = np.where(ego_is_vehicle, idm, 0.0)

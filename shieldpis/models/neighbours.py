@@ -124,18 +124,15 @@ def neighbours_of(objects: Objects, rows: np.ndarray, ego: np.ndarray, lanes: np
     """front, rear ``(K, Q)``: object indices (into N) of the leader and follower of vehicle ``ego[k]`` of
     scene ``rows[k]`` on the lanes ``lanes[k, q]``, NONE where there is none."""
     n = objects.s.shape[1]
-    r = rows[:, None, None]
-    cols = np.arange(n)[None, None, :]
-    lane_q = lanes[..., None]  # (K, Q, 1)
-    s_obj = objects.s[r, cols, lane_q]  # (K, Q, N)
-    on = objects.on[r, cols, lane_q]
-    s_ego = objects.s[rows[:, None], ego[:, None], lanes][..., None]  # (K, Q, 1)
+    at = (rows[:, None], lanes)  # the (scene, lane) of each query; the object axis comes whole
+    s_obj = objects.s.transpose(0, 2, 1)[at]  # (K, Q, N)
+    on = objects.on.transpose(0, 2, 1)[at]
+    s_ego = np.take_along_axis(s_obj, ego[:, None, None], axis=-1)  # (K, Q, 1)
     candidate = on & (np.arange(n)[None, None, :] != ego[:, None, None])
-    ahead = candidate & (s_ego <= s_obj)
-    behind = candidate & (s_obj < s_ego)
-    front_s = np.where(ahead, s_obj, np.inf)
-    is_best = ahead & (front_s == front_s.min(axis=-1, keepdims=True))
-    front = np.where(is_best.any(axis=-1), n - 1 - np.argmax(is_best[..., ::-1], axis=-1), NONE)  # last on ties
-    rear_s = np.where(behind, s_obj, -np.inf)
-    rear = np.where(behind.any(axis=-1), np.argmax(rear_s, axis=-1), NONE)  # first on ties
+    front_s = np.where(candidate & (s_ego <= s_obj), s_obj, np.inf)
+    # the last smallest s ahead: argmin of the reversed row; a finite minimum means some object is ahead
+    nearest = front_s.min(axis=-1)
+    front = np.where(nearest < np.inf, n - 1 - np.argmin(front_s[..., ::-1], axis=-1), NONE)
+    rear_s = np.where(candidate & (s_obj < s_ego), s_obj, -np.inf)
+    rear = np.where(rear_s.max(axis=-1) > -np.inf, np.argmax(rear_s, axis=-1), NONE)  # first on ties
     return front, rear
