@@ -8,7 +8,7 @@ TORCH  := torch==2.13.0
 EXTRAS := train,ray,dev
 PYTEST_WORKERS ?= 2
 
-.PHONY: demo test proofs mutation lint install clean
+.PHONY: demo test proofs mutation mutation-sample lint install clean
 
 install: $(STAMP)
 
@@ -32,6 +32,10 @@ proofs: $(STAMP)
 mutation: $(STAMP)
 	HYPOTHESIS_PROFILE=mutation $(BIN)/mutmut run --max-children $(PYTEST_WORKERS)
 	$(BIN)/python scripts/mutation_report.py
+
+# the same on a seeded random sample of 200 mutants: a quick score with its 95% band
+mutation-sample: $(STAMP)
+	$(BIN)/python scripts/mutation_sample.py --n 200 --max-children $(PYTEST_WORKERS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check shieldpis trainers proofs_tests examples

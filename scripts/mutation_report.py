@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import json
 import re
 import subprocess
 import sys
@@ -27,11 +28,13 @@ def _mutmut(*args: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--diffs", action="store_true", help="print the diff of every surviving mutant")
+    parser.add_argument("--only", help="a JSON list of mutant names to report on (a sample)")
     args = parser.parse_args(argv)
+    only = set(json.loads(open(args.only).read())) if args.only else None
     rows = []
     for line in _mutmut("results", "--all", "true").splitlines():
         name, _, status = line.strip().rpartition(": ")
-        if name:
+        if name and (only is None or name in only):
             rows.append((name, status))
     if not rows:
         print("no mutation results: run `make mutation` first", file=sys.stderr)
@@ -52,8 +55,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * killed / max(tested, 1):>6.1f}%")
     tested = sum(total.values()) - sum(total[s] for s in NOT_TESTED)
     killed = sum(total[s] for s in KILLED)
+    p = killed / max(tested, 1)
+    band = f" +- {200 * (p * (1 - p) / max(tested, 1)) ** 0.5:.1f} (95%, a sample)" if only is not None else ""
     print(f"{'all':<32} {tested:>8} {killed:>7} {total['survived']:>9} {total['no tests']:>9} "
-          f"{100 * killed / max(tested, 1):>6.1f}%")
+          f"{100 * p:>6.1f}%{band}")
     other = {s: n for s, n in total.items() if s not in KILLED | NOT_TESTED | {"survived", "no tests"}}
     if other:
         print("other outcomes:", other)
