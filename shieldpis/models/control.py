@@ -91,6 +91,11 @@ def linear_steering_control(road: Road, lane, x, y, heading, speed, length, k_he
                             coords=None) -> np.ndarray:
     """LinearVehicle.steering_control: theta . [wrap(psi_f - psi) L / v, -r L / v^2] (not clipped here)."""
     r, future_heading, v = lane_tracking(road, lane, x, y, heading, speed, coords)
+    return linear_steering_law(r, future_heading, heading, v, length, k_heading, k_lateral)
+
+
+def linear_steering_law(r, future_heading, heading, v, length, k_heading, k_lateral) -> np.ndarray:
+    """The LinearVehicle law from :func:`lane_tracking`'s outputs (``v`` already passed through ``not_zero``)."""
     f_heading = wrap_to_pi(future_heading - heading) * length / v
     f_lateral = -r * length / (v**2)
     return k_heading * f_heading + k_lateral * f_lateral

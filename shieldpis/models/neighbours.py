@@ -42,9 +42,11 @@ class Objects:
     on: np.ndarray  # (E, N, L) object counts as on the lane for the neighbour search
 
     @classmethod
-    def gather(cls, road: Road, state, obstacle_lane: np.ndarray, lanes: bool = True, coords=None) -> Objects:
+    def gather(cls, road: Road, state, obstacle_lane: np.ndarray, lanes: bool = True, coords=None,
+               on=None) -> Objects:
         """All objects of ``state``; ``lanes=False`` skips the lane coordinates (``s``, ``r``, ``on`` None);
-        ``coords`` are (s, r) already computed for these positions."""
+        ``coords`` are (s, r) already computed for these positions, ``on`` the on-lane flags already computed
+        for them and this presence."""
         e = state.shape[0]
         block = _obstacle_block(road, obstacle_lane, e)
 
@@ -65,12 +67,15 @@ class Objects:
 
         x, y = cat("x", state.x), cat("y", state.y)
         present = cat("present", state.active)
-        s = r = on = None
+        s = r = None
         if lanes:
             s, r = coords or road.lane_coordinates(road._all_lanes, x[..., None], y[..., None])  # (E, N, L)
-            on = (np.abs(r) <= road.width / 2 + ON_LANE_MARGIN) & (-VEHICLE_LENGTH <= s) & (
-                s < road.length + VEHICLE_LENGTH)
-            on &= present[..., None]
+            if on is None:
+                on = (np.abs(r) <= road.width / 2 + ON_LANE_MARGIN) & (-VEHICLE_LENGTH <= s) & (
+                    s < road.length + VEHICLE_LENGTH)
+                on &= present[..., None]
+        else:
+            on = None
         return cls(
             x=x, y=y, heading=cat("heading", state.heading), speed=cat("speed", state.speed),
             length=cat("length", state.length), width=cat("width", state.width), lane=cat("lane", state.lane),
@@ -120,19 +125,20 @@ def _obstacle_block(road: Road, obstacle_lane: np.ndarray, e: int) -> dict:
     return block
 
 
-def neighbours_of(objects: Objects, rows: np.ndarray, ego: np.ndarray, lanes: np.ndarray):
+def neighbours_of(objects: Objects, rows: np.ndarray, ego: np.ndarray, lanes: np.ndarray, rear: bool = True):
     """front, rear ``(K, Q)``: object indices (into N) of the leader and follower of vehicle ``ego[k]`` of
-    scene ``rows[k]`` on the lanes ``lanes[k, q]``, NONE where there is none."""
+    scene ``rows[k]`` on the lanes ``lanes[k, q]``, NONE where there is none (``rear=False``: rear is None)."""
     n = objects.s.shape[1]
     at = (rows[:, None], lanes)  # the (scene, lane) of each query; the object axis comes whole
     s_obj = objects.s.transpose(0, 2, 1)[at]  # (K, Q, N)
     on = objects.on.transpose(0, 2, 1)[at]
-    s_ego = np.take_along_axis(s_obj, ego[:, None, None], axis=-1)  # (K, Q, 1)
+    s_ego = objects.s[rows[:, None], ego[:, None], lanes][..., None]  # (K, Q, 1)
     candidate = on & (np.arange(n)[None, None, :] != ego[:, None, None])
     front_s = np.where(candidate & (s_ego <= s_obj), s_obj, np.inf)
     # the last smallest s ahead: argmin of the reversed row; a finite minimum means some object is ahead
     nearest = front_s.min(axis=-1)
     front = np.where(nearest < np.inf, n - 1 - np.argmin(front_s[..., ::-1], axis=-1), NONE)
+    if not rear:
+        return front, None
     rear_s = np.where(candidate & (s_obj < s_ego), s_obj, -np.inf)
-    rear = np.where(rear_s.max(axis=-1) > -np.inf, np.argmax(rear_s, axis=-1), NONE)  # first on ties
-    return front, rear
+    return front, np.where(rear_s.max(axis=-1) > -np.inf, np.argmax(rear_s, axis=-1), NONE)  # first on ties

@@ -15,7 +15,7 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+import copy
 
 import numpy as np
 
@@ -34,7 +34,7 @@ class Simulator:
         self.grid = np.asarray(cav_target_speeds, dtype=float)
         self.dt = float(dt)
         self.obstacle_lane = obstacle_lanes(road)
-        self._coords = None  # (x, y, s, r) of the positions the last frame ended with
+        self._coords = None  # (x, y, s, r, active, on) of the positions the last frame ended with
         self._behaviour_of = None  # (style array, Behaviour)
         self._kinds_of = None  # (is_cav, active, CAV mask, HV mask)
 
@@ -60,8 +60,11 @@ class Simulator:
         replaces its speed controller this frame, NaN elsewhere."""
         road = self.road
         cached = self._coords
-        coords = cached[2:] if cached is not None and cached[0] is state.x and cached[1] is state.y else None
-        st = replace(state)  # fields are replaced, never written into: a shallow copy keeps the input intact
+        coords = on = None
+        if cached is not None and cached[0] is state.x and cached[1] is state.y:
+            coords = cached[2:4]
+            on = cached[5] if cached[4] is state.active else None  # the on-lane flags include the presence
+        st = copy.copy(state)  # fields are replaced, never written into: a shallow copy keeps the input intact
         beh = behaviour or self._behaviour(st)
         cav, hv = self._kinds(st)
         live_hv = hv & ~st.crashed
@@ -80,7 +83,7 @@ class Simulator:
 
         # 2. act
         target = control.follow_road(road, target_before, st.x, st.y, cav | live_hv, coords_all=vehicle_coords)
-        objects = Objects.gather(road, st, self.obstacle_lane, coords=coords)
+        objects = Objects.gather(road, st, self.obstacle_lane, coords=coords, on=on)
         mid = live_hv & (st.lane != target)
         due = live_hv & ~mid & mobil.timers_due(st.timer)
         if due.any():
@@ -91,13 +94,14 @@ class Simulator:
         st.target_lane = np.where(cav | live_hv, target, st.target_lane)
 
         target_coords = control.coordinates(road, st.target_lane, st.x, st.y, vehicle_coords)
-        steer = control.steering_control(road, st.target_lane, st.x, st.y, st.heading, st.speed, st.length,
-                                         target_coords)
+        # both steering laws start from the same lane tracking (r, look-ahead heading, guarded speed)
+        tracking = control.lane_tracking(road, st.target_lane, st.x, st.y, st.heading, st.speed, target_coords)
+        steer = control.steering_law(tracking[0], tracking[1], st.heading, tracking[2], st.length / 2)
         linear_hv = beh.linear & hv
         if linear_hv.any():
             k_heading, k_lateral = 1 / control.TAU_HEADING, 1 / control.TAU_HEADING * control.KP_LATERAL
-            linear_steer = control.linear_steering_control(road, st.target_lane, st.x, st.y, st.heading, st.speed,
-                                                           st.length, k_heading, k_lateral, target_coords)
+            linear_steer = control.linear_steering_law(*tracking[:2], st.heading, tracking[2], st.length,
+                                                       k_heading, k_lateral)
             steer = np.where(linear_hv, linear_steer, steer)
         steer = np.where(hv, control.clip(steer, -control.MAX_STEERING_ANGLE, control.MAX_STEERING_ANGLE), steer)
 
@@ -110,7 +114,7 @@ class Simulator:
             own, tgt = st.lane[rows, ego], st.target_lane[rows, ego]
             changing = own != tgt
             lanes = np.stack([own, tgt], axis=-1) if changing.any() else own[:, None]
-            front, _ = neighbours_of(objects, rows, ego, lanes)
+            front, _ = neighbours_of(objects, rows, ego, lanes, rear=False)
             hv_acc = acceleration(road, objects, ego, front[:, 0], *params, rows=rows)
             if changing.any():
                 target_acc = acceleration(road, objects, ego, front[:, 1], *params, rows=rows)
@@ -136,5 +140,5 @@ class Simulator:
         st.lane = np.where(st.active, np.argmin(distance, axis=-1), st.lane)
         hit, st.impact_x, st.impact_y = collision.handle_collisions(objects, v, self.dt)
         st.crashed = st.crashed | hit
-        self._coords = (st.x, st.y, objects.s, objects.r)
+        self._coords = (st.x, st.y, objects.s, objects.r, st.active, objects.on)
         return st
