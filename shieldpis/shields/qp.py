@@ -10,24 +10,33 @@ The QP of one CAV (all quantities along its own path; N = horizon x frames sampl
                   ds_{k+1} = ds_k + (v_k - v_lin,k) dt,  ds_0 = 0    ds: shift along the path from the
                                                                      linearisation trajectory (v_lin, p_lin)
     bounds        A_MIN <= a_k <= A_MAX,  v_lo <= v_k <= v_hi        (k = 1 .. N for v)
-    leaders       g_k = lon_ok - ext_ok - ds_k >= HARD_GAP                            (no contact)
-                  g_k - d_0 - T_h v_k >= -rho^(k - k_o) [d_0 + T_h v_lin,k_o - g_lin,k_o]_+  (headway)
-    followers     g_k = -lon_ok - ext_ok + ds_k >= HARD_GAP
-                  g_k - d_0 - T_h v_o,k >= -rho^(k - k_o) [d_0 + T_h v_o,k_o - g_lin,k_o]_+
+    leaders       g_k = lon_ok - ext_ok - ds_k >= HARD_GAP                     no contact (hard)
+                  h_k = g_k - d_0 - T_h v_k >= min(0, h_lin,k)                  headway (o moving)
+    followers     g_k = -lon_ok - ext_ok + ds_k >= HARD_GAP                    no contact (hard)
+                  h_k = g_k - d_0 - T_h v_o,k >= min(0, h_lin,k)                headway
+    still leader  h_N = g_N - d_0 - T_s v_N >= min(0, h_lin,N)                  can stop before it
 
 For every other vehicle and every obstacle o, and every sample k = 1 .. N: ``lon_ok`` / ``lat_ok`` is o's
 centre relative to the CAV's linearisation position, along / across its heading there; ``ext_ok`` the
-sum of the two boxes' half extents along the heading. o constrains sample k when it is in the CAV's
-corridor there, |lat_ok| < w/2 + (o's half extent across the heading) + LATERAL_MARGIN; its first such
-sample is k_o, and o is a leader when lon_{o,k_o} > 0 (ahead), else a follower. That covers the leader on
-the CAV's lane, the leader and follower on the target lane of a lane change (they enter the corridor as
-the CAV moves across), and the obstacle at the end of the merge lane (a leader of speed 0). A follower
-already in the corridor at sample 0 (the vehicle behind on the CAV's own lane) is its own follower's
-business (it brakes for the CAV) and is not constrained. The headway part lets a deficit that already
-exists at k_o close at rate rho = 1 - RECOVERY per sample; the no-contact part is hard. The
-constraints are linear in a, so this is a QP with N variables and 4 N rows: v (N), a (N), ds (N) with the
-tightest leader and follower bound of each sample, ds + T_h v (N). Its matrices depend only on (N, dt,
-T_h) and are built once; each call updates q, l and u and warm-starts OSQP.
+sum of the two boxes' half extents along the heading; h_lin the same quantity on the linearisation
+trajectory (ds = 0). o constrains sample k when it is in the CAV's corridor there, |lat_ok| < w/2 + (o's
+half extent across the heading) + LATERAL_MARGIN; o is a leader when it is ahead (lon > 0) at its first
+such sample, else a follower. That covers the leader on the CAV's lane, the leader and follower on the
+target lane of a lane change (they enter the corridor as the CAV moves across), and the obstacle at the end
+of the merge lane. A follower already in the corridor at sample 0 (the vehicle behind on the CAV's own
+lane) is not constrained: it is the one that must brake. No contact is hard. The headway (standstill
+distance d_0 plus time headway T_h times speed, to leaders that move at that sample and to followers)
+is required in full, or, where the trajectory the QP starts from already lacks it, no less than that
+trajectory has: with bounded braking a headway deficit cannot always be closed, and demanding it would turn
+scenes that can be made collision-free into infeasible ones. A leader standing still at the last sample
+(the merge-lane obstacle, a stopped vehicle) gets the stopping row instead: the CAV must be able to stop
+before it with braking |A_MIN|, d_0 + v_N^2 / (2 |A_MIN|) <= g_N, made linear by v^2 <= v_top v on
+[0, v_top] (T_s = v_top / (2 |A_MIN|), v_top the top CAV target speed), relaxed in the same way. The
+constraints are linear in a, so this is a QP with N variables and 4 N + 1 rows: v (N), a (N), ds (N)
+with the tightest leader and follower bound of each sample, ds + T_h v (N), ds_N + T_s v_N (1). Its
+matrices depend only on (N, dt, T_h, T_s) and are built once; each call updates q, l and u and warm-starts
+OSQP. Infeasible means: no profile within the bounds avoids contact (or keeps the headway rows) under the
+linear model.
 
 The procedure, in the SEM's priority order (:meth:`SEMShield.priorities`), on the joint roll-out of the
 current actions and overrides (the CAVs of higher priority with their decided profiles):
@@ -79,8 +88,7 @@ TIME_HEADWAY = 1.0  # [s] T_h
 HARD_GAP = 0.5  # [m] bumper gap the plan never goes below (room for the double integrator's model error)
 LATERAL_MARGIN = 0.5  # [m] added to the half widths when deciding who is in the CAV's corridor
 MOVING_SPEED = 1.0  # [m/s] a leader slower than this gets the stopping row instead of the headway rows
-RECOVERY = 0.01  # [1/sample] rate at which an existing headway deficit must close (0.15 / s at 15 Hz)
-OSQP_SETTINGS = {"eps_abs": 1e-8, "eps_rel": 1e-8, "max_iter": 20000, "polish": False, "verbose": False}
+OSQP_SETTINGS = {"eps_abs": 1e-8, "eps_rel": 1e-8, "max_iter": 20000, "polishing": False, "verbose": False}
 
 
 # ---------------------------------------------------------------------------------------- one CAV's QP
@@ -197,19 +205,19 @@ def solve_cvxpy(inst: QPInstance, solver: str = "CLARABEL") -> tuple[str, np.nda
     if np.isfinite(inst.stop_room):
         cons.append(ds[n] + inst.stop_headway * v[n] <= inst.stop_room)
     prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(a - inst.a_ref)), cons)
-    prob.solve(solver=solver)
+    options = ({"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9} if solver == "CLARABEL" else {})
+    prob.solve(solver=solver, **options)  # CLARABEL's default 1e-8 gaps leave ~1e-4 m/s2 errors at bounds
     return prob.status, (np.array(a.value) if prob.status == cp.OPTIMAL else None)
 
 
 def build_instance(scene: Scene, i: int, lin_states: np.ndarray, a_ref: np.ndarray, others: np.ndarray,
                    other_size: np.ndarray, dt: float, time_headway: float = TIME_HEADWAY,
                    standstill: float = STANDSTILL_DISTANCE, hard_gap: float = HARD_GAP,
-                   lateral_margin: float = LATERAL_MARGIN, recovery: float = RECOVERY,
+                   lateral_margin: float = LATERAL_MARGIN,
                    a_bounds=(A_MIN, A_MAX)) -> QPInstance:
     """The QP of vehicle ``i`` of ``scene``: ``lin_states (N + 1, 4)`` its linearisation trajectory,
     ``a_ref (N,)`` the proposed profile, ``others (M, N + 1, 4)`` every other vehicle's and obstacle's
     trajectory, ``other_size (M, 2)`` their length and width [m]."""
-    n = lin_states.shape[0] - 1
     length, width = float(scene.length[i]), float(scene.width[i])
     psi = lin_states[:, 2]  # (N + 1,)
     t = np.stack([np.cos(psi), np.sin(psi)], -1)  # (N + 1, 2) along the heading
@@ -226,34 +234,39 @@ def build_instance(scene: Scene, i: int, lin_states: np.ndarray, a_ref: np.ndarr
     lon, ext = lon[:, 1:], ext[:, 1:]  # (M, N) samples 1 .. N
     v_lin = lin_states[:, 3]
     v_other = others[:, 1:, 3]  # (M, N)
-    m_idx = np.arange(others.shape[0])
-    k_o = np.argmax(in_corridor, axis=1)  # (M,) first constrained sample (index 0 is sample 1)
+    first = np.argmax(in_corridor, axis=1)  # (M,) first constrained sample (index 0 is sample 1)
     present = in_corridor.any(axis=1)
-    leader = present & (lon[m_idx, k_o] > 0)
+    leader = present & (lon[np.arange(others.shape[0]), first] > 0)
     follower = present & ~leader & ~corridor0  # behind on the CAV's own lane at sample 0: not constrained
-    decay = (1.0 - recovery) ** np.maximum(np.arange(n)[None, :] - k_o[:, None], 0)  # (M, N)
     gap_ahead = lon - ext  # (M, N) bumper gap to o ahead along the linearisation trajectory
     gap_behind = -lon - ext
-    lead_deficit = np.maximum(standstill + time_headway * v_lin[k_o + 1] - gap_ahead[m_idx, k_o], 0.0)
-    follow_deficit = np.maximum(standstill + time_headway * v_other[m_idx, k_o] - gap_behind[m_idx, k_o], 0.0)
     lead_rows = in_corridor & leader[:, None]
     moving = v_other >= MOVING_SPEED
-    lead_room = np.where(lead_rows, gap_ahead - hard_gap, np.inf).min(axis=0, initial=np.inf)
-    lead_headway_room = np.where(lead_rows & moving, gap_ahead - standstill + decay * lead_deficit[:, None],
+    # highway-env flags contact one frame ahead (boxes swept by the relative displacement): the hard gap
+    # grows by the closing speed times dt, taken on the linearisation trajectory
+    closing = np.maximum(v_lin[None, 1:] - v_other, 0.0) * dt  # (M, N) leaders
+    opening = np.maximum(v_other - v_lin[None, 1:], 0.0) * dt  # followers
+    lead_room = np.where(lead_rows, gap_ahead - hard_gap - closing, np.inf).min(axis=0, initial=np.inf)
+    # headway h = g - d_0 - T_h v >= min(0, h_lin): full headway, or no less than the linearisation's
+    lead_deficit = np.maximum(standstill + time_headway * v_lin[None, 1:] - gap_ahead, 0.0)
+    lead_headway_room = np.where(lead_rows & moving, gap_ahead - standstill + lead_deficit,
                                  np.inf).min(axis=0, initial=np.inf)
-    need = np.maximum(hard_gap - gap_behind,
-                      standstill + time_headway * v_other - gap_behind - decay * follow_deficit[:, None])
+    need = np.maximum(hard_gap + opening - gap_behind,
+                      np.minimum(standstill + time_headway * v_other - gap_behind, 0.0))
     follow_room = np.where(in_corridor & follower[:, None], need, -np.inf).max(axis=0, initial=-np.inf)
-    # a leader standing still at the end of the horizon (an obstacle, a stopped vehicle): the CAV must be
-    # able to stop before it, d_0 + v_N^2 / (2 b) <= gap_N, with v^2 <= v_hi v on [0, v_hi] (T_s = v_hi / 2b)
+    # a leader standing still at the end of the horizon (an obstacle, a stopped vehicle): the CAV should be
+    # able to stop before it, d_0 + v_N^2 / (2 b) <= g_N, with v^2 <= v_top v on [0, v_top]: the row
+    # ds_N + T_s v_N <= g_lin,N - d_0 (T_s = v_top / 2b), relaxed like the headway to the linearisation's
     still = lead_rows[:, -1] & ~moving[:, -1]
-    stop_room = float(np.min(gap_ahead[still, -1] - standstill, initial=np.inf))
-    v0 = float(v_lin[0])
     v_top = float(np.max(scene.cav_target_speeds))
-    v_hi = max(v_top, v0) if not np.isfinite(stop_room) else v_top
+    t_s = stop_headway(v_top, a_bounds[0])
+    stop_deficit = np.maximum(standstill + t_s * v_lin[-1] - gap_ahead[:, -1], 0.0)
+    stop_room = float(np.min((gap_ahead[:, -1] - standstill + stop_deficit)[still], initial=np.inf))
+    v0 = float(v_lin[0])
+    v_hi = max(v_top, v0)
     v_lo = min(0.0, v0)
     return QPInstance(np.asarray(a_ref, dtype=float), v_lin.astype(float), lead_room, lead_headway_room,
-                      follow_room, stop_room, float(dt), float(time_headway), stop_headway(v_top, a_bounds[0]),
+                      follow_room, stop_room, float(dt), float(time_headway), t_s,
                       (float(a_bounds[0]), float(a_bounds[1])), (v_lo, v_hi))
 
 
@@ -423,12 +436,13 @@ class QPShield:
         passes = 0
         while conflict.any() and passes < self.max_passes:
             passes += 1
-            states = np.concatenate([traj.states, obst_states], axis=0)  # (V + O, N + 1, 4), updated as we go
+            states = np.concatenate([_uncrashed(traj, scene.crashed), obst_states], axis=0)  # (V + O, N + 1, 4)
             for c in order:
                 if not conflict[c] or scene.crashed[cav[c]]:
                     continue  # a crashed CAV brakes with a = -v whatever it is told
                 i, cid = int(cav[c]), scene.cav_ids[c]
                 report = reports.setdefault(cid, {})
+                report.setdefault("solves", [])
                 tried = [int(current[c])]
                 if current[c] in (LANE_LEFT, LANE_RIGHT):
                     tried.append(IDLE)
@@ -443,13 +457,14 @@ class QPShield:
                                           a_bounds=self.a_bounds)
                     with Timer() as qp_timer:
                         status, a_sol, iters = solver.solve(inst)
-                    report.setdefault("solves", []).append({"action": ACTIONS[action], "status": status,
-                                                            "iterations": iters, "solve_ms": qp_timer.ms})
+                    report["solves"].append({"action": ACTIONS[action], "status": status, "iterations": iters,
+                                             "solve_ms": qp_timer.ms, "pass": passes})
                     if a_sol is not None:
                         a_star = a_sol
                         current[c] = action
                         break
-                report["dropped_lane_change"] = len(report["solves"]) > 1 and a_star is not None
+                report["dropped_lane_change"] = report.get("dropped_lane_change", False) or (
+                    a_star is not None and len(tried) > 1 and current[c] == IDLE)
                 if a_star is None:
                     out["fallback_reason"] = (f"{cid}: OSQP reports {status!r} for "
                                               f"{' and '.join(ACTIONS[a] for a in tried)}")
@@ -465,6 +480,22 @@ class QPShield:
                    accelerations={scene.ids[i]: acc[:, i].tolist() for i in cav if not np.isnan(acc[:, i]).all()})
         out["extra"].update(rollouts=rollouts, passes=passes)
         return out
+
+
+def _uncrashed(traj: Trajectories, crashed0: np.ndarray) -> np.ndarray:
+    """The others' states for a QP ``(V, N + 1, 4)``: a vehicle that becomes crashed during the roll-out
+    (typically hit by the CAV in conflict, whose profile is about to change) continues at constant velocity
+    from its last sample before the crash, instead of braking to a stop or being displaced by the impact."""
+    states = traj.states.copy()
+    became = traj.crashed & ~crashed0[:, None]  # (V, N + 1)
+    for j in np.flatnonzero(became.any(axis=1)):
+        k = max(int(np.argmax(became[j])) - 1, 0)
+        x, y, psi, v = states[j, k]
+        steps = np.arange(1, states.shape[1] - k) * traj.dt
+        states[j, k + 1:, 0] = x + v * np.cos(psi) * steps
+        states[j, k + 1:, 1] = y + v * np.sin(psi) * steps
+        states[j, k + 1:, 2], states[j, k + 1:, 3] = psi, v
+    return states
 
 
 __all__ = ["OSQPSolver", "QPInstance", "QPShield", "build_instance", "solve_cvxpy"]

@@ -1,0 +1,368 @@
+"""The QP shield: OSQP against cvxpy, soundness by independent kernels, the SEM fallback, and acceleration
+overrides in both envs."""
+
+import copy
+from dataclasses import replace
+
+import gymnasium as gym
+import highway_env  # noqa: F401
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+import shieldpis
+import shieldpis.shields.qp as qp
+from proofs_tests.conftest import at_least
+from shieldpis import Scene, make_shield
+from shieldpis.geometry.sat import TOUCH_TOL
+from shieldpis.predict import joint_rollout
+from shieldpis.shields.base import base_result, pairwise_separation
+from shieldpis.testing import assert_idempotent, assert_safe_input_unchanged, assert_sound, env_scenes, scenes
+from shieldpis.wrappers import ShieldWrapper
+
+from .test_scene import EXAMPLE
+
+N, DT = 24, 1 / 15
+# OSQP runs at eps 1e-8, CLARABEL at gap tolerances 1e-9. The objective 1/2 |a - a_ref|^2 is 1-strongly convex,
+# so a feasible profile whose objective is eps above the optimum lies within sqrt(2 eps) of it: objectives
+# that agree to OBJ_ATOL bound the profiles' distance by about 1e-3 m/s2 (interior-point answers at
+# degenerate bounds such as v = 0 sit 1e-4 away from the exact vertex)
+OBJ_ATOL = 5e-7  # [(m/s2)^2]
+AGREE_ATOL = 1e-3  # [m/s2]
+BORDER = 1e-4  # [m] instances whose feasibility flips within this much room are borderline
+
+
+def _scene(vehicles, actions):
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"], d["actions"] = vehicles, actions
+    return Scene.from_dict(d)
+
+
+def _cav(x, y, speed, lane, **kw):
+    return {"id": "cav0", "kind": "cav", "x": x, "y": y, "heading": 0.0, "speed": speed, "lane": lane, **kw}
+
+
+def _hv(vid, x, y, speed, lane, **kw):
+    return {"id": vid, "kind": "hv", "x": x, "y": y, "heading": 0.0, "speed": speed, "lane": lane,
+            "target_speed": speed, **kw}
+
+
+# ------------------------------------------------------------------------------------ OSQP vs cvxpy
+
+
+@st.composite
+def instances(draw):
+    f = st.floats
+    v0 = draw(f(0.0, 30.0))
+    a_lin = np.array(draw(st.lists(f(-8.0, 5.0), min_size=N, max_size=N)))
+    v_lin = v0 + DT * np.concatenate([[0.0], np.cumsum(a_lin)])
+    a_ref = np.array(draw(st.lists(f(-12.0, 8.0), min_size=N, max_size=N)))
+    k = np.arange(1, N + 1) * DT
+    inf = np.full(N, np.inf)
+    lead = draw(f(-1.0, 40.0)) - draw(f(-5.0, 15.0)) * k if draw(st.booleans()) else inf
+    headway = lead + draw(f(-5.0, 30.0)) if draw(st.booleans()) else inf
+    follow = draw(f(-40.0, 2.0)) + draw(f(-10.0, 10.0)) * k if draw(st.booleans()) else -inf
+    stop = draw(f(0.0, 60.0)) if draw(st.booleans()) else np.inf
+    return qp.QPInstance(a_ref, v_lin, lead, headway, follow, stop, DT, qp.TIME_HEADWAY,
+                         qp.stop_headway(30.0, qp.A_MIN), (qp.A_MIN, qp.A_MAX), (0.0, 30.0))
+
+
+def _loosened(inst, by):
+    return replace(inst, lead_room=inst.lead_room + by, lead_headway_room=inst.lead_headway_room + by,
+                   follow_room=inst.follow_room - by, stop_room=inst.stop_room + by,
+                   v_bounds=(inst.v_bounds[0] - by, inst.v_bounds[1] + by))
+
+
+def _assert_agree(solver, inst):
+    status, a, _ = solver.solve(inst)
+    cvx_status, a_cvx = qp.solve_cvxpy(inst)
+    if (a is None) != (a_cvx is None):  # only a borderline instance may be judged differently
+        assert qp.solve_cvxpy(_loosened(inst, BORDER))[1] is not None and qp.solve_cvxpy(
+            _loosened(inst, -BORDER))[1] is None, f"OSQP {status!r} but cvxpy {cvx_status!r}"
+        return status
+    assert status in ("solved", "primal infeasible"), status
+    if a is not None:
+        objective = [0.5 * float(np.sum((x - inst.a_ref) ** 2)) for x in (a, a_cvx)]
+        assert abs(objective[0] - objective[1]) <= OBJ_ATOL * max(1.0, objective[1]), objective
+        np.testing.assert_allclose(a, a_cvx, atol=AGREE_ATOL)
+    return status
+
+
+@settings(max_examples=at_least(80), deadline=None)
+@given(instances())
+def test_osqp_and_cvxpy_agree_on_random_instances(inst):
+    _assert_agree(qp.OSQPSolver(N, DT, qp.TIME_HEADWAY, qp.stop_headway(30.0, qp.A_MIN)), inst)
+
+
+def test_one_warm_started_solver_agrees_with_cvxpy_across_a_stream_of_instances():
+    """One OSQP set-up, updated and warm-started from instance to instance (as in the shield), and both
+    outcomes represented."""
+    solver = qp.OSQPSolver(N, DT, qp.TIME_HEADWAY, qp.stop_headway(30.0, qp.A_MIN))
+    seen = set()
+    for seed in range(40):
+        seen.add(_assert_agree(solver, _random_instance(seed)))
+    assert seen == {"solved", "primal infeasible"}
+
+
+def _random_instance(seed):
+    rng = np.random.default_rng(seed)
+    v0 = rng.uniform(5, 30)
+    a_lin = rng.uniform(-6, 4, N)
+    v_lin = v0 + DT * np.concatenate([[0.0], np.cumsum(a_lin)])
+    k = np.arange(1, N + 1) * DT
+    lead = rng.uniform(-1, 30) - rng.uniform(0, 20) * k
+    return qp.QPInstance(rng.uniform(-10, 6, N), v_lin, lead, lead + rng.uniform(-10, 20), np.full(N, -np.inf),
+                         np.inf, DT, qp.TIME_HEADWAY, qp.stop_headway(30.0, qp.A_MIN), (qp.A_MIN, qp.A_MAX),
+                         (0.0, 30.0))
+
+
+def test_osqp_and_cvxpy_agree_on_the_instances_of_reference_env_decisions(monkeypatch):
+    from shieldpis.bench import _decision_scenes
+
+    captured = []
+    original = qp.OSQPSolver.solve
+
+    def recording(self, inst):
+        captured.append((self.key, inst))
+        return original(self, inst)
+
+    monkeypatch.setattr(qp.OSQPSolver, "solve", recording)
+    shield = make_shield("qp")
+    for _, scene, proposal, _ in _decision_scenes(30, 0):
+        shield.correct(scene, proposal)
+    monkeypatch.undo()
+    assert len(captured) >= 5
+    for key, inst in captured:
+        _assert_agree(qp.OSQPSolver(*key), inst)
+
+
+# ---------------------------------------------------------------------------------- soundness
+
+
+def _proposal(scene, codes):
+    return {cid: codes[k] for k, cid in enumerate(scene.cav_ids)}
+
+
+def proposals():
+    return st.lists(st.integers(0, 4), min_size=6, max_size=6)
+
+
+def _recheck(scene, result):
+    """Independent of the shield's own bookkeeping: the result's trajectories are the joint roll-out of its
+    actions and overrides, and every certified CAV is SAT-separated from everything at every sample (and
+    python-fcl agrees, in assert_sound); shieldpis.verify too, once it exists."""
+    own = joint_rollout(scene, result.actions, result.horizon, accelerations=result.accelerations)
+    np.testing.assert_array_equal(result.trajectories.states, own.states)
+    sep, _ = pairwise_separation(scene, own)
+    for c, cid in enumerate(scene.cav_ids):
+        if result.certificates[cid].certified:
+            assert sep[c].min() > result.safety_distance + TOUCH_TOL
+            assert not own.crashed[scene.cav_indices[c]].any()
+    try:
+        from shieldpis.verify import verify
+    except ImportError:
+        return
+    assert not verify(scene, result), "shieldpis.verify found violations in a certified result"
+
+
+@settings(max_examples=at_least(40), deadline=None)
+@given(st.one_of(env_scenes(), scenes(min_cavs=1, max_cavs=4, max_hvs=4)), proposals())
+def test_every_certified_qp_result_passes_sat_and_fcl(scene, codes):
+    result = assert_sound(make_shield("qp"), scene, _proposal(scene, codes))
+    if result.extra.get("fallback") is None:
+        _recheck(scene, result)
+
+
+@settings(max_examples=at_least(25), deadline=None)
+@given(st.one_of(env_scenes(), scenes(min_cavs=1, max_cavs=3, max_hvs=2)), proposals())
+def test_a_safe_proposal_comes_back_unchanged(scene, codes):
+    result = assert_safe_input_unchanged(make_shield("qp"), scene, _proposal(scene, codes))
+    assume(result is not None)
+    assert result.intervened == [] and result.accelerations is None
+
+
+@settings(max_examples=at_least(25), deadline=None)
+@given(st.one_of(env_scenes(), scenes(min_cavs=1, max_cavs=3, max_hvs=2)), proposals())
+def test_correcting_a_certified_qp_correction_changes_nothing(scene, codes):
+    assert_idempotent(make_shield("qp"), scene, _proposal(scene, codes))
+
+
+def test_interventions_on_reference_env_decisions_are_certified_profiles_or_reported_fallbacks():
+    from shieldpis.bench import _decision_scenes
+
+    shield = make_shield("qp")
+    profiles = 0
+    for _, scene, proposal, _ in _decision_scenes(40, 1):
+        result = assert_sound(shield, scene, proposal)
+        if result.extra.get("fallback"):
+            assert result.extra["fallback_reason"] and all(
+                c.fallback.startswith("sem") for c in result.certificates.values())
+        elif result.accelerations:
+            profiles += 1
+            assert result.certified
+            _recheck(scene, result)
+            for acc in result.accelerations.values():
+                assert len(acc) == N and min(acc) >= qp.A_MIN - 1e-6 and max(acc) <= qp.A_MAX + 1e-6
+    assert profiles >= 1
+
+
+# ---------------------------------------------------------------------------------- behaviour
+
+
+def test_a_cav_closing_on_a_slow_leader_gets_the_closest_safe_profile():
+    scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
+                    _hv("hv0", 222.0, 0.0, 12.0, ["a", "b", 0])], {"cav0": 3})
+    result = make_shield("qp").correct(scene)
+    assert result.certified and result.actions == {"cav0": 3} and result.intervened == ["cav0"]
+    acc = np.array(result.accelerations["cav0"])
+    assert acc.min() < 0  # it brakes where FASTER would accelerate
+    _recheck(scene, result)
+    report = result.extra["qp"]["cav0"]
+    assert report["solves"][-1]["status"] == "solved" and not report["dropped_lane_change"]
+
+
+def test_an_infeasible_qp_falls_back_to_the_sem_and_says_so():
+    """At 25 m/s, 22 m before the obstacle at the merge-lane end, no profile within the braking bound stops in
+    time: OSQP reports infeasible, the result is the SEM's, and every certificate names the fallback."""
+    scene = _scene([_cav(395.0, 4.0, 25.0, ["b", "c", 1])], {"cav0": 1})
+    result = make_shield("qp").correct(scene)
+    sem = make_shield("sem").correct(scene)
+    assert result.extra["fallback"] == "sem" and "infeasible" in result.extra["fallback_reason"]
+    assert result.actions == sem.actions and result.accelerations is None and result.shield == "qp"
+    assert result.certificates["cav0"].fallback.startswith("sem")
+    assert result.extra["qp"]["cav0"]["solves"] == [
+        {**result.extra["qp"]["cav0"]["solves"][0], "action": "IDLE", "status": "primal infeasible"}]
+    assert result.certified == sem.certified
+    assert_sound(make_shield("qp"), scene, {"cav0": 1})
+
+
+def test_a_lane_change_without_a_feasible_profile_is_dropped_and_solved_again():
+    """LANE_LEFT from the merge lane into a vehicle alongside on the main line has no profile; IDLE has."""
+    scene = _scene([_cav(350.0, 4.0, 25.0, ["b", "c", 1]), _hv("hv0", 350.0, 0.0, 25.0, ["b", "c", 0])],
+                   {"cav0": 0})
+    result = make_shield("qp").correct(scene)
+    solves = result.extra["qp"]["cav0"]["solves"]
+    assert [(s["action"], s["status"]) for s in solves] == [("LANE_LEFT", "primal infeasible"), ("IDLE", "solved")]
+    assert result.extra["qp"]["cav0"]["dropped_lane_change"]
+    assert result.actions == {"cav0": 1} and result.certified and "fallback" not in result.extra
+    _recheck(scene, result)
+
+
+def test_same_seed_same_result():
+    scene = Scene.from_dict(EXAMPLE)
+    one = make_shield("qp", seed=3).correct(scene, {"cav0": 3})
+    two = make_shield("qp", seed=3).correct(scene, {"cav0": 3})
+    assert one.actions == two.actions and one.accelerations == two.accelerations
+
+
+def test_config_errors_name_the_key():
+    for key, value in (("time_headway", -1.0), ("a_min", 1.0), ("a_max", "x"), ("max_passes", 0),
+                       ("prediction_model", "constant-velocity"), ("hard_gap", float("nan")), ("seed", 1.5)):
+        with pytest.raises(ValueError, match=key):
+            make_shield("qp", **{key: value})
+
+
+# ---------------------------------------------------------------------------------- env overrides
+
+
+def test_reference_env_applies_overrides_as_the_joint_rollout_does():
+    env = gym.make(shieldpis.ENV_ID, config={"mode": "hard", "traffic": "heterogeneous"})
+    env.reset(seed=3)
+    n = len(env.unwrapped.controlled_vehicles)
+    for _ in range(3):
+        env.step((1,) * n)
+    scene = Scene.from_highway_env(env)
+    acc = {"cav0": [-5.0] * N, "cav1": [3.0, -2.0, 1.0] + [0.0] * (N - 3)}
+    predicted = joint_rollout(scene, None, accelerations=acc)
+    env.unwrapped.set_acceleration_overrides({0: acc["cav0"][:3], "cav1": acc["cav1"][:3]})
+    env.step((1,) * n)
+    now = Scene.from_highway_env(env)
+    np.testing.assert_array_equal(predicted.states[:, 3], np.stack([now.x, now.y, now.heading, now.speed], -1))
+    assert now.speed[0] < scene.speed[0]  # the override, not the speed controller, drove cav0
+    # one step only: the next step is the controllers' again
+    before = Scene.from_highway_env(env)
+    env.step((1,) * n)
+    free = joint_rollout(before, None, horizon=1)
+    after = Scene.from_highway_env(env)
+    np.testing.assert_array_equal(free.states[:, 3], np.stack([after.x, after.y, after.heading, after.speed], -1))
+
+
+def test_override_errors_name_the_field():
+    env = gym.make(shieldpis.ENV_ID, config={"n_cavs": 2})
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"accelerations\[0\]: must be 3 finite"):
+        env.unwrapped.set_acceleration_overrides({0: [1.0, 2.0]})
+    with pytest.raises(ValueError, match=r"accelerations\['cav5'\]"):
+        env.unwrapped.set_acceleration_overrides({"cav5": [1.0] * 3})
+    with pytest.raises(ValueError, match=r"accelerations\[1\]"):
+        env.unwrapped.set_acceleration_overrides({1: [1.0, float("nan"), 0.0]})
+
+
+def _first_profile_step(env, seeds=range(30)):
+    """Step the wrapped env under a seeded random policy until the shield returns overrides; returns (scene
+    before, result, the env's info) or None."""
+    for seed in seeds:
+        _, info = env.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        for _ in range(60):
+            action = tuple(int(rng.choice(np.flatnonzero(m))) for m in info["action_mask"])
+            scene = Scene.from_highway_env(env)
+            _, _, terminated, truncated, info = env.step(action)
+            if env.last_result.accelerations:
+                return scene, env.last_result, info
+            if terminated or truncated:
+                break
+    return None
+
+
+def test_wrapper_passes_qp_overrides_to_the_reference_env_and_the_env_does_what_was_predicted():
+    env = ShieldWrapper(gym.make(shieldpis.ENV_ID, config={"mode": "hard"}), "qp")
+    found = _first_profile_step(env)
+    assert found is not None, "no qp profile in 30 seeded episodes"
+    scene, result, info = found
+    now = Scene.from_highway_env(env)
+    frames = env.shield.frames_per_decision
+    np.testing.assert_array_equal(result.trajectories.states[:, frames],
+                                  np.stack([now.x, now.y, now.heading, now.speed], -1))
+    k = [f"cav{j}" for j in range(len(info["shield"]["accelerations"]))]
+    for j, cid in enumerate(k):
+        reported = info["shield"]["accelerations"][j]
+        assert (reported is None) == (cid not in result.accelerations)
+        if reported is not None:
+            assert list(reported) == result.accelerations[cid][:frames]
+
+
+class _FixedProfile:
+    """A test shield: keeps the proposal and overrides every CAV with a fixed profile (braking then
+    accelerating), as a shield returning overrides would."""
+
+    name = "fixed-profile"
+    frames_per_decision, dt, horizon = 3, 1 / 15, 2
+
+    def correct(self, scene, actions=None):
+        from shieldpis.predict import cav_actions
+
+        proposed = cav_actions(scene, actions)
+        t = self.horizon * self.frames_per_decision
+        acc = {cid: list(np.linspace(-4.0, 2.0, t)) for cid in scene.cav_ids}
+        traj = joint_rollout(scene, proposed, self.horizon, frames_per_decision=self.frames_per_decision, dt=self.dt,
+                             accelerations=acc)
+        return base_result(self.name, scene, proposed, proposed, traj, 0.0, "repeat", "idm-mobil", self.horizon, 0.0,
+                           accelerations=acc)
+
+
+@pytest.mark.parametrize("env_id, config", [("merge-v0", {}), ("highway-v0", {"vehicles_count": 8})])
+def test_wrapper_applies_overrides_on_highway_envs_own_envs(env_id, config):
+    env = ShieldWrapper(gym.make(env_id, config=config), _FixedProfile())
+    env.reset(seed=4)
+    scene = Scene.from_highway_env(env)
+    env.step(1)
+    result = env.last_result
+    now = Scene.from_highway_env(env)
+    frames = env.shield.frames_per_decision
+    np.testing.assert_allclose(result.trajectories.states[:, frames],
+                               np.stack([now.x, now.y, now.heading, now.speed], -1), atol=1e-9)
+    free = joint_rollout(scene, None, 1, frames_per_decision=frames, dt=env.shield.dt)
+    assert not np.allclose(free.states[:, -1], result.trajectories.states[:, frames])  # the override acted
+    assert "step" not in vars(env.unwrapped.controlled_vehicles[0])  # the hook is gone after the step
