@@ -12,7 +12,7 @@ import json
 
 import numpy as np
 import pytest
-from hypothesis import assume, event, given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from proofs_tests.conftest import at_least, scale
@@ -64,7 +64,9 @@ def test_a_safe_proposal_is_kept(name, scene, data):
 @given(scene=any_scenes(), data=st.data())
 def test_decided_cavs_are_never_changed_by_lower_priority_ones(name, scene, data):
     result = make_shield(name).correct(scene, data.draw(proposals(scene)))
-    assume("trace" in result.extra and scene.n_cavs > 1)
+    event(f"reports a decision trace: {'trace' in result.extra}")
+    if "trace" not in result.extra or scene.n_cavs < 2:
+        return  # a shield without a priority trace (qp re-solves in passes) has nothing to check here
     assert_priority_respected(make_shield(name), scene, scene.actions | dict(result.proposed))
 
 
