@@ -6,6 +6,7 @@
     shieldpis certify --shield sem scene.json
     shieldpis verify scene.json result.json
     shieldpis bench models | parity
+    shieldpis compare [--episodes 1000] [--json] [--plot compare.png]
 
 Exit status: 0 on success, 2 on bad input (one line on stderr naming the offending field), 1 on an
 internal error (one line; set ``SHIELDPIS_DEBUG=1`` for the traceback), and for ``verify`` 1 when it found
@@ -109,6 +110,17 @@ def build_parser() -> argparse.ArgumentParser:
     verify.add_argument("--kernel", choices=("sat", "fcl"), default=None,
                         help="force a kernel (default: the one the result was not certified with)")
     verify.add_argument("--no-rerun", action="store_true", help="do not re-run the prediction of the final actions")
+
+    compare = sub.add_parser("compare", help="none / sem / fcl / qp on the same seeded random-policy episodes: "
+                                             "collision rate, CAV speed, interventions, acceleration deviation")
+    compare.add_argument("--episodes", type=_positive, default=1000, help="episodes (default: 1000)")
+    compare.add_argument("--seed", type=_seed, default=0, help="first episode seed (default: 0)")
+    compare.add_argument("--mode", choices=MODES, default="hard", help="traffic density (default: hard)")
+    compare.add_argument("--traffic", choices=TRAFFIC, default="homogeneous", help="HV styles (default: homogeneous)")
+    compare.add_argument("--shield", action="append", help="shields, repeat for several (default: none sem fcl qp)")
+    compare.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    compare.add_argument("--plot", metavar="PATH", help="also write a bar chart (PNG, matplotlib) to PATH")
+    compare.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
 
@@ -236,8 +248,23 @@ def _cmd_verify(args) -> int:
     return 1 if violations else 0
 
 
+def _cmd_compare(args) -> int:
+    from shieldpis import compare
+
+    shields = tuple(args.shield or compare.SHIELDS)
+    if args.plot:
+        folder = os.path.dirname(os.path.abspath(args.plot))
+        if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+            raise BadInput(f"plot: cannot write {args.plot}: no writable folder {folder}")
+    report = compare.compare(args.episodes, args.seed, args.mode, args.traffic, shields, not args.no_progress)
+    if args.plot:
+        compare.plot_compare(report, args.plot)
+    print(compare.to_json(report) if args.json else "\n".join(compare.format_compare(report)))
+    return 0
+
+
 COMMANDS = {"demo": _cmd_demo, "scene": _cmd_scene, "validate": _cmd_validate, "bench": _cmd_bench,
-            "certify": _cmd_certify, "verify": _cmd_verify}
+            "certify": _cmd_certify, "verify": _cmd_verify, "compare": _cmd_compare}
 
 
 def main(argv: list[str] | None = None) -> int:
