@@ -400,7 +400,14 @@ class Road:
         else:
             s = ex * self._dx[lane] + ey * self._dy[lane]
             r = ex * self._nx[lane] + ey * self._ny[lane]
-        if self._any_sine and (lane is self._all_lanes or self._sine[lane].any()):  # straight: no sine offset
+        if self._any_sine and lane is self._all_lanes and np.shape(s)[-1:] == lane.shape \
+                and np.shape(r) == np.shape(s) and np.isfinite(s).all():
+            # every lane, finite s: a straight lane's offset 0 sin(0 s + 0) is +0 and leaves r as it is, so the
+            # offset is evaluated on the sine lanes' columns only (a non-finite s would make it NaN)
+            cols = self._sine_lanes
+            r[..., cols] = r[..., cols] - self.amplitude[cols] * np.sin(self.pulsation[cols] * s[..., cols]
+                                                                         + self.phase[cols])
+        elif self._any_sine and (lane is self._all_lanes or self._sine[lane].any()):  # straight: no sine offset
             r = r - self.amplitude[lane] * np.sin(self.pulsation[lane] * s + self.phase[lane])
         return s, r
 

@@ -110,10 +110,15 @@ def handle_collisions(objects, n_vehicles: int, dt: float):
     if len(first) == 0:
         return crashed, impact_x, impact_y
     x, y = objects.x, objects.y
-    dist = np.hypot(x.take(second, axis=1) - x.take(first, axis=1), y.take(second, axis=1) - y.take(first, axis=1))
+    dx, dy = x.take(second, axis=1) - x.take(first, axis=1), y.take(second, axis=1) - y.take(first, axis=1)
     half_diag, both_present = _pair_constants(objects, first, second)
     reach = half_diag + objects.speed.take(first, axis=1) * dt
-    close = (dist <= reach) & both_present
+    # hypot(dx, dy) >= max(|dx|, |dy|) holds in floating point too (|dx| is a float below the exact norm), so
+    # pairs further apart along an axis are out; the exact test runs on the few that are left
+    close = (np.abs(dx) <= reach) & (np.abs(dy) <= reach) & both_present
+    maybe = np.flatnonzero(close)
+    if maybe.size:
+        close.flat[maybe] = np.hypot(dx.flat[maybe], dy.flat[maybe]) <= reach.flat[maybe]
     if not close.any():
         return crashed, impact_x, impact_y
     ee, pp = np.nonzero(close)  # (K,) the candidate pairs, in (scene, pair) order
