@@ -366,3 +366,32 @@ def test_wrapper_applies_overrides_on_highway_envs_own_envs(env_id, config):
     free = joint_rollout(scene, None, 1, frames_per_decision=frames, dt=env.shield.dt)
     assert not np.allclose(free.states[:, -1], result.trajectories.states[:, frames])  # the override acted
     assert "step" not in vars(env.unwrapped.controlled_vehicles[0])  # the hook is gone after the step
+
+
+# ---------------------------------------------------------------------------------- compare
+
+
+def test_compare_on_a_handful_of_episodes(tmp_path):
+    from shieldpis.cli import main
+    from shieldpis.compare import compare, format_compare, plot_compare
+
+    report = compare(episodes=2, seed=5, shields=("none", "qp", "no-such-shield"), progress=False)
+    rows = {r["shield"]: r for r in report["rows"]}
+    assert set(rows) == {"none", "qp"} and "no-such-shield" in report["skipped"][0]
+    assert rows["none"]["mean_acceleration_deviation"] == 0.0 and rows["none"]["intervention_rate"] == 0.0
+    for r in rows.values():
+        assert 0 <= r["collision_rate"] <= 1 and 0 <= r["intervention_rate"] <= 1 and r["mean_cav_speed"] > 0
+    assert rows["qp"]["mean_acceleration_deviation"] >= 0
+    lines = format_compare(report)
+    assert any(line.startswith("qp ") for line in lines) and lines[-1].startswith("note: no-such-shield")
+    plot_compare(report, str(tmp_path / "compare.png"))
+    assert (tmp_path / "compare.png").stat().st_size > 1000
+    assert main(["compare", "--episodes", "1", "--shield", "none", "--json", "--no-progress"]) == 0
+
+
+def test_compare_cli_bad_input_is_one_line(capsys):
+    from shieldpis.cli import main
+
+    assert main(["compare", "--plot", "/no/such/folder/x.png", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "plot:" in err
