@@ -162,6 +162,11 @@ class Road:
         object.__setattr__(self, "_along_x", bool(np.all(direction == np.array([1.0, 0.0]))))
         object.__setattr__(self, "_all_lanes", np.arange(len(self.lanes)))
         object.__setattr__(self, "_sine_lanes", np.flatnonzero(sine))
+        groups: dict = {}  # straight lanes by the bits of their (constant) heading
+        for i in np.flatnonzero(~sine):
+            groups.setdefault(values["heading"][i].tobytes(), []).append(i)
+        object.__setattr__(self, "_straight_groups", tuple(
+            (values["heading"][cols[0]], np.array(cols)) for cols in groups.values()))
         # amplitude * pulsation, the factor of heading_at's slope (the product it forms first, left to right)
         object.__setattr__(self, "_slope_scale", values["amplitude"] * values["pulsation"])
         for name, value in (("_sx", start[:, 0]), ("_sy", start[:, 1]), ("_dx", direction[:, 0]),
@@ -390,6 +395,21 @@ class Road:
         slope = self._slope_scale[lane] * np.cos(pulsation * s + self.phase[lane])
         heading = self.heading[lane]
         return np.where(sine, heading + np.arctan(slope), heading)
+
+    def _heading_error_all(self, heading: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """``|wrap(heading[..., None] - heading_at(all lanes, s))|`` ``(..., L)`` [rad] for ``s (..., L)``, the
+        heading term of :meth:`lane_distance`: straight lanes of one heading share one evaluation (the same
+        subtraction and wrap, element by element)."""
+        if np.shape(s)[:-1] != np.shape(heading) or np.shape(s)[-1:] != (self.n_lanes,):
+            return np.abs(_wrap_to_pi(heading[..., None] - self.heading_at(self._all_lanes, s)))
+        out = np.empty(np.shape(s))
+        for value, cols in self._straight_groups:
+            out[..., cols] = np.abs(_wrap_to_pi(heading - value))[..., None]
+        cols = self._sine_lanes
+        if cols.size:
+            slope = self._slope_scale[cols] * np.cos(self.pulsation[cols] * s[..., cols] + self.phase[cols])
+            out[..., cols] = np.abs(_wrap_to_pi(heading[..., None] - (self.heading[cols] + np.arctan(slope))))
+        return out
 
     def lane_coordinates(self, lane, x, y) -> tuple[np.ndarray, np.ndarray]:
         """``(s, r)`` of points with coordinates ``x, y`` on lanes ``lane`` (all broadcast together)."""

@@ -15,8 +15,6 @@
 
 from __future__ import annotations
 
-import copy
-
 import numpy as np
 
 from shieldpis.models import collision, control, kinematics, mobil
@@ -64,7 +62,8 @@ class Simulator:
         if cached is not None and cached[0] is state.x and cached[1] is state.y:
             coords = cached[2:4]
             on = cached[5] if cached[4] is state.active else None  # the on-lane flags include the presence
-        st = copy.copy(state)  # fields are replaced, never written into: a shallow copy keeps the input intact
+        st = object.__new__(type(state))  # fields are replaced, never written into: a shallow copy keeps the
+        st.__dict__.update(state.__dict__)  # input intact (copy.copy without its reduce protocol)
         beh = behaviour or self._behaviour(st)
         cav, hv = self._kinds(st)
         live_hv = hv & ~st.crashed
@@ -135,8 +134,8 @@ class Simulator:
             st.crashed = st.crashed | (has_impact & st.active)
         objects = Objects.gather(road, st, self.obstacle_lane)
         s, r = objects.s[:, :v], objects.r[:, :v]  # on_state_update: the closest lane, heading included
-        distance = np.abs(r) + np.maximum(s - road.length, 0.0) + np.maximum(-s, 0.0) + np.abs(
-            control.wrap_to_pi(st.heading[..., None] - road.heading_at(road._all_lanes, s)))
+        distance = np.abs(r) + np.maximum(s - road.length, 0.0) + np.maximum(-s, 0.0) + road._heading_error_all(
+            st.heading, s)  # |wrap(heading - lane heading at s)|
         st.lane = np.where(st.active, np.argmin(distance, axis=-1), st.lane)
         hit, st.impact_x, st.impact_y = collision.handle_collisions(objects, v, self.dt)
         st.crashed = st.crashed | hit
