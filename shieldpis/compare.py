@@ -135,4 +135,36 @@ def to_json(report: dict) -> str:
     return json.dumps(report, allow_nan=False)
 
 
-__all__ = ["SHIELDS", "compare", "format_compare", "plot_compare"]
+
+
+
+def qp_breakdown(n_scenes: int = 50, seed: int = 0) -> str:
+    """Where the qp shield's decision time goes, on the ``shieldpis bench shield`` scenes: its decision time,
+    one joint roll-out of the proposal on the same scene, roll-outs per decision, the OSQP solve times and
+    the SEM fallbacks (``python -c "from shieldpis.compare import qp_breakdown; print(qp_breakdown())"``)."""
+    import time
+
+    from shieldpis.bench import _decision_scenes
+    from shieldpis.predict import joint_rollout
+    from shieldpis.shields import make_shield
+
+    shield = make_shield("qp")
+    total, rollout, rollouts, solves, fallbacks, no_qp = [], [], [], [], 0, 0
+    for _, scene, proposal, _ in _decision_scenes(n_scenes, seed):
+        t = time.perf_counter()
+        result = shield.correct(scene, proposal)
+        total.append(1000 * (time.perf_counter() - t))
+        t = time.perf_counter()
+        joint_rollout(scene, proposal)
+        rollout.append(1000 * (time.perf_counter() - t))
+        these = [s["solve_ms"] for r in result.extra.get("qp", {}).values() for s in r.get("solves", [])]
+        solves += these
+        no_qp += not these
+        rollouts.append(result.extra.get("rollouts", 0))
+        fallbacks += result.extra.get("fallback") == "sem"
+    solve_txt = (f"median {np.median(solves):.3f} ms, p99 {np.percentile(solves, 99):.3f} ms" if solves else "none")
+    return (f"qp decision median {np.median(total):.2f} ms; one joint roll-out median {np.median(rollout):.2f} ms; "
+            f"roll-outs per decision median {np.median(rollouts):.0f} (max {max(rollouts)}); OSQP solves: "
+            f"{len(solves)}, {solve_txt}; SEM fallbacks {fallbacks}/{n_scenes}; decisions needing no QP "
+            f"{no_qp}/{n_scenes}")
+__all__ = ["SHIELDS", "compare", "format_compare", "plot_compare", "qp_breakdown"]
