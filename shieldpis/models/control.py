@@ -108,7 +108,26 @@ def speed_control(target_speed: np.ndarray, speed: np.ndarray) -> np.ndarray:
 
 def at_lane(values_all: np.ndarray, lane: np.ndarray) -> np.ndarray:
     """``values_all (..., L)`` (a coordinate on every lane) taken at ``lane (...)``."""
+    if values_all.flags.c_contiguous and values_all.shape[:-1] == lane.shape and lane.dtype.kind in "iu" \
+            and lane.min(initial=0) >= 0:  # flat positions into the contiguous block: one take, no index grids
+        return values_all.reshape(-1).take(_flat_base(lane.shape, values_all.shape[-1]) + lane)
     return values_all[_grid(lane.shape) + (lane,)]
+
+
+_BASES: dict = {}
+
+
+def _flat_base(shape: tuple[int, ...], n_lanes: int) -> np.ndarray:
+    """Flat position of lane 0 of every cell of a C-contiguous ``shape + (n_lanes,)`` array, cached."""
+    key = (shape, n_lanes)
+    hit = _BASES.get(key)
+    if hit is None:
+        hit = np.arange(int(np.prod(shape)), dtype=np.int64).reshape(shape) * n_lanes
+        hit.setflags(write=False)
+        if len(_BASES) > 256:
+            _BASES.clear()
+        _BASES[key] = hit
+    return hit
 
 
 _GRIDS: dict = {}

@@ -71,7 +71,8 @@ class Simulator:
         if coords is None:  # (s, r) of every object on every lane; positions do not move until step 3
             first = Objects.gather(road, st, self.obstacle_lane)
             coords = (first.s, first.r)
-        vehicle_coords = (coords[0][:, :v], coords[1][:, :v])
+        # the vehicles' rows, contiguous: the lane lookups of the act phase read them with flat takes
+        vehicle_coords = (np.ascontiguousarray(coords[0][:, :v]), np.ascontiguousarray(coords[1][:, :v]))
 
         # 1. decisions
         if cav_actions is not None:
