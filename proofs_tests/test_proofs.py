@@ -8,6 +8,7 @@ new shield is covered by registering it. Examples per property: the Hypothesis p
 
 import contextlib
 import io
+import itertools
 import json
 
 import numpy as np
@@ -222,13 +223,17 @@ def test_arbitrary_command_lines_give_a_result_or_a_one_line_error(command, rest
         assert len(err.strip().splitlines()) == 1, (argv, err)
 
 
+_DOC_RUNS = itertools.count()
+
+
 def test_the_walk_through_in_docs_testing_runs():
     """docs/testing.md's example of testing a user-written shield runs as written."""
     import re
     from pathlib import Path
 
     text = (Path(__file__).parents[1] / "docs" / "testing.md").read_text()
-    code = re.findall(r"```python\n(.*?)```", text, re.S)[0].replace('"always-slower"', '"always-slower-doc"')
+    name = f"always-slower-doc-{next(_DOC_RUNS)}"  # a fresh name each run: the registry refuses a second class
+    code = re.findall(r"```python\n(.*?)```", text, re.S)[0].replace('"always-slower"', f'"{name}"')
     namespace: dict = {}
     exec(compile(code, "docs/testing.md", "exec"), namespace)
     namespace["test_sound"]()
