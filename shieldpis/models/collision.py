@@ -164,7 +164,7 @@ def _pair_constants(objects, first: np.ndarray, second: np.ndarray) -> tuple[np.
         return hit[4]
     diag = np.sqrt(objects.length**2 + objects.width**2)
     value = ((diag[:, first] + diag[:, second]) / 2, objects.present[:, first] & objects.present[:, second])
-    if len(_PAIR_CONSTANTS) > 64:
+    if len(_PAIR_CONSTANTS) > 16:  # (E, P) arrays: a few batches are live at once
         _PAIR_CONSTANTS.clear()
     _PAIR_CONSTANTS[key] = (objects.length, objects.width, objects.present, first, value)
     return value
