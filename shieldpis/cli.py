@@ -256,7 +256,8 @@ def _cmd_compare(args) -> int:
         folder = os.path.dirname(os.path.abspath(args.plot))
         if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
             raise BadInput(f"plot: cannot write {args.plot}: no writable folder {folder}")
-    report = compare.compare(args.episodes, args.seed, args.mode, args.traffic, shields, not args.no_progress)
+    report = compare.compare(args.episodes, args.seed, args.mode, args.traffic, shields, not args.no_progress,
+                             isolate=True)
     if args.plot:
         compare.plot_compare(report, args.plot)
     print(compare.to_json(report) if args.json else "\n".join(compare.format_compare(report)))

@@ -60,12 +60,29 @@ class _Deviation:
         return self.total / self.count if self.count else float("nan")
 
 
+def _row(name: str, episodes: int, seed: int, mode: str, traffic: str, progress: bool) -> dict:
+    """One shield's row of the table (runs the episodes)."""
+    from shieldpis.bench import run_episodes
+
+    deviation = _Deviation()
+    r = run_episodes(name, episodes, seed, mode, traffic, progress=progress, on_step=deviation)
+    return {"shield": name, "episodes": r["episodes"], "steps": r["steps"],
+            "collision_rate": r["crash_episode_fraction"],
+            "collision_rate_as_coded": r["collision_rate_as_coded"],
+            "mean_cav_speed": r["mean_cav_speed"],
+            "intervention_rate": r["intervention_step_fraction"],
+            "mean_acceleration_deviation": deviation.mean if deviation.count else None,
+            "uncertified_step_fraction": r["uncertified_step_fraction"],
+            "certified_step_collisions": r["certified_step_collisions"],
+            "shield_median_ms": r["shield_median_ms"]}
+
+
 def compare(episodes: int = 1000, seed: int = 0, mode: str = "hard", traffic: str = "homogeneous",
-            shields=SHIELDS, progress: bool = True) -> dict:
+            shields=SHIELDS, progress: bool = True, isolate: bool = False) -> dict:
     """Run every registered shield of ``shields`` on the same seeded episodes; returns ``{"episodes", "seed",
     "mode", "traffic", "rows": [per-shield metrics], "skipped": [notes]}`` (metrics: the module docstring
-    and :func:`shieldpis.bench.run_episodes`)."""
-    from shieldpis.bench import run_episodes
+    and :func:`shieldpis.bench.run_episodes`). ``isolate``: each shield in its own process, so that a shield
+    whose native code aborts the interpreter is reported as a note instead of ending the comparison."""
     from shieldpis.shields import registered_shields
 
     known = registered_shields()
@@ -74,17 +91,18 @@ def compare(episodes: int = 1000, seed: int = 0, mode: str = "hard", traffic: st
         if name not in known:
             skipped.append(f"{name}: not registered (known: {', '.join(known)}), skipped")
             continue
-        deviation = _Deviation()
-        r = run_episodes(name, episodes, seed, mode, traffic, progress=progress, on_step=deviation)
-        rows.append({"shield": name, "episodes": r["episodes"], "steps": r["steps"],
-                     "collision_rate": r["crash_episode_fraction"],
-                     "collision_rate_as_coded": r["collision_rate_as_coded"],
-                     "mean_cav_speed": r["mean_cav_speed"],
-                     "intervention_rate": r["intervention_step_fraction"],
-                     "mean_acceleration_deviation": deviation.mean if deviation.count else None,
-                     "uncertified_step_fraction": r["uncertified_step_fraction"],
-                     "certified_step_collisions": r["certified_step_collisions"],
-                     "shield_median_ms": r["shield_median_ms"]})
+        if not isolate:
+            rows.append(_row(name, episodes, seed, mode, traffic, progress))
+            continue
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures.process import BrokenProcessPool
+
+        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            try:
+                rows.append(pool.submit(_row, name, episodes, seed, mode, traffic, progress).result())
+            except BrokenProcessPool:
+                skipped.append(f"{name}: its process ended abnormally (native code aborted); no row")
     return {"episodes": episodes, "seed": seed, "mode": mode, "traffic": traffic, "rows": rows, "skipped": skipped}
 
 
