@@ -1,0 +1,170 @@
+"""Details of the shields, the IGM and the geometry that the properties alone leave loose: the SEM's repair
+pass on a scene that needs it, config boundaries, the result format, the continuous-time bound's exact value,
+the broadphase's query filter. Each test pins one rule a mutation of the code would break."""
+
+import copy
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shieldpis import Scene, make_shield
+from shieldpis.geometry import fcl as gfcl
+from shieldpis.intent import intents
+from shieldpis.predict import joint_rollout
+from shieldpis.shields.base import Certificate, certify_trajectories
+
+from .test_scene import EXAMPLE
+
+DATA = Path(__file__).parent / "data"
+
+
+def test_the_repair_pass_certifies_a_cav_judged_against_stale_proposals():
+    """In this scene cav3 was decided against lower-priority proposals that were corrected after it: the
+    priority pass leaves it in conflict, the repair pass finds it an action on the final roll-out that
+    certifies it and keeps everyone else's certificate."""
+    scene = Scene.from_json(DATA / "repair_scene.json")
+    shield = make_shield("sem")
+    result = shield.correct(scene, scene.actions)
+    assert result.extra["repaired"] == ["cav3"]
+    assert result.certificates["cav3"].certified and result.certificates["cav3"].fallback is None
+    after_pass = np.array(result.extra["trace"][-1])
+    final = np.array([result.actions[cid] for cid in scene.cav_ids])
+    assert (after_pass != final).tolist() == [cid == "cav3" for cid in scene.cav_ids]
+    # without the repair, cav3 is uncertified on the final roll-out of the priority pass
+    before = certify_trajectories(scene, joint_rollout(scene, after_pass), 0.0)
+    assert not before["cav3"].certified
+    for cid, cert in before.items():  # the repair cost nobody a certificate
+        assert not cert.certified or result.certificates[cid].certified
+    # the same answer from the batched SEM and from the fcl shield's procedure
+    from shieldpis.shields.batch import correct_batch
+
+    batched = correct_batch(make_shield("sem"), [scene], [scene.actions])[0]
+    assert batched.actions == result.actions and batched.extra["repaired"] == ["cav3"]
+
+
+def test_sem_config_boundaries():
+    make_shield("sem", frames_per_decision=1)
+    make_shield("sem", dt=1.0)
+    make_shield("sem", frames_per_decision=100)
+    for key, value in (("dt", 1.5), ("dt", 0.0), ("dt", "0.1"), ("dt", True), ("dt", float("nan")),
+                       ("frames_per_decision", 0), ("frames_per_decision", 101), ("frames_per_decision", 2.0),
+                       ("fallback", "pray"), ("noise_std", -1.0), ("headway_time", 0.0), ("seed", 1.5),
+                       ("alpha", (1.0, 1.0)), ("alpha", (1.0, -1.0, 0.5))):
+        with pytest.raises(ValueError, match=f"^{key}:"):
+            make_shield("sem", **{key: value})
+
+
+def test_none_shield_config_and_result():
+    with pytest.raises(ValueError, match="^rollout: must be true or false"):
+        make_shield("none", rollout="yes")
+    result = make_shield("none").correct(Scene.from_dict(EXAMPLE))
+    assert result.safety_distance == 0.0 and result.intervened == []
+    assert not result.certified and result.certificates["cav0"].reason
+
+
+def test_result_format_names_every_field():
+    scene = Scene.from_dict(EXAMPLE)
+    result = make_shield("sem").correct(scene, {"cav0": 4})
+    d = result.to_dict()
+    assert d["proposed"] == {"cav0": 4} and d["actions"] == result.actions
+    assert d["intervened"] == result.intervened
+    for key in ("schema", "shield", "certified", "dt", "horizon", "prediction_model", "intent_model",
+                "safety_distance", "trajectories", "obstacles", "agents", "timing_ms"):
+        assert key in d
+    assert Certificate(False, math.inf).to_dict()["min_margin"] is None
+    assert Certificate(True, 2.5).to_dict()["min_margin"] == 2.5
+    json.dumps(d, allow_nan=False)  # valid JSON: no NaN or infinity anywhere
+
+
+def test_intent_candidates_are_checked_and_padded():
+    scene = Scene.from_dict(EXAMPLE)
+    out = intents(scene, {"cav0": [1, 4]})
+    assert out.candidates.tolist() == [[1, 4]]
+    assert out.target_lane.shape == out.states.shape[:3] and (out.target_lane >= 0).all()
+    np.testing.assert_array_equal(out.of("cav0", 4), joint_rollout(scene, {"cav0": 4}).states[0])
+    for bad in (5, -1, True, 1.0):
+        with pytest.raises(ValueError, match="^candidates.cav0:"):
+            intents(scene, {"cav0": [bad]})
+
+
+def test_intents_of_ragged_candidate_sets_equal_the_joint_rollouts():
+    """Candidate sets of different sizes go through the padded path; each intent is still the CAV's own
+    roll-out (here the only vehicle besides a far HV), the padding NaN."""
+    d = copy.deepcopy(EXAMPLE)
+    twin = {**copy.deepcopy(d["vehicles"][0]), "id": "cav1", "x": d["vehicles"][0]["x"] - 60.0}
+    d["vehicles"].append(twin)
+    d["vehicles"][1]["x"] += 200.0  # the HV far ahead: no interaction within the horizon
+    scene = Scene.from_dict({**d, "actions": {}})
+    out = intents(scene, {"cav0": [0, 3, 4], "cav1": [1]})
+    assert out.candidates.tolist() == [[0, 3, 4], [1, -1, -1]]
+    assert np.isnan(out.states[1, 1:]).all()
+    for c, cid in enumerate(scene.cav_ids):
+        for k, code in enumerate(out.candidates[c]):
+            if code >= 0:
+                alone = {cid: int(code), **{o: 1 for o in scene.cav_ids if o != cid}}
+                own = joint_rollout(scene, alone).states[scene.cav_indices[c]]
+                np.testing.assert_array_equal(out.states[c, k], own)
+
+
+def test_motion_bound_is_the_relative_motion_plus_the_rotations():
+    """Two boxes translating together, without turning: the bound is 0 (they keep their distance); one box
+    moving 2 m towards the other: 1 m (half the relative displacement); a turn adds 2 r sin(|dh| / 4)."""
+    a0 = np.array([[0.0, 0.0, 0.0, 5.0, 2.0]])
+    b0 = np.array([[10.0, 0.0, 0.0, 5.0, 2.0]])
+    shift = np.array([[3.0, 1.0, 0.0, 0.0, 0.0]])
+    assert gfcl.motion_bound(a0, a0 + shift, b0, b0 + shift)[0] == pytest.approx(0.0, abs=1e-12)
+    assert gfcl.motion_bound(a0, a0 + [[2.0, 0, 0, 0, 0]], b0, b0)[0] == pytest.approx(1.0)
+    turn = np.array([[0.0, 0.0, 0.4, 0.0, 0.0]])
+    r = math.hypot(2.5, 1.0)
+    assert gfcl.motion_bound(a0, a0 + turn, b0, b0)[0] == pytest.approx(2 * r * math.sin(0.1))
+
+
+def test_broadphase_answers_only_the_queried_boxes():
+    boxes = np.array([[0.0, 0.0, 0.0, 5.0, 2.0], [4.0, 0.0, 0.0, 5.0, 2.0], [50.0, 0.0, 0.0, 5.0, 2.0],
+                      [53.0, 0.0, 0.0, 5.0, 2.0]])
+    every = {(i, j) for i, j, _ in gfcl.near_pairs(boxes, within=1.0)}
+    assert every == {(0, 1), (2, 3)}
+    only = {(i, j) for i, j, _ in gfcl.near_pairs(boxes, within=1.0, queries=[2])}
+    assert only == {(2, 3)}
+
+
+def test_min_distance_reports_the_pair_that_attains_it():
+    a = np.array([[0.0, 0.0, 0.0, 5.0, 2.0], [0.0, 0.0, 0.0, 5.0, 2.0]])
+    b = np.array([[20.0, 0.0, 0.0, 5.0, 2.0], [8.0, 0.0, 0.0, 5.0, 2.0]])
+    best, k = gfcl.min_distance(a, b)
+    assert best == pytest.approx(3.0) and k == 1
+
+
+@pytest.mark.parametrize("name", ["fcl", "sem"])
+def test_a_crashed_cav_does_not_cost_another_cav_its_certificate(name):
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"][0]["crashed"] = True
+    far = {**copy.deepcopy(EXAMPLE["vehicles"][0]), "id": "cav1", "x": 60.0, "y": 0.0, "lane": ["a", "b", 0],
+           "target_lane": ["a", "b", 0], "crashed": False}
+    d["vehicles"].append(far)
+    scene = Scene.from_dict({**d, "actions": {}})
+    result = make_shield(name).correct(scene)
+    assert not result.certificates["cav0"].certified
+    assert result.certificates["cav1"].certified
+
+
+@pytest.mark.parametrize("name", ["fcl", "sem"])
+def test_the_first_conflict_is_the_first_sample_in_conflict(name):
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"][1].update(x=d["vehicles"][0]["x"] + 2.0, y=d["vehicles"][0]["y"], lane=d["vehicles"][0]["lane"],
+                            target_lane=d["vehicles"][0]["lane"])  # the HV overlapping cav0 now
+    result = make_shield(name).correct(Scene.from_dict(d))
+    cert = result.certificates["cav0"]
+    assert not cert.certified and cert.first_conflict == (0, "hv0")
+
+
+def test_qp_reports_its_passes_and_keeps_the_env_timing():
+    scene = Scene.from_dict(EXAMPLE)
+    result = make_shield("qp").correct(scene, {"cav0": 3})
+    assert "passes" in result.extra and "rollouts" in result.extra
+    shield = make_shield("qp", frames_per_decision=2, dt=0.1)
+    out = shield.correct(scene, {"cav0": 1})
+    assert out.trajectories.n_samples == 8 * 2 + 1 and out.trajectories.dt == 0.1
