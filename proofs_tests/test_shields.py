@@ -1,6 +1,7 @@
 """The shield API and the SEM: soundness checked by an independent kernel (python-fcl), and the SEM's rules."""
 
 import copy
+import itertools
 import json
 
 import gymnasium as gym
@@ -108,12 +109,17 @@ def test_the_soundness_check_bites_on_a_lying_shield():
         assert_sound(_LyingShield(), Scene.from_dict(d))
 
 
+_USER_SHIELDS = itertools.count()
+
+
 def test_a_user_written_shield_can_be_registered_and_tested():
     """The documented path for a user's own shield: register it, build it by name, test it with the helpers."""
     from shieldpis import register_shield
     from shieldpis.shields.base import Timer, base_result
 
-    @register_shield("always-slower-test")
+    name = f"always-slower-test-{next(_USER_SHIELDS)}"  # fresh each run: the registry refuses a second class
+
+    @register_shield(name)
     class AlwaysSlower:
         def correct(self, scene, actions=None):
             with Timer() as timer:
@@ -122,7 +128,7 @@ def test_a_user_written_shield_can_be_registered_and_tested():
             return base_result(self.name, scene, np.ones(scene.n_cavs, dtype=int), final, traj, 0.0, "repeat",
                                "idm-mobil", 8, timer.ms)
 
-    shield = make_shield("always-slower-test")
+    shield = make_shield(name)
     scene = Scene.from_dict(EXAMPLE)
     result = assert_sound(shield, scene)
     assert result.actions == {"cav0": 4} and result.intervened == ["cav0"]
