@@ -168,3 +168,62 @@ def test_qp_reports_its_passes_and_keeps_the_env_timing():
     shield = make_shield("qp", frames_per_decision=2, dt=0.1)
     out = shield.correct(scene, {"cav0": 1})
     assert out.trajectories.n_samples == 8 * 2 + 1 and out.trajectories.dt == 0.1
+
+
+def test_fcl_distance_of_two_boxes():
+    assert gfcl.distance(np.array([0.0, 0.0, 0.0, 5.0, 2.0]), np.array([8.0, 0.0, 0.0, 5.0, 2.0])) == pytest.approx(3.0)
+    assert gfcl.distance(np.array([0.0, 0.0, 0.0, 5.0, 2.0]), np.array([0.0, 5.0, np.pi / 2, 5.0, 2.0])) == (
+        pytest.approx(1.5))
+
+
+def test_interval_clearance_halves_until_the_pass_is_proved_clear():
+    """A box sweeping 8 m past another at 1.5 m: the whole interval's bound (4 m of motion) cannot prove it,
+    halving can; the same sweep at 0.5 m overlap is a real conflict with a witness."""
+    a0 = np.array([[-4.0, 0.0, 0.0, 5.0, 2.0]])
+    a1 = np.array([[4.0, 0.0, 0.0, 5.0, 2.0]])
+    b = np.array([[0.0, 3.5, 0.0, 5.0, 2.0]])  # 1.5 m beside the path
+    proved, witness = gfcl.interval_clearance(a0, a1, b, b)
+    assert proved.all() and not witness.any()
+    close = np.array([[0.0, 1.5, 0.0, 5.0, 2.0]])  # overlapping the path by 0.5 m
+    proved, witness = gfcl.interval_clearance(a0, a1, close, close)
+    assert not proved.any() and witness.all()
+
+
+def test_a_crashed_cav_does_not_change_another_cavs_safe_action():
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"][0]["crashed"] = True
+    far = {**copy.deepcopy(EXAMPLE["vehicles"][0]), "id": "cav1", "x": 60.0, "y": 0.0, "lane": ["a", "b", 0],
+           "target_lane": ["a", "b", 0], "crashed": False}
+    d["vehicles"].append(far)
+    scene = Scene.from_dict({**d, "actions": {"cav0": 1, "cav1": 1}})
+    for name in ("fcl", "sem"):
+        result = make_shield(name).correct(scene, scene.actions)
+        assert result.actions["cav1"] == 1 and "cav1" not in result.intervened, name
+
+
+def test_intents_on_a_rotated_road_follow_the_lane():
+    """On straight lanes that are not along x the IGM's lane coordinates use both normal components: a lone
+    CAV's intent equals its joint roll-out (the simulator's models), lane changes included."""
+    from highway_env.road.lane import StraightLane
+
+    from shieldpis.road import Road
+
+    angle = 0.7
+    u, n = np.array([np.cos(angle), np.sin(angle)]), np.array([-np.sin(angle), np.cos(angle)])
+    lanes = [StraightLane(k * 4.0 * n, k * 4.0 * n + 400.0 * u, width=4.0) for k in range(2)]
+    from highway_env.road.road import Road as HERoad
+    from highway_env.road.road import RoadNetwork
+
+    net = RoadNetwork()
+    for lane in lanes:
+        net.add_lane("a", "b", lane)
+    road = Road.from_highway_env(HERoad(network=net))
+    x, y = (float(c) for c in road.position(0, 100.0, 0.3))
+    d = {"schema": "shieldpis.scene/1", "road": road.to_dict(), "actions": {},
+         "vehicles": [{"id": "cav0", "kind": "cav", "x": x, "y": y, "heading": angle + 0.02, "speed": 22.0,
+                       "lane": ["a", "b", 0]}]}
+    scene = Scene.from_dict(d)
+    out = intents(scene)
+    for k, code in enumerate(out.candidates[0]):
+        np.testing.assert_allclose(out.states[0, k], joint_rollout(scene, {"cav0": int(code)}).states[0],
+                                   rtol=0, atol=1e-9)
