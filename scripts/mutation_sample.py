@@ -34,8 +34,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     env = {**os.environ, "HYPOTHESIS_PROFILE": "mutation"}
     mutmut = [sys.executable, "-m", "mutmut", "run", "--max-children", str(args.max_children)]
-    if not all_mutants():  # generate (and collect the test stats) by running one mutant
-        subprocess.run(mutmut + ["shieldpis.geometry.sat.x_separation__mutmut_1"], env=env, check=False)
+    if not all_mutants():  # generate the mutants and collect the test stats, then stop before testing any
+        proc = subprocess.Popen(mutmut, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for line in proc.stdout:
+            sys.stdout.write(line)
+            if "Running mutation testing" in line:
+                proc.terminate()
+                break
+        proc.wait()
     names = all_mutants()
     if not names:
         print("mutmut generated no mutants (see setup.cfg)", file=sys.stderr)
