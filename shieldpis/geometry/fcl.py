@@ -50,7 +50,7 @@ import math
 import fcl
 import numpy as np
 
-from shieldpis.geometry.sat import TOUCH_TOL
+from shieldpis.geometry.sat import TOUCH_TOL, separation
 
 BOX_HEIGHT = 100.0  # [m] z-extent of the boxes; far taller than any footprint
 MAX_SPLITS = 6  # halvings of an unproved interval before it is reported a conflict (64 sub-intervals)
@@ -78,16 +78,20 @@ def collide(a, b) -> bool:
 
 def distance(a, b) -> float:
     """FCL distance between two boxes [m]; negative (minus the penetration depth) when they overlap."""
-    request = fcl.DistanceRequest(enable_signed_distance=True)
-    return float(fcl.distance(_object(a), _object(b), request, fcl.DistanceResult()))
+    return _distance_objects(_object(a), _object(b), a, b)
 
 
-def _distance_objects(oa, ob) -> float:
-    """Exact distance of two objects: the unsigned query (fast), the signed one only on overlap (where the
-    unsigned query returns -1)."""
+def _distance_objects(oa, ob, a, b) -> float:
+    """Exact distance of two boxes ``a``, ``b`` (objects ``oa``, ``ob``): FCL's unsigned query; on overlap
+    (where it returns -1) minus the penetration depth, which for two convex polygons is the SAT separation
+    exactly (the minimum translation that separates them is along an edge normal of one of them).
+
+    FCL's own signed query is not used: its EPA step aborts the whole process (libccd's "origin is outside
+    of the polytope", a C++ exception no Python code can catch) on boxes in near-touching contact."""
     d = fcl.distance(oa, ob, fcl.DistanceRequest(), fcl.DistanceResult())
     if d < 0:
-        d = fcl.distance(oa, ob, fcl.DistanceRequest(enable_signed_distance=True), fcl.DistanceResult())
+        d = float(separation(np.asarray(a, dtype=float), np.asarray(b, dtype=float)))
+        return min(d, 0.0)
     return float(d)
 
 
@@ -96,7 +100,7 @@ def distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     One FCL query per pair (a Python loop): use on few, near pairs."""
     a = np.asarray(a, dtype=float).reshape(-1, 5)
     b = np.asarray(b, dtype=float).reshape(-1, 5)
-    return np.array([_distance_objects(_object(p), _object(q)) for p, q in zip(a, b)], dtype=float)
+    return np.array([_distance_objects(_object(p), _object(q), p, q) for p, q in zip(a, b)], dtype=float)
 
 
 def trajectories_collide(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
@@ -122,7 +126,7 @@ def min_distance(a: np.ndarray, b: np.ndarray, lower: np.ndarray | None = None) 
     for n in np.argsort(lower, kind="stable"):
         if lower[n] >= best - TOUCH_TOL:
             break
-        d = _distance_objects(_object(a[n]), _object(b[n]))
+        d = _distance_objects(_object(a[n]), _object(b[n]), a[n], b[n])
         if d < best:
             best, arg = d, int(n)
     return best, arg
@@ -182,7 +186,7 @@ def near_pairs(boxes: np.ndarray, within: float = 0.0, queries=None) -> list[tup
             contact = result.contacts[0]
             i, j = sorted((index[id(contact.o1)], index[id(contact.o2)]))
             if (wanted is None or i in wanted or j in wanted) and (i, j) not in found:
-                found[(i, j)] = _distance_objects(_object(boxes[i]), _object(boxes[j]))
+                found[(i, j)] = _distance_objects(_object(boxes[i]), _object(boxes[j]), boxes[i], boxes[j])
         return False  # keep going: every pair
 
     manager = fcl.DynamicAABBTreeCollisionManager()
