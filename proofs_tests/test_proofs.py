@@ -177,7 +177,9 @@ def test_invalid_scenes_are_refused_naming_the_field(case):
     d, field = case
     with pytest.raises(SceneError) as err:
         Scene.from_dict(d)
-    assert err.value.field == field and "\n" not in str(err.value)
+    named = err.value.field
+    assert named == field or named.startswith((field + "[", field + ".")), (named, field)  # or an element of it
+    assert "\n" not in str(err.value)
 
 
 def _run_cli(argv):
@@ -202,7 +204,8 @@ def test_the_cli_answers_bad_scenes_with_exit_2_and_one_line(command, case, tmp_
     rc, out, err = _run_cli(args)
     lines = err.strip().splitlines()
     assert rc == 2 and out == "" and len(lines) == 1, (rc, out, err)
-    assert f" {field}: " in lines[0], (field, lines[0])
+    named = lines[0].removeprefix("shieldpis: error: ").split(": ")[0]
+    assert named == field or named.startswith((field + "[", field + ".")), (field, lines[0])
 
 
 COMMAND_WORDS = ["demo", "scene", "validate", "certify", "bench", "--shield", "sem", "none", "--mode", "hard",

@@ -165,7 +165,8 @@ def invalid_scene_dicts(draw) -> tuple[dict, str]:
     """A scene dict made invalid in one place, and the field path the error must name: a required field
     missing, a number replaced by junk (NaN, infinities, huge values, strings, bools, None, containers), a
     wrong schema, an unknown lane or road, an action out of range. Feed ``d`` to ``Scene.from_dict`` (or
-    write it to a file for the CLI) and expect a ``SceneError`` whose ``field`` is the returned path."""
+    write it to a file for the CLI) and expect a ``SceneError`` whose ``field`` is the returned path or an
+    element of it (``vehicles[0].lane[0]`` for a lane of wrong items)."""
     d = draw(scene_dicts(min_cavs=1, max_cavs=2, max_hvs=2))
     i = draw(st.integers(0, len(d["vehicles"]) - 1))
     veh, f = d["vehicles"][i], f"vehicles[{i}]"

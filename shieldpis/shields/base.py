@@ -164,7 +164,9 @@ def make_shield(name: str, **config) -> Shield:
 
 
 def _load_builtins() -> None:
+    import shieldpis.shields.fcl  # noqa: F401  (python-fcl)
     import shieldpis.shields.none  # noqa: F401
+    import shieldpis.shields.qp  # noqa: F401  (OSQP, scipy)
     import shieldpis.shields.sem  # noqa: F401
 
 
