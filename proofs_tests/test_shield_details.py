@@ -9,12 +9,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from proofs_tests.conftest import at_least
 from shieldpis import Scene, make_shield
 from shieldpis.geometry import fcl as gfcl
 from shieldpis.intent import intents
 from shieldpis.predict import joint_rollout
 from shieldpis.shields.base import Certificate, certify_trajectories
+from shieldpis.testing import dense_scenes, proposals, scenes
 
 from .test_scene import EXAMPLE
 
@@ -227,3 +231,21 @@ def test_intents_on_a_rotated_road_follow_the_lane():
     for k, code in enumerate(out.candidates[0]):
         np.testing.assert_allclose(out.states[0, k], joint_rollout(scene, {"cav0": int(code)}).states[0],
                                    rtol=0, atol=1e-9)
+
+
+@settings(max_examples=at_least(25), deadline=None)
+@given(st.lists(st.one_of(dense_scenes(max_cavs=3, max_hvs=4), scenes(min_cavs=1, max_cavs=3, max_hvs=3)),
+                min_size=1, max_size=4), st.data())
+def test_the_batched_sem_equals_the_sem_on_dense_and_random_scenes(batch, data):
+    """The batched SEM (one call for many scenes, pruning far pairs by a proved bound) gives every scene the
+    per-scene SEM's actions and certificates, also on near-touching queues and mid lane changes."""
+    from shieldpis.shields.batch import correct_batch
+
+    proposals_ = [data.draw(proposals(scene)) for scene in batch]
+    batched = correct_batch(make_shield("sem"), batch, proposals_)
+    shield = make_shield("sem")
+    for scene, proposal, got in zip(batch, proposals_, batched):
+        want = shield.correct(scene, proposal)
+        assert got.actions == want.actions
+        assert got.certificates == want.certificates
+        np.testing.assert_array_equal(got.trajectories.states, want.trajectories.states)
