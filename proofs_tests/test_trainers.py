@@ -475,3 +475,37 @@ def test_ray_backend_gives_the_same_batch_as_the_local_one():
             assert batch[k] == v
         else:
             np.testing.assert_array_equal(batch[k], v, err_msg=k)
+
+
+@pytest.mark.slow
+def test_fast_sim_on_ray_gives_the_same_batch_as_locally_with_the_same_worker_count():
+    """On the fast simulator the scenes are batched per worker (one SEM, one tie-noise stream per batch); the
+    local backend batches them the same way, so the same seed and worker count give the same batch, and a
+    local run continues exactly from a Ray run's state."""
+    from trainers.rollouts import RayRollouts
+
+    spec = EnvSpec(seed=12, shield="sem", intents=True, sim="fast")
+    torch.manual_seed(0)
+    weights = Actor(spec.obs_dim, spec.hidden).state_dict()
+    local = LocalRollouts(spec, 6, groups=2).collect(weights, 10)
+    remote = RayRollouts(spec, 6, n_workers=2)
+    try:
+        batch = remote.collect(weights, 10)
+        states = remote.get_state()
+        remote_next = remote.collect(weights, 4)
+    finally:
+        remote.close()
+        import ray
+
+        ray.shutdown()
+    assert len(states) == 2
+    for k, v in local.items():
+        if k == "episodes":
+            assert batch[k] == v
+        else:
+            np.testing.assert_array_equal(batch[k], v, err_msg=k)
+    resumed = LocalRollouts(spec, 6, groups=2)
+    resumed.set_state(states)
+    local_next = resumed.collect(weights, 4)
+    for k in ("obs", "actions", "executed", "rewards", "logp"):
+        np.testing.assert_array_equal(local_next[k], remote_next[k], err_msg=k)

@@ -479,19 +479,39 @@ def _worker_class(spec: EnvSpec):
 
 
 class LocalRollouts:
-    """All envs in this process."""
+    """All envs in this process. On the fast simulator the envs are split into ``groups`` contiguous batches,
+    each with its own shield, exactly as :class:`RayRollouts` splits them into workers: the SEM's tie noise is
+    drawn per batch, so the same seed and the same ``--ray-workers`` give the same batches locally and on Ray."""
 
-    def __init__(self, spec: EnvSpec, n_envs: int) -> None:
-        self.worker = _worker_class(spec)(spec, list(range(n_envs)))
+    def __init__(self, spec: EnvSpec, n_envs: int, groups: int = 1) -> None:
+        cls = _worker_class(spec)
+        if spec.sim == "fast":
+            parts = np.array_split(np.arange(n_envs), max(1, min(groups, n_envs)))
+            self.workers = [cls(spec, [int(k) for k in g]) for g in parts]
+        else:
+            self.workers = [cls(spec, list(range(n_envs)))]
+        self.fast = spec.sim == "fast"
+
+    @property
+    def worker(self):  # the single worker of a reference-env run
+        return self.workers[0]
 
     def collect(self, actor_state: dict, n_steps: int) -> dict:
-        return self.worker.collect({k: v.cpu() for k, v in actor_state.items()}, n_steps)
+        actor_state = {k: v.cpu() for k, v in actor_state.items()}
+        parts = [w.collect(actor_state, n_steps) for w in self.workers]
+        return parts[0] if len(parts) == 1 else concat_batches(parts)
 
     def get_state(self) -> list[bytes]:
-        return self.worker.get_state()
+        return [b for w in self.workers for b in w.get_state()]
 
     def set_state(self, states: list[bytes]) -> None:
-        self.worker.set_state(states)
+        if len(self.workers) == 1:
+            self.workers[0].set_state(states)
+            return
+        if len(states) != len(self.workers):  # fast sim: one state per batch
+            raise ValueError(f"state: {len(states)} states for {len(self.workers)} fast-sim batches")
+        for w, st in zip(self.workers, states):
+            w.set_state([st])
 
     def close(self) -> None:
         pass
@@ -545,7 +565,7 @@ def make_rollouts(spec: EnvSpec, n_envs: int, ray: bool = False, n_workers: int 
     """The rollout backend of a run (same interface: ``collect``, ``get_state``, ``set_state``, ``close``)."""
     if ray:
         return RayRollouts(spec, n_envs, n_workers, address)
-    return LocalRollouts(spec, n_envs)
+    return LocalRollouts(spec, n_envs, groups=n_workers)
 
 
 __all__ = ["BATCH_KEYS_T", "EnvSpec", "EnvWorker", "FastWorker", "LocalRollouts", "RayRollouts", "make_env",
