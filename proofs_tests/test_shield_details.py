@@ -249,3 +249,32 @@ def test_the_batched_sem_equals_the_sem_on_dense_and_random_scenes(batch, data):
         assert got.actions == want.actions
         assert got.certificates == want.certificates
         np.testing.assert_array_equal(got.trajectories.states, want.trajectories.states)
+
+
+@settings(max_examples=at_least(25), deadline=None)
+@given(st.lists(dense_scenes(max_cavs=3, max_hvs=4), min_size=1, max_size=3), st.data())
+def test_the_envs_batched_sem_path_equals_the_sem_on_near_touching_queues(batch, data):
+    """``correct_state`` (the fast env's path: no Scene objects, pairs pruned by a proved distance bound)
+    decides and certifies near-touching merge-end queues as the per-scene SEM does."""
+    from shieldpis.models import Simulator
+    from shieldpis.models.state import TrafficState
+    from shieldpis.shields.batch import correct_state
+
+    ordered = []
+    for scene in batch:  # correct_state expects the CAVs first, in id order
+        d = scene.to_dict()
+        d["vehicles"] = sorted(d["vehicles"], key=lambda v: (v["kind"] != "cav", v["id"]))
+        ordered.append(Scene.from_dict(d))
+    n_cavs = np.array([sc.n_cavs for sc in ordered])
+    codes = np.full((len(ordered), int(n_cavs.max())), 1, dtype=np.int64)
+    for k, sc in enumerate(ordered):
+        codes[k, : sc.n_cavs] = [data.draw(st.integers(0, 4)) for _ in range(sc.n_cavs)]
+    road = ordered[0].road
+    out = correct_state(make_shield("sem"), road, TrafficState.from_scenes(ordered), n_cavs, codes,
+                        Simulator(road, ordered[0].cav_target_speeds))
+    shield = make_shield("sem")
+    for k, sc in enumerate(ordered):
+        n = sc.n_cavs
+        want = shield.correct(sc, {f"cav{i}": int(codes[k, i]) for i in range(n)})
+        assert [want.actions[f"cav{i}"] for i in range(n)] == out.actions[k, :n].tolist()
+        assert [want.certificates[f"cav{i}"].certified for i in range(n)] == out.certified[k, :n].tolist()
