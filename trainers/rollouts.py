@@ -159,6 +159,26 @@ class Encoder:
         return out
 
 
+def _empty_batch(spec: EnvSpec, n_steps: int, n_envs: int) -> dict:
+    """Zeroed batch arrays of ``n_steps`` steps of ``n_envs`` envs with ``spec.n_slots`` CAV slots each."""
+    t, e, n = n_steps, n_envs, spec.n_slots
+    return {
+        "obs": np.zeros((t, e, n, spec.obs_dim), np.float32),
+        "share_obs": np.zeros((t, e, n, spec.share_dim), np.float32),
+        "avail": np.zeros((t, e, n, N_ACTIONS), np.float32),
+        "actions": np.zeros((t, e, n), np.int64),
+        "logp": np.zeros((t, e, n), np.float32),
+        "executed": np.zeros((t, e, n), np.int64),
+        "intervened": np.zeros((t, e, n), np.float32),
+        "uncertified": np.zeros((t, e, n), np.float32),
+        "rewards": np.zeros((t, e, n), np.float32),
+        "active": np.zeros((t, e, n), np.float32),
+        "terminated": np.zeros((t, e), np.float32),
+        "truncated": np.zeros((t, e), np.float32),
+        "trunc_share_obs": np.zeros((t, e, n, spec.share_dim), np.float32),
+    }
+
+
 class EnvSlot:
     """One env and everything random about it; pickled whole for checkpoints."""
 
@@ -205,22 +225,8 @@ class EnvWorker:
     def collect(self, actor_state: dict, n_steps: int) -> dict:
         s = self.spec
         self.actor.load_state_dict(actor_state)
-        e, n = len(self.slots), s.n_slots
-        b = {
-            "obs": np.zeros((n_steps, e, n, s.obs_dim), np.float32),
-            "share_obs": np.zeros((n_steps, e, n, s.share_dim), np.float32),
-            "avail": np.zeros((n_steps, e, n, N_ACTIONS), np.float32),
-            "actions": np.zeros((n_steps, e, n), np.int64),
-            "logp": np.zeros((n_steps, e, n), np.float32),
-            "executed": np.zeros((n_steps, e, n), np.int64),
-            "intervened": np.zeros((n_steps, e, n), np.float32),
-            "uncertified": np.zeros((n_steps, e, n), np.float32),
-            "rewards": np.zeros((n_steps, e, n), np.float32),
-            "active": np.zeros((n_steps, e, n), np.float32),
-            "terminated": np.zeros((n_steps, e), np.float32),
-            "truncated": np.zeros((n_steps, e), np.float32),
-            "trunc_share_obs": np.zeros((n_steps, e, n, s.share_dim), np.float32),
-        }
+        e = len(self.slots)
+        b = _empty_batch(s, n_steps, e)
         episodes = []
         for t in range(n_steps):
             for j, slot in enumerate(self.slots):
@@ -391,21 +397,7 @@ class FastWorker:
         self.actor.load_state_dict(actor_state)
         k, n = len(self.indices), s.n_slots
         c = self.env.max_cavs
-        b = {
-            "obs": np.zeros((n_steps, k, n, s.obs_dim), np.float32),
-            "share_obs": np.zeros((n_steps, k, n, s.share_dim), np.float32),
-            "avail": np.zeros((n_steps, k, n, N_ACTIONS), np.float32),
-            "actions": np.zeros((n_steps, k, n), np.int64),
-            "logp": np.zeros((n_steps, k, n), np.float32),
-            "executed": np.zeros((n_steps, k, n), np.int64),
-            "intervened": np.zeros((n_steps, k, n), np.float32),
-            "uncertified": np.zeros((n_steps, k, n), np.float32),
-            "rewards": np.zeros((n_steps, k, n), np.float32),
-            "active": np.zeros((n_steps, k, n), np.float32),
-            "terminated": np.zeros((n_steps, k), np.float32),
-            "truncated": np.zeros((n_steps, k), np.float32),
-            "trunc_share_obs": np.zeros((n_steps, k, n, s.share_dim), np.float32),
-        }
+        b = _empty_batch(s, n_steps, k)
         episodes = []
         for t in range(n_steps):
             cur = self.cur
