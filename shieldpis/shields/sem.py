@@ -174,6 +174,15 @@ class SEMShield:
         roll-outs. A hook for shields built on the SEM's procedure."""
         return safety_margins(scene, c, cands, states, targets)
 
+    def _candidates(self, scene: Scene, current: np.ndarray, c: int, cands: np.ndarray):
+        """The joint roll-outs of ``current`` with CAV ``c`` taking each of ``cands``, and their conflicts:
+        states, crashed, target lanes, conflict ``(K, C)`` and separations, one per candidate."""
+        sets = np.repeat(current[None], len(cands), axis=0)
+        sets[:, c] = cands
+        b_states, b_crashed, b_targets = self._rollouts(scene, sets)
+        b_conflict, b_seps = self._conflicts(scene, b_states, b_crashed)
+        return b_states, b_crashed, b_targets, b_conflict, b_seps
+
     def _correct(self, scene: Scene, proposed: np.ndarray):
         c_count = scene.n_cavs
         current = proposed.copy()
@@ -195,11 +204,8 @@ class SEMShield:
             if conflict[c]:
                 available = available_actions(scene) if available is None else available
                 cands = np.array([a for a in CANDIDATE_ORDER if available[c, a]], dtype=np.int64)
-                sets = np.repeat(current[None], len(cands), axis=0)
-                sets[:, c] = cands
-                b_states, b_crashed, b_targets = self._rollouts(scene, sets)
+                b_states, b_crashed, b_targets, b_conflict, b_seps = self._candidates(scene, current, c, cands)
                 n_rollouts += len(cands)
-                b_conflict, b_seps = self._conflicts(scene, b_states, b_crashed)
                 keep = [h for h in decided if not conflict[h]]
                 acceptable = ~b_conflict[:, c] & ~b_conflict[:, keep].any(axis=1)
                 margins = self._margins(scene, c, cands, b_states, b_targets, b_seps)
@@ -225,11 +231,8 @@ class SEMShield:
                 cands = np.array([a for a in CANDIDATE_ORDER if available[c, a] and a != current[c]], dtype=np.int64)
                 if not len(cands):
                     continue
-                sets = np.repeat(current[None], len(cands), axis=0)
-                sets[:, c] = cands
-                b_states, b_crashed, b_targets = self._rollouts(scene, sets)
+                b_states, b_crashed, b_targets, b_conflict, b_seps = self._candidates(scene, current, c, cands)
                 n_rollouts += len(cands)
-                b_conflict, b_seps = self._conflicts(scene, b_states, b_crashed)
                 acceptable = ~b_conflict[:, c] & ~b_conflict[:, ~conflict].any(axis=1)
                 if acceptable.any():
                     margins = self._margins(scene, c, cands, b_states, b_targets, b_seps)
