@@ -12,7 +12,7 @@ PYTEST_WORKERS ?= 2
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py shieldpis/models/_kernel.c
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet $(TORCH)
 	$(BIN)/python -m pip install --quiet -e ".[$(EXTRAS)]"
@@ -41,4 +41,4 @@ lint: $(STAMP)
 	$(BIN)/ruff check shieldpis trainers proofs_tests examples
 
 clean:
-	rm -rf $(VENV) .pytest_cache .hypothesis .ruff_cache *.egg-info mutants
+	rm -rf $(VENV) .pytest_cache .hypothesis .ruff_cache *.egg-info mutants build shieldpis/models/_kernel*.so

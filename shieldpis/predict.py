@@ -100,25 +100,11 @@ def joint_rollout_state(sim: Simulator, state: TrafficState, schedule: np.ndarra
     ``accelerations (E, H * frames, V)`` optional CAV overrides (NaN: none).
 
     Returns states ``(E, V, T + 1, 4)``, crashed, lane, target_lane ``(E, V, T + 1)`` and the final state."""
-    e, horizon, v = schedule.shape
-    t = horizon * frames_per_decision
-    states = np.empty((e, v, t + 1, 4))
-    crashed = np.empty((e, v, t + 1), dtype=bool)
-    lanes = np.empty((e, v, t + 1), dtype=np.int64)
-    targets = np.empty((e, v, t + 1), dtype=np.int64)
-
-    def record(k, st):
-        states[:, :, k, 0], states[:, :, k, 1], states[:, :, k, 2], states[:, :, k, 3] = (
-            st.x, st.y, st.heading, st.speed)
-        crashed[:, :, k], lanes[:, :, k], targets[:, :, k] = st.crashed, st.lane, st.target_lane
-
-    record(0, state)
-    for k in range(t):
-        decision = schedule[:, k // frames_per_decision] if k % frames_per_decision == 0 else None
-        override = accelerations[:, k] if accelerations is not None else None
-        state = sim.frame(state, decision, override)
-        record(k + 1, state)
-    return states, crashed, lanes, targets, state
+    horizon = schedule.shape[1]
+    state_after, recorded = sim.run(state, horizon * frames_per_decision, frames_per_decision, schedule,
+                                    accelerations, record=True)
+    states, crashed, lanes, targets = recorded
+    return states, crashed, lanes, targets, state_after
 
 
 def joint_rollout(scene: Scene, actions=None, horizon: int = DEFAULT_HORIZON, intent_model: str = "repeat",

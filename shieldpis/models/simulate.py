@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from shieldpis.models import collision, control, kinematics, mobil
+from shieldpis.models import _ckernel, collision, control, kinematics, mobil
 from shieldpis.models.idm import acceleration
 from shieldpis.models.neighbours import Objects, neighbours_of
 from shieldpis.models.state import ACC_MAX, Behaviour, TrafficState, obstacle_lanes
@@ -25,13 +25,21 @@ from shieldpis.road import Road
 
 
 class Simulator:
-    """Steps :class:`TrafficState` batches on one road. Holds what does not change between frames."""
+    """Steps :class:`TrafficState` batches on one road. Holds what does not change between frames.
 
-    def __init__(self, road: Road, cav_target_speeds=(10.0, 15.0, 20.0, 25.0, 30.0), dt: float = 1 / 15):
+    ``kernel``: ``"c"`` (the compiled frame, ``_kernel.c``), ``"numpy"`` (these modules), or ``"auto"`` /
+    None (the ``SHIELDPIS_KERNEL`` environment variable, else compiled where it was built). The two compute
+    the same formulas in the same order; see :mod:`shieldpis.models._ckernel`."""
+
+    def __init__(self, road: Road, cav_target_speeds=(10.0, 15.0, 20.0, 25.0, 30.0), dt: float = 1 / 15,
+                 kernel: str | None = None):
         self.road = road
         self.grid = np.asarray(cav_target_speeds, dtype=float)
         self.dt = float(dt)
         self.obstacle_lane = obstacle_lanes(road)
+        self.kernel = _ckernel.resolve(kernel)
+        self._tables = _ckernel.RoadTables(road, self.obstacle_lane, self.grid, self.dt) if self.kernel == "c" \
+            else None
         self._coords = None  # (x, y, s, r, active, on) of the positions the last frame ended with
         self._behaviour_of = None  # (style array, Behaviour)
         self._kinds_of = None  # (is_cav, active, CAV mask, HV mask)
@@ -51,11 +59,56 @@ class Simulator:
             self._behaviour_of = cached
         return cached[1]
 
+    def run(self, state: TrafficState, n_frames: int, frames_per_decision: int = 1,
+            schedule: np.ndarray | None = None, accelerations: np.ndarray | None = None, record: bool = False):
+        """``n_frames`` frames in one go: decisions ``schedule (E, H, V)`` (-1: none) at the frames ``k`` with
+        ``k % frames_per_decision == 0`` (row ``k // frames_per_decision``), CAV overrides ``accelerations (E,
+        n_frames, V)`` (NaN: none).
+
+        Returns ``(state, recorded)``; with ``record``, recorded is (states ``(E, V, n_frames + 1, 4)`` x, y,
+        heading, speed; crashed, lane, target_lane ``(E, V, n_frames + 1)``), sample 0 the input; else None."""
+        if self.kernel == "c":
+            fields, recorded = _ckernel.run(self._tables, state, n_frames, frames_per_decision, schedule,
+                                            accelerations, record)
+            st = object.__new__(type(state))
+            st.__dict__.update(fields)
+            return st, recorded
+        e, v = state.shape
+        recorded = None
+        if record:
+            t = n_frames + 1
+            recorded = (np.empty((e, v, t, 4)), np.empty((e, v, t), dtype=bool), np.empty((e, v, t), dtype=np.int64),
+                        np.empty((e, v, t), dtype=np.int64))
+        for k in range(n_frames + 1):
+            if k:
+                row = k - 1
+                decision = None
+                if schedule is not None and row % frames_per_decision == 0 and row // frames_per_decision < \
+                        schedule.shape[1]:
+                    decision = schedule[:, row // frames_per_decision]
+                override = accelerations[:, row] if accelerations is not None else None
+                state = self.frame(state, decision, override)
+            if record:
+                states, crashed, lanes, targets = recorded
+                states[:, :, k, 0], states[:, :, k, 1], states[:, :, k, 2], states[:, :, k, 3] = (
+                    state.x, state.y, state.heading, state.speed)
+                crashed[:, :, k], lanes[:, :, k], targets[:, :, k] = state.crashed, state.lane, state.target_lane
+        return state, recorded
+
     def frame(self, state: TrafficState, cav_actions: np.ndarray | None = None,
               acceleration_override: np.ndarray | None = None, behaviour: Behaviour | None = None) -> TrafficState:
         """The state after one frame. ``cav_actions`` (E, V): meta-action codes for the vehicles that decide
         at this frame (CAVs), -1 elsewhere; ``acceleration_override`` (E, V): a CAV acceleration [m/s2] that
-        replaces its speed controller this frame, NaN elsewhere."""
+        replaces its speed controller this frame, NaN elsewhere. ``behaviour``: parameters other than the
+        styles' (the numpy kernel then runs)."""
+        if self.kernel == "c" and behaviour is None:
+            schedule = None if cav_actions is None else np.asarray(cav_actions)[:, None, :]
+            acc = None if acceleration_override is None else np.asarray(acceleration_override, dtype=float)[:, None]
+            return self.run(state, 1, 1, schedule, acc)[0]
+        return self._frame_numpy(state, cav_actions, acceleration_override, behaviour)
+
+    def _frame_numpy(self, state: TrafficState, cav_actions=None, acceleration_override=None,
+                     behaviour: Behaviour | None = None) -> TrafficState:
         road = self.road
         cached = self._coords
         coords = on = None

@@ -1,0 +1,175 @@
+"""The compiled frame (``shieldpis/models/_kernel.c``) against the numpy models it transcribes.
+
+Both kernels run the same scenes, decisions and acceleration overrides and must agree bit for bit: the
+formulas and their order of operations are the same, and the kernel calls numpy's own arctan / arcsin / tan /
+power loops (``_ckernel.EXACT_MATH``). Where those cannot be used, the C library's functions round within
+about an ulp of numpy's, and the continuous outcomes are compared to 1e-9 instead (exactly touching boxes
+can then resolve differently, so the near-touching property needs the exact loops).
+"""
+
+import os
+import pickle
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from proofs_tests.conftest import at_least
+from shieldpis.models import Simulator, TrafficState, _ckernel
+from shieldpis.testing import any_scenes, dense_scenes, env_scenes
+
+pytestmark = pytest.mark.skipif(not _ckernel.available(), reason="the compiled kernel is not built")
+
+TOL = 0.0 if _ckernel.EXACT_MATH else 1e-9  # [m, rad, m/s]
+HORIZON, FRAMES = 8, 3
+
+
+def both(scene_or_state, road, grid, n_frames, schedule=None, accelerations=None):
+    out = []
+    for kernel in ("numpy", "c"):
+        sim = Simulator(road, grid, kernel=kernel)
+        state = scene_or_state if isinstance(scene_or_state, TrafficState) else TrafficState.from_scenes(scene_or_state)
+        out.append(sim.run(state, n_frames, FRAMES, schedule, accelerations, record=True))
+    return out
+
+
+def assert_agree(a, b):
+    (state_a, (xs_a, crashed_a, lane_a, target_a)), (state_b, (xs_b, crashed_b, lane_b, target_b)) = a, b
+    np.testing.assert_array_equal(crashed_a, crashed_b)
+    np.testing.assert_array_equal(lane_a, lane_b)
+    np.testing.assert_array_equal(target_a, target_b)
+    np.testing.assert_allclose(xs_a, xs_b, rtol=0, atol=TOL)
+    for name in ("timer", "target_speed"):
+        np.testing.assert_allclose(getattr(state_a, name), getattr(state_b, name), rtol=0, atol=TOL)
+    for name in ("impact_x", "impact_y"):
+        ia, ib = getattr(state_a, name), getattr(state_b, name)
+        np.testing.assert_array_equal(np.isnan(ia), np.isnan(ib))
+        np.testing.assert_allclose(np.nan_to_num(ia), np.nan_to_num(ib), rtol=0, atol=TOL)
+
+
+@st.composite
+def batches(draw, scene_strategy):
+    """1-3 scenes of one road with a random decision schedule and, sometimes, random CAV overrides."""
+    scenes = draw(st.lists(scene_strategy, min_size=1, max_size=3))
+    road = scenes[0].road
+    scenes = [sc for sc in scenes if sc.road == road]
+    state = TrafficState.from_scenes(scenes)
+    e, v = state.shape
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    schedule = np.where(state.is_cav & state.active, 0, -1)[:, None, :] + np.zeros((1, HORIZON, 1), dtype=np.int64)
+    schedule = np.where(schedule >= 0, rng.integers(0, 5, schedule.shape), -1)
+    accelerations = None
+    if draw(st.booleans()):
+        accelerations = rng.uniform(-6, 4, (e, HORIZON * FRAMES, v))
+        accelerations[rng.random(accelerations.shape) < 0.5] = np.nan
+    return scenes, road, scenes[0].cav_target_speeds, schedule, accelerations
+
+
+@settings(max_examples=at_least(200), deadline=None)
+@given(batches(any_scenes()))
+def test_kernel_equals_numpy_on_any_scenes(case):
+    scenes, road, grid, schedule, accelerations = case
+    assert_agree(*both(scenes, road, grid, HORIZON * FRAMES, schedule, accelerations))
+
+
+@pytest.mark.skipif(not _ckernel.EXACT_MATH, reason="numpy's float64 loops could not be used")
+@settings(max_examples=at_least(100), deadline=None)
+@given(batches(dense_scenes()))
+def test_kernel_equals_numpy_on_near_touching_queues(case):
+    """Dense traffic at the merge end, boxes touching or within rounding of touching: the collision rule's
+    projections and impacts must round as numpy's."""
+    scenes, road, grid, schedule, accelerations = case
+    assert_agree(*both(scenes, road, grid, HORIZON * FRAMES, schedule, accelerations))
+
+
+@settings(max_examples=at_least(40), deadline=None)
+@given(env_scenes(), st.integers(0, 2**32 - 1))
+def test_kernel_equals_numpy_mid_episode(scene, seed):
+    """Snapshots of running episodes (crashes, pending impacts, MOBIL timers, lane changes under way), over
+    100 frames."""
+    rng = np.random.default_rng(seed)
+    n = 99
+    schedule = np.full((1, n // FRAMES + 1, scene.n_vehicles), -1, dtype=np.int64)
+    schedule[0][:, scene.cav_indices] = rng.integers(0, 5, (n // FRAMES + 1, scene.n_cavs))
+    assert_agree(*both([scene], scene.road, scene.cav_target_speeds, n, schedule))
+
+
+def test_single_frames_equal_one_run():
+    """``frame`` called frame by frame (the fast simulator's way) and one ``run`` give the same states."""
+    from shieldpis.bench import _decision_scenes
+
+    scene = _decision_scenes(1, 3)[0][1]
+    sim = Simulator(scene.road, scene.cav_target_speeds, kernel="c")
+    state = TrafficState.from_scene(scene)
+    schedule = np.full((1, HORIZON, scene.n_vehicles), -1)
+    schedule[0][:, scene.cav_indices] = np.random.default_rng(0).integers(0, 5, (HORIZON, scene.n_cavs))
+    end, (xs, *_) = sim.run(state, HORIZON * FRAMES, FRAMES, schedule, record=True)
+    st_ = state
+    for k in range(HORIZON * FRAMES):
+        st_ = sim.frame(st_, schedule[:, k // FRAMES] if k % FRAMES == 0 else None)
+        np.testing.assert_array_equal(np.stack([st_.x, st_.y, st_.heading, st_.speed], -1)[0], xs[0, :, k + 1])
+    for name in ("x", "y", "heading", "speed", "lane", "target_lane", "crashed", "timer"):
+        np.testing.assert_array_equal(getattr(st_, name), getattr(end, name))
+
+
+def test_kernel_leaves_its_input_intact():
+    from shieldpis.bench import _decision_scenes
+
+    scene = _decision_scenes(1, 5)[0][1]
+    state = TrafficState.from_scenes([scene, scene])
+    before = state.copy()
+    Simulator(scene.road, scene.cav_target_speeds, kernel="c").run(state, 12)
+    for name in before.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(state, name), getattr(before, name))
+
+
+def test_kernel_choice_and_errors(monkeypatch):
+    from shieldpis import Road
+
+    road = Road.preset("paper-merge")
+    assert Simulator(road, kernel="numpy").kernel == "numpy"
+    assert Simulator(road, kernel="c").kernel == "c"
+    monkeypatch.setenv("SHIELDPIS_KERNEL", "numpy")
+    assert Simulator(road).kernel == "numpy"
+    monkeypatch.setenv("SHIELDPIS_KERNEL", "fortran")
+    with pytest.raises(ValueError, match="SHIELDPIS_KERNEL"):
+        Simulator(road)
+    with pytest.raises(ValueError, match="^kernel"):
+        Simulator(road, kernel="fortran")
+    monkeypatch.delenv("SHIELDPIS_KERNEL")
+    assert Simulator(road).kernel == "c"
+    # a build that is missing: auto falls back to numpy, an explicit request says why it cannot
+    monkeypatch.setattr(_ckernel, "_LIB", None)
+    monkeypatch.setattr(_ckernel, "_LOAD_ERROR", "no module named shieldpis.models._kernel")
+    assert Simulator(road).kernel == "numpy"
+    with pytest.raises(ValueError, match="not available.*no module"):
+        Simulator(road, kernel="c")
+
+
+def test_simulator_pickles_with_its_kernel():
+    from shieldpis import Road
+
+    sim = pickle.loads(pickle.dumps(Simulator(Road.preset("paper-merge"), kernel="c")))
+    assert sim.kernel == "c" and sim._tables.struct.n_lanes == sim.road.n_lanes
+
+
+def test_bad_lane_index_is_refused():
+    from shieldpis.bench import _decision_scenes
+
+    scene = _decision_scenes(1, 7)[0][1]
+    state = TrafficState.from_scene(scene)
+    bad = TrafficState(**{**state.__dict__, "lane": np.full(state.shape, 99)})
+    with pytest.raises(ValueError, match="state.lane"):
+        Simulator(scene.road, scene.cav_target_speeds, kernel="c").run(bad, 1)
+
+
+def test_numpy_loops_are_in_use_on_this_build():
+    """The loops are read off numpy's ufunc objects and checked at load; a failure there would silently cost
+    exactness, so it is asserted (on numpy 2.x, CPython, 64-bit)."""
+    assert _ckernel.EXACT_MATH
+
+
+def test_default_kernel_is_what_the_environment_says():
+    assert _ckernel.resolve(None) == ("numpy" if os.environ.get("SHIELDPIS_KERNEL") == "numpy" else "c")

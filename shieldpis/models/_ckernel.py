@@ -1,0 +1,241 @@
+"""The compiled simulation frame (``_kernel.c``), through ctypes: :func:`available` and :func:`run`.
+
+The kernel runs exactly the frames of :meth:`shieldpis.models.Simulator.frame` (the numpy models are the
+reference, and ``proofs_tests/test_kernel.py`` checks the two agree), many frames per call. Its arctan,
+arcsin, tan and power are numpy's own float64 loops (:data:`EXACT_MATH`), so that it rounds as numpy does
+wherever numpy uses its SIMD implementations; the loops are checked against numpy when the kernel loads. Which one a
+:class:`~shieldpis.models.Simulator` uses: its ``kernel`` argument, else the ``SHIELDPIS_KERNEL`` environment
+variable (``auto``, the default: compiled when it was built; ``c``: compiled or an error; ``numpy``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+
+import numpy as np
+
+from shieldpis.models.state import STYLE_THETA
+
+ABI_VERSION = 2
+KERNELS = ("auto", "c", "numpy")
+
+_F64, _I64, _U8 = np.float64, np.int64, np.uint8
+_P = ctypes.c_void_p
+_ROAD_FIELDS = (
+    [(name, ctypes.c_int64) for name in ("n_lanes", "n_candidates", "n_obstacles", "along_x", "n_grid")]
+    + [(name, _P) for name in ("sx", "sy", "dx", "dy", "nx", "ny", "length", "width", "heading", "amplitude",
+                                "pulsation", "phase", "slope_scale", "speed_limit", "forbidden", "sine",
+                                "command_left", "command_right", "side_left", "side_right", "next_candidates",
+                                "road_group", "obstacles", "obstacle_lane", "grid", "theta")]
+    + [("dt", ctypes.c_double)]
+)
+# TrafficState fields in the kernel's StateT order, with their dtypes; ``written`` ones are the kernel's output
+STATE_FIELDS = (("x", _F64), ("y", _F64), ("heading", _F64), ("speed", _F64), ("length", _F64), ("width", _F64),
+                ("lane", _I64), ("target_lane", _I64), ("target_speed", _F64), ("crashed", _U8), ("timer", _F64),
+                ("delta", _F64), ("impact_x", _F64), ("impact_y", _F64), ("is_cav", _U8), ("style", _I64),
+                ("active", _U8))
+WRITTEN = frozenset(("x", "y", "heading", "speed", "lane", "target_lane", "target_speed", "crashed", "timer",
+                     "impact_x", "impact_y"))
+
+
+class _Road(ctypes.Structure):
+    _fields_ = _ROAD_FIELDS
+
+
+class _State(ctypes.Structure):
+    _fields_ = [(name, _P) for name, _ in STATE_FIELDS]
+
+
+_LIB = None
+_LOAD_ERROR: str | None = None
+EXACT_MATH = False  # numpy's own arctan / arcsin / tan / power loops are in use (else the C library's)
+_NPY_DOUBLE = 12  # numpy's type number of float64
+_LOOP = ctypes.CFUNCTYPE(None, ctypes.POINTER(ctypes.c_char_p), ctypes.POINTER(ctypes.c_ssize_t),
+                         ctypes.POINTER(ctypes.c_ssize_t), ctypes.c_void_p)
+
+
+def _float64_loop(ufunc) -> tuple[int, int | None]:
+    """(function, data) of the float64 inner loop of a numpy ufunc, read off its ``PyUFuncObject`` (numpy's
+    public ``ufuncobject.h``: after the object header, ``int nin, nout, nargs, identity``, then ``functions``,
+    ``data``, ``int ntypes, reserved1``, ``name``, ``types``). The first all-float64 signature is the one
+    numpy's type resolution picks."""
+    base = id(ufunc)
+    head = ctypes.sizeof(ctypes.c_ssize_t) + ctypes.sizeof(ctypes.c_void_p)
+    word = ctypes.sizeof(ctypes.c_void_p)
+    nargs = ctypes.c_int.from_address(base + head + 8).value
+    functions = ctypes.c_void_p.from_address(base + head + 16).value
+    data = ctypes.c_void_p.from_address(base + head + 16 + word).value
+    ntypes = ctypes.c_int.from_address(base + head + 16 + 2 * word).value
+    name = ctypes.c_char_p.from_address(base + head + 24 + 2 * word).value
+    types = ctypes.c_void_p.from_address(base + head + 24 + 3 * word).value
+    if name != ufunc.__name__.encode() or nargs != ufunc.nargs or ntypes != ufunc.ntypes:
+        raise RuntimeError(f"numpy.{ufunc.__name__}: unexpected ufunc layout")
+    codes = (ctypes.c_char * (ntypes * nargs)).from_address(types).raw
+    for k in range(ntypes):
+        if all(c == _NPY_DOUBLE for c in codes[k * nargs:(k + 1) * nargs]):
+            loop = ctypes.c_void_p.from_address(functions + k * word).value
+            return loop, (ctypes.c_void_p.from_address(data + k * word).value if data else None)
+    raise RuntimeError(f"numpy.{ufunc.__name__}: no float64 loop")
+
+
+def _call_loop(loop: int, data, *inputs: np.ndarray) -> np.ndarray:
+    """Run a ufunc inner loop on contiguous float64 arrays, one element per call (as the kernel does)."""
+    fn = _LOOP(loop)
+    out = np.empty_like(inputs[0])
+    arrays = [*inputs, out]
+    n = ctypes.c_ssize_t(1)
+    steps = (ctypes.c_ssize_t * len(arrays))(*([8] * len(arrays)))
+    for i in range(out.size):
+        args = (ctypes.c_char_p * len(arrays))(*[a.ctypes.data + 8 * i for a in arrays])
+        fn(ctypes.cast(args, ctypes.POINTER(ctypes.c_char_p)), ctypes.byref(n), steps, data)
+    return out
+
+
+def _numpy_math() -> list:
+    """numpy's loops for the kernel, each checked to reproduce numpy on sample arguments."""
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.uniform(-1, 1, 200), rng.uniform(-20, 20, 200), [0.0, -0.0, 1.0, -1.0, 0.5]])
+    out = []
+    for ufunc, args in ((np.arctan, (x,)), (np.arcsin, (np.clip(x, -1, 1),)), (np.tan, (np.clip(x, -1.5, 1.5),)),
+                        (np.power, (np.abs(x), np.full(x.size, 4.0)))):
+        loop, data = _float64_loop(ufunc)
+        args = tuple(np.ascontiguousarray(a) for a in args)
+        if not np.array_equal(_call_loop(loop, data, *args), ufunc(*args), equal_nan=True):
+            raise RuntimeError(f"numpy.{ufunc.__name__}: its float64 loop does not reproduce it")
+        out += [loop, data]
+    return out
+
+
+def _load():
+    global _LIB, _LOAD_ERROR
+    if _LIB is not None or _LOAD_ERROR is not None:
+        return _LIB
+    try:
+        from shieldpis.models import _kernel
+
+        lib = ctypes.CDLL(_kernel.__file__)
+        lib.shieldpis_abi.restype = ctypes.c_int64
+        if lib.shieldpis_abi() != ABI_VERSION:
+            raise ImportError(f"compiled kernel is ABI {lib.shieldpis_abi()}, this shieldpis needs {ABI_VERSION}: "
+                              "rebuild it (pip install -e . or make install)")
+        lib.shieldpis_set_math.argtypes = [_P] * 8
+        global EXACT_MATH
+        try:  # numpy's own transcendental loops: the kernel then rounds exactly as the numpy models
+            lib.shieldpis_set_math(*_numpy_math())
+            EXACT_MATH = True
+        except (RuntimeError, ValueError, OSError):  # the C library's, within an ulp or so of numpy's
+            lib.shieldpis_set_math(*([None] * 8))
+        lib.shieldpis_run.restype = ctypes.c_int64
+        lib.shieldpis_run.argtypes = [ctypes.POINTER(_Road), ctypes.POINTER(_State)] + [ctypes.c_int64] * 4 + [
+            _P, ctypes.c_int64, _P, _P, _P, _P, _P]
+        _LIB = lib
+    except (ImportError, OSError, AttributeError) as exc:
+        _LOAD_ERROR = str(exc) or type(exc).__name__
+    return _LIB
+
+
+def available() -> bool:
+    """Whether the compiled kernel is built and loadable."""
+    return _load() is not None
+
+
+def resolve(kernel: str | None) -> str:
+    """``"c"`` or ``"numpy"`` for a Simulator's ``kernel`` argument (None: ``SHIELDPIS_KERNEL``, else auto)."""
+    choice = kernel if kernel is not None else os.environ.get("SHIELDPIS_KERNEL", "auto")
+    if choice not in KERNELS:
+        source = "kernel" if kernel is not None else "SHIELDPIS_KERNEL"
+        raise ValueError(f"{source}: must be one of {list(KERNELS)}, got {choice!r}")
+    if choice == "numpy":
+        return "numpy"
+    if available():
+        return "c"
+    if choice == "c":
+        raise ValueError(f"kernel: the compiled kernel is not available ({_LOAD_ERROR})")
+    return "numpy"
+
+
+def _ptr(arr: np.ndarray) -> int:
+    return arr.__array_interface__["data"][0]
+
+
+class RoadTables:
+    """The kernel's view of one road, obstacles, speed grid and time step (arrays kept alive here)."""
+
+    def __init__(self, road, obstacle_lane: np.ndarray, grid: np.ndarray, dt: float) -> None:
+        self._args = (road, obstacle_lane, grid, dt)
+        keep = {
+            "sx": road._sx, "sy": road._sy, "dx": road._dx, "dy": road._dy, "nx": road._nx, "ny": road._ny,
+            "length": road.length, "width": road.width, "heading": road.heading, "amplitude": road.amplitude,
+            "pulsation": road.pulsation, "phase": road.phase, "slope_scale": road._slope_scale,
+            "speed_limit": road.speed_limit, "obstacles": road.obstacle_boxes, "grid": grid, "theta": STYLE_THETA,
+        }
+        keep = {k: np.ascontiguousarray(v, dtype=_F64) for k, v in keep.items()}
+        keep.update({k: np.ascontiguousarray(v, dtype=_U8) for k, v in (("forbidden", road.forbidden),
+                                                                        ("sine", road._sine))})
+        keep.update({k: np.ascontiguousarray(getattr(road, k), dtype=_I64)
+                     for k in ("command_left", "command_right", "side_left", "side_right", "next_candidates",
+                               "road_group")})
+        keep["obstacle_lane"] = np.ascontiguousarray(obstacle_lane, dtype=_I64)
+        self._keep = keep
+        self.n_lanes = road.n_lanes
+        self.struct = _Road(n_lanes=road.n_lanes, n_candidates=road.next_candidates.shape[1],
+                            n_obstacles=len(road.obstacle_boxes), along_x=int(road._along_x), n_grid=len(grid),
+                            dt=float(dt), **{k: _ptr(v) for k, v in keep.items()})
+
+    def __reduce__(self):  # pointers do not pickle: rebuild from the road (Ray workers, checkpoints)
+        return RoadTables, self._args
+
+
+def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, schedule: np.ndarray | None = None,
+        accelerations: np.ndarray | None = None, record: bool = False):
+    """``n_frames`` frames of ``state`` (a TrafficState, left intact). ``schedule (E, H, V)``: meta-action codes
+    per decision (-1: none), decisions at frames ``k % frames_per_decision == 0``; ``accelerations (E,
+    n_frames, V)``: CAV overrides (NaN: none).
+
+    Returns ``(fields, recorded)``: the new state's fields as a dict, and with ``record`` the tuple (states
+    ``(E, V, n_frames + 1, 4)``, crashed, lane, target_lane ``(E, V, n_frames + 1)``), else None."""
+    lib = _load()
+    e, v = state.shape
+    arrays = {}
+    for name, dtype in STATE_FIELDS:
+        value = getattr(state, name)
+        if name in WRITTEN:  # a fresh copy: the kernel writes into it
+            arrays[name] = np.array(value, dtype=dtype, order="C", copy=True)
+        else:
+            arrays[name] = np.ascontiguousarray(value, dtype=dtype)
+    lanes = arrays["lane"], arrays["target_lane"]
+    if e * v and (min(a.min() for a in lanes) < 0 or max(a.max() for a in lanes) >= tables.n_lanes):
+        raise ValueError("state.lane: lane indices must lie in 0 .. n_lanes - 1")
+    st = _State(**{name: _ptr(a) for name, a in arrays.items()})
+    sched_ptr, horizon = None, 0
+    if schedule is not None:
+        schedule = np.ascontiguousarray(schedule, dtype=_I64)
+        if schedule.ndim != 3 or schedule.shape[0] != e or schedule.shape[2] != v:
+            raise ValueError(f"schedule: expected shape (E, H, V) = ({e}, H, {v}), got {schedule.shape}")
+        sched_ptr, horizon = _ptr(schedule), schedule.shape[1]
+    acc_ptr = None
+    if accelerations is not None:
+        accelerations = np.ascontiguousarray(accelerations, dtype=_F64)
+        if accelerations.shape != (e, n_frames, v):
+            raise ValueError(f"accelerations: expected shape ({e}, {n_frames}, {v}), got {accelerations.shape}")
+        acc_ptr = _ptr(accelerations)
+    recorded = None
+    rec = (None,) * 4
+    if record:
+        t = n_frames + 1
+        recorded = (np.empty((e, v, t, 4)), np.empty((e, v, t), dtype=_U8), np.empty((e, v, t), dtype=_I64),
+                    np.empty((e, v, t), dtype=_I64))
+        rec = tuple(_ptr(a) for a in recorded)
+    if lib.shieldpis_run(ctypes.byref(tables.struct), ctypes.byref(st), e, v, n_frames, frames_per_decision,
+                         sched_ptr, horizon, acc_ptr, *rec) != 0:
+        raise MemoryError("shieldpis kernel: out of memory")
+    out = {}
+    for name, _ in STATE_FIELDS:
+        a = arrays[name]
+        out[name] = a.view(bool) if a.dtype == _U8 and getattr(state, name).dtype == bool else a
+        if name not in WRITTEN:
+            out[name] = getattr(state, name)  # the very arrays it was given: caches keyed on them stay valid
+    if recorded is not None:
+        recorded = (recorded[0], recorded[1].view(bool), recorded[2], recorded[3])
+    return out, recorded

@@ -1,0 +1,761 @@
+/*
+ * The simulation frame of shieldpis.models.simulate.Simulator, compiled: highway-env 1.12.1's vehicle
+ * behaviour (MDPVehicle controllers, IDM / linear HVs with MOBIL, the kinematic bicycle, the collision rule)
+ * for a batch of scenes, frame after frame, in one call.
+ *
+ * This file follows the numpy models line by line (same formulas, same order of floating-point operations,
+ * same tie-breaking); the Python modules of shieldpis.models document each rule and are the reference. The two
+ * agree to the last bit: arctan, arcsin, tan and pow, which numpy computes with its own SIMD code on some CPUs
+ * (rounding differently from the C library), are numpy's own loops, handed over by shieldpis_set_math.
+ *
+ * It is loaded with ctypes (shieldpis/models/_ckernel.py); the Python module object is only there so that
+ * the build and the import system find it.
+ */
+#include <Python.h>
+
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#define ABI_VERSION 2
+#define NONE (-1)
+
+/* highway-env 1.12.1 constants (names as in shieldpis.models) */
+static const double COMFORT_ACC_MAX = 3.0;
+static const double DISTANCE_WANTED = 10.0;
+static const double ACC_MAX = 6.0;
+static const double LANE_CHANGE_DELAY = 1.0;
+static const double LANE_CHANGE_MAX_BRAKING_IMPOSED = 2.0;
+static const double POLITENESS = 0.0;
+static const double MIN_LANE_CHANGE_SPEED = 1.0;
+static const double VEHICLE_LENGTH = 5.0;
+static const double ON_LANE_MARGIN = 1.0;
+static const double NOT_ZERO_EPS = 1e-2;
+static const double MAX_SPEED = 40.0;
+static const double MIN_SPEED = -40.0;
+
+/* per style (0 IDM, 1 aggressive, 2 defensive) */
+static const int STYLE_IS_LINEAR[3] = {0, 1, 1};
+static const double STYLE_TIME_WANTED[3] = {1.5, 2.5, 2.5};
+static const double STYLE_MIN_ACC_GAIN[3] = {0.2, 1.0, 1.0};
+
+typedef struct {
+    int64_t n_lanes, n_candidates, n_obstacles, along_x, n_grid;
+    const double *sx, *sy, *dx, *dy, *nx, *ny, *length, *width, *heading, *amplitude, *pulsation, *phase,
+        *slope_scale, *speed_limit;
+    const uint8_t *forbidden, *sine;
+    const int64_t *command_left, *command_right, *side_left, *side_right, *next_candidates, *road_group;
+    const double *obstacles; /* (O, 5): x, y, heading, length, width */
+    const int64_t *obstacle_lane;
+    const double *grid;
+    const double *theta; /* (3 styles, 3) */
+    double dt;
+} RoadT;
+
+typedef struct { /* (E, V) arrays, C order */
+    double *x, *y, *heading, *speed;
+    const double *length, *width;
+    int64_t *lane, *target_lane;
+    double *target_speed;
+    uint8_t *crashed;
+    double *timer;
+    const double *delta;
+    double *impact_x, *impact_y;
+    const uint8_t *is_cav;
+    const int64_t *style;
+    const uint8_t *active;
+} StateT;
+
+/* ------------------------------------------------------------------ numpy's elementwise semantics */
+
+/* a numpy ufunc inner loop (PyUFuncGenericFunction) */
+typedef void (*loop_fn)(char **args, const intptr_t *dimensions, const intptr_t *steps, void *data);
+static loop_fn LOOP_ATAN, LOOP_ASIN, LOOP_TAN, LOOP_POW;
+static void *DATA_ATAN, *DATA_ASIN, *DATA_TAN, *DATA_POW;
+
+static inline double np_pow(double x, double y) {
+    if (!LOOP_POW) return pow(x, y);
+    double out;
+    char *args[3] = {(char *)&x, (char *)&y, (char *)&out};
+    const intptr_t n = 1, steps[3] = {sizeof(double), sizeof(double), sizeof(double)};
+    LOOP_POW(args, &n, steps, DATA_POW);
+    return out;
+}
+
+/* out[i] = f(in[i]) for n elements, in one call of numpy's loop (elementwise: the same values as n calls) */
+static inline void unary_n(loop_fn f, void *data, double (*fallback)(double), const double *in, double *out,
+                           intptr_t n) {
+    if (n <= 0) return;
+    if (!f) {
+        for (intptr_t i = 0; i < n; i++) out[i] = fallback(in[i]);
+        return;
+    }
+    char *args[2] = {(char *)in, (char *)out};
+    const intptr_t steps[2] = {sizeof(double), sizeof(double)};
+    f(args, &n, steps, data);
+}
+#define ATAN_N(in, out, n) unary_n(LOOP_ATAN, DATA_ATAN, atan, in, out, n)
+#define ASIN_N(in, out, n) unary_n(LOOP_ASIN, DATA_ASIN, asin, in, out, n)
+#define TAN_N(in, out, n) unary_n(LOOP_TAN, DATA_TAN, tan, in, out, n)
+
+/* numpy's float64 loops of arctan, arcsin, tan and power (NULL: the C library's functions) */
+void shieldpis_set_math(void *atan_loop, void *atan_data, void *asin_loop, void *asin_data, void *tan_loop,
+                        void *tan_data, void *pow_loop, void *pow_data) {
+    LOOP_ATAN = (loop_fn)atan_loop, DATA_ATAN = atan_data;
+    LOOP_ASIN = (loop_fn)asin_loop, DATA_ASIN = asin_data;
+    LOOP_TAN = (loop_fn)tan_loop, DATA_TAN = tan_data;
+    LOOP_POW = (loop_fn)pow_loop, DATA_POW = pow_data;
+}
+
+static inline double np_min(double a, double b) { return (isnan(a) || a < b) ? a : b; }
+static inline double np_max(double a, double b) { return (isnan(a) || a > b) ? a : b; }
+static inline double np_clip(double x, double lo, double hi) { return np_min(np_max(x, lo), hi); }
+
+static inline double not_zero(double x) {
+    if (fabs(x) > NOT_ZERO_EPS) return x;
+    return x >= 0 ? NOT_ZERO_EPS : -NOT_ZERO_EPS;
+}
+
+static inline double np_remainder(double a, double b) { /* numpy's float %, the sign of the divisor */
+    double mod = fmod(a, b);
+    if (b == 0) return mod;
+    if (mod != 0) {
+        if ((b < 0) != (mod < 0)) mod += b;
+    } else {
+        mod = copysign(0.0, b);
+    }
+    return mod;
+}
+
+static inline double wrap_to_pi(double a) { return np_remainder(a + M_PI, 2 * M_PI) - M_PI; }
+
+/* ------------------------------------------------------------------ lane geometry (shieldpis.road) */
+
+static inline void lane_sr(const RoadT *R, int64_t l, double x, double y, double *s, double *r) {
+    double ex = x - R->sx[l], ey = y - R->sy[l], ss, rr;
+    if (R->along_x) {
+        ss = ex;
+        rr = ey;
+    } else {
+        ss = ex * R->dx[l] + ey * R->dy[l];
+        rr = ex * R->nx[l] + ey * R->ny[l];
+    }
+    if (R->sine[l]) rr = rr - R->amplitude[l] * sin(R->pulsation[l] * ss + R->phase[l]);
+    *s = ss;
+    *r = rr;
+}
+
+/* RoadNetwork.next_lane without a route (Road.next_lane_many) */
+static int64_t next_lane(const RoadT *R, int64_t l, double x, double y) {
+    double s, r;
+    lane_sr(R, l, x, y, &s, &r);
+    double off = 0.0 + R->amplitude[l] * sin(R->pulsation[l] * s + R->phase[l]);
+    double px = R->sx[l] + s * R->dx[l] + off * R->nx[l];
+    double py = R->sy[l] + s * R->dy[l] + off * R->ny[l];
+    int64_t best = -1;
+    double best_d = INFINITY;
+    for (int64_t k = 0; k < R->n_candidates; k++) {
+        int64_t c = R->next_candidates[l * R->n_candidates + k];
+        if (c < 0) continue;
+        double cs, cr;
+        lane_sr(R, c, px, py, &cs, &cr);
+        double d = fabs(cr) + np_max(cs - R->length[c], 0.0) + np_max(-cs, 0.0);
+        if (best < 0) {
+            best = c;
+            best_d = d;
+        } else if (!isnan(best_d) && (isnan(d) || d < best_d)) {
+            best = c;
+            best_d = d;
+        }
+    }
+    return best >= 0 ? best : l;
+}
+
+/* ------------------------------------------------------------------ one scene's working arrays */
+
+typedef struct {
+    int64_t V, N, L;
+    double *x, *y, *heading, *speed, *length, *width, *target_speed; /* (N) */
+    int64_t *lane;
+    uint8_t *is_vehicle, *present;
+    double *s, *r; /* (N, L) */
+    uint8_t *on;
+    /* per vehicle */
+    int64_t *target, *target_before, *final;
+    double *steer, *acc, *t1, *t2, *t3;
+    uint8_t *linear, *mid;
+    double *time_wanted, *min_acc_gain;
+    const double **theta;
+} Work;
+
+#define S(w, n, l) ((w)->s[(n) * (w)->L + (l)])
+#define RR(w, n, l) ((w)->r[(n) * (w)->L + (l)])
+#define ON(w, n, l) ((w)->on[(n) * (w)->L + (l)])
+
+static void coordinates(const RoadT *R, Work *w, int64_t from, int64_t to) {
+    for (int64_t n = from; n < to; n++) {
+        for (int64_t l = 0; l < w->L; l++) {
+            double s, r;
+            lane_sr(R, l, w->x[n], w->y[n], &s, &r);
+            S(w, n, l) = s;
+            RR(w, n, l) = r;
+            ON(w, n, l) = (fabs(r) <= R->width[l] / 2 + ON_LANE_MARGIN) && (-VEHICLE_LENGTH <= s) &&
+                          (s < R->length[l] + VEHICLE_LENGTH) && w->present[n];
+        }
+    }
+}
+
+/* neighbours.neighbours_of: the leader (last on ties) and follower (first on ties) of ego on lane l */
+static void neighbours(const Work *w, int64_t ego, int64_t l, int64_t *front, int64_t *rear) {
+    double s_ego = S(w, ego, l), best_f = INFINITY, best_r = -INFINITY;
+    int64_t f = NONE, b = NONE;
+    for (int64_t n = 0; n < w->N; n++) {
+        if (n == ego || !ON(w, n, l)) continue;
+        double s = S(w, n, l);
+        if (s_ego <= s) {
+            if (s <= best_f) {
+                best_f = s;
+                f = n;
+            }
+        } else if (s < s_ego) {
+            if (s > best_r) {
+                best_r = s;
+                b = n;
+            }
+        }
+    }
+    *front = best_f < INFINITY ? f : NONE;
+    if (rear) *rear = best_r > -INFINITY ? b : NONE;
+}
+
+static inline double desired_gap(double v, double h, double vf, double hf, double time_wanted) {
+    double c = cos(h), s = sin(h);
+    double dv = ((v * c - vf * cos(hf)) * c + (v * s - vf * sin(hf)) * s);
+    return DISTANCE_WANTED + v * time_wanted + v * dv / (2 * sqrt(-COMFORT_ACC_MAX * -5.0));
+}
+
+/* idm.acceleration: the evaluator's model acceleration of ego behind front */
+static double acceleration(const RoadT *R, const Work *w, int64_t ego, int64_t front, int linear, double delta,
+                           double time_wanted, const double *theta) {
+    int has_ego = ego != NONE, has_front = front != NONE;
+    int64_t ei = has_ego ? ego : 0, fi = has_front ? front : 0;
+    int ego_is_vehicle = has_ego && w->is_vehicle[ei];
+    double v = w->speed[ei], v0 = w->target_speed[ei];
+    int64_t lane = w->lane[ei];
+    double d = S(w, fi, lane) - S(w, ei, lane);
+    double v_front = w->speed[fi];
+    if (!linear) {
+        double v0_idm = np_clip(ego_is_vehicle ? v0 : 0.0, 0, R->speed_limit[lane]);
+        double free = COMFORT_ACC_MAX * (1 - np_pow(np_max(v, 0) / fabs(not_zero(v0_idm)), delta));
+        double gap = desired_gap(v, w->heading[ei], v_front, w->heading[fi], time_wanted);
+        double q = gap / not_zero(d);
+        double interaction = COMFORT_ACC_MAX * (q * q);
+        double idm = has_front ? free - interaction : free;
+        return ego_is_vehicle ? idm : 0.0;
+    }
+    double vt = ego_is_vehicle ? v0 - v : 0.0;
+    double d_safe = DISTANCE_WANTED + np_max(v, 0) * time_wanted;
+    double dv = has_front ? np_min(v_front - v, 0) : 0.0;
+    double dp = has_front ? np_min(d - d_safe, 0) : 0.0;
+    double lin = theta[0] * vt + theta[1] * dv + theta[2] * dp;
+    return has_ego ? lin : 0.0;
+}
+
+/* mobil.mobil_targets for one eligible HV i */
+static int64_t mobil(const RoadT *R, const Work *w, int64_t i, int64_t chosen, double delta) {
+    int64_t own = w->lane[i];
+    double x = w->x[i], y = w->y[i], v = w->speed[i];
+    int64_t sides[2];
+    int consider[2];
+    for (int q = 0; q < 2; q++) {
+        int64_t cand = q == 0 ? R->side_left[own] : R->side_right[own];
+        int64_t safe = cand >= 0 ? cand : own;
+        double s, r;
+        lane_sr(R, safe, x, y, &s, &r);
+        int reachable = (fabs(r) <= 2 * R->width[safe]) && (0 <= s) && (s < R->length[safe] + VEHICLE_LENGTH) &&
+                        !R->forbidden[safe];
+        sides[q] = safe;
+        consider[q] = (cand >= 0) && reachable && (fabs(v) >= MIN_LANE_CHANGE_SPEED);
+    }
+    if (!consider[0] && !consider[1]) return chosen;
+    int linear = w->linear[i];
+    double tw = w->time_wanted[i];
+    const double *th = w->theta[i];
+    int64_t p_old, f_old;
+    neighbours(w, i, own, &p_old, &f_old);
+    double self_a = acceleration(R, w, i, p_old, linear, delta, tw, th);
+    double old_following_a = acceleration(R, w, f_old, i, linear, delta, tw, th);
+    double old_following_pred_a = acceleration(R, w, f_old, p_old, linear, delta, tw, th);
+    for (int q = 0; q < 2; q++) {
+        if (!consider[q]) continue;
+        int64_t p_new, f_new;
+        neighbours(w, i, sides[q], &p_new, &f_new);
+        double new_following_a = acceleration(R, w, f_new, p_new, linear, delta, tw, th);
+        double new_following_pred_a = acceleration(R, w, f_new, i, linear, delta, tw, th);
+        double self_pred_a = acceleration(R, w, i, p_new, linear, delta, tw, th);
+        int unsafe = new_following_pred_a < -LANE_CHANGE_MAX_BRAKING_IMPOSED;
+        double jerk = self_pred_a - self_a +
+                      POLITENESS * (new_following_pred_a - new_following_a + old_following_pred_a - old_following_a);
+        if (!unsafe && !(jerk < w->min_acc_gain[i])) chosen = sides[q];
+    }
+    return chosen;
+}
+
+/* ------------------------------------------------------------------ controllers */
+
+static const double KP_A = 1 / 0.6;
+static const double KP_HEADING = 1 / 0.2;
+static const double KP_LATERAL = 1 / 0.6;
+static const double TAU_PURSUIT = 0.5 * 0.2;
+
+static inline double linear_steering_law(double r, double future_heading, double heading, double v, double length) {
+    const double k_heading = 1 / 0.2, k_lateral = 1 / 0.2 * KP_LATERAL;
+    double f_heading = wrap_to_pi(future_heading - heading) * length / v;
+    double f_lateral = -r * length / (v * v);
+    return k_heading * f_heading + k_lateral * f_lateral;
+}
+
+/* ------------------------------------------------------------------ collisions */
+
+static void polygon(double x, double y, double heading, double length, double width, double out[4][2]) {
+    double c = cos(heading), s = sin(heading), hl = length / 2, hw = width / 2;
+    const double lx[4] = {-hl, -hl, hl, hl}, ly[4] = {-hw, hw, hw, -hw};
+    for (int k = 0; k < 4; k++) { /* numpy's (rotation @ local): the second product fused into the first */
+        out[k][0] = fma(-s, ly[k], c * lx[k]) + x;
+        out[k][1] = fma(c, ly[k], s * lx[k]) + y;
+    }
+}
+
+static void normals_of(double p[4][2], double out[4][2]) {
+    for (int k = 0; k < 4; k++) {
+        int j = (k + 1) % 4;
+        double nx = -p[j][1] + p[k][1], ny = p[j][0] - p[k][0];
+        double norm = sqrt(nx * nx + ny * ny);
+        out[k][0] = nx / norm;
+        out[k][1] = ny / norm;
+    }
+}
+
+static inline double interval_distance(double min_a, double max_a, double min_b, double max_b) {
+    return min_a < min_b ? min_b - max_a : min_a - max_b;
+}
+
+static inline void project(const double n[2], double p[4][2], double *lo, double *hi) {
+    double mn = 0, mx = 0;
+    for (int c = 0; c < 4; c++) {
+        double v = n[0] * p[c][0] + n[1] * p[c][1];
+        if (c == 0) {
+            mn = mx = v;
+        } else {
+            mn = np_min(mn, v);
+            mx = np_max(mx, v);
+        }
+    }
+    *lo = mn;
+    *hi = mx;
+}
+
+/* collision.sat_with_lookahead for one pair */
+static void sat_pair(double pa[4][2], double pb[4][2], const double da[2], const double db[2], int *intersecting,
+                     int *will, double translation[2]) {
+    double normals[8][2], na[4][2], nb[4][2];
+    normals_of(pa, na);
+    normals_of(pb, nb);
+    memcpy(normals, na, sizeof na);
+    memcpy(normals + 4, nb, sizeof nb);
+    double rel0 = da[0] - db[0], rel1 = da[1] - db[1];
+    int inter = 1, wi = 1;
+    double distance[8];
+    for (int k = 0; k < 8; k++) {
+        double min_a, max_a, min_b, max_b;
+        project(normals[k], pa, &min_a, &max_a);
+        project(normals[k], pb, &min_b, &max_b);
+        if (interval_distance(min_a, max_a, min_b, max_b) > 0) inter = 0;
+        double vp = normals[k][0] * rel0 + normals[k][1] * rel1;
+        if (vp < 0) min_a = min_a + vp;
+        else max_a = max_a + vp;
+        distance[k] = interval_distance(min_a, max_a, min_b, max_b);
+        if (distance[k] > 0) wi = 0;
+    }
+    int best = 0;
+    double best_d = fabs(distance[0]);
+    for (int k = 1; k < 8 && !isnan(best_d); k++) {
+        double d = fabs(distance[k]);
+        if (isnan(d) || d < best_d) {
+            best = k;
+            best_d = d;
+        }
+    }
+    double ca[2], cb[2];
+    for (int d = 0; d < 2; d++) {
+        ca[d] = (((pa[0][d] + pa[1][d]) + pa[2][d]) + pa[3][d]) / 4;
+        cb[d] = (((pb[0][d] + pb[1][d]) + pb[2][d]) + pb[3][d]) / 4;
+    }
+    double sign = ((ca[0] - cb[0]) * normals[best][0] + (ca[1] - cb[1]) * normals[best][1]) > 0 ? 1.0 : -1.0;
+    *intersecting = inter;
+    *will = wi;
+    translation[0] = wi ? best_d * (sign * normals[best][0]) : 0.0;
+    translation[1] = wi ? best_d * (sign * normals[best][1]) : 0.0;
+}
+
+/* collision.handle_collisions: crashes (OR-ed into crashed) and the impacts of the next step */
+static void handle_collisions(const Work *w, double dt, uint8_t *crashed, double *impact_x, double *impact_y) {
+    int64_t V = w->V;
+    for (int64_t i = 0; i < V; i++) impact_x[i] = impact_y[i] = NAN;
+    for (int64_t a = 0; a < V; a++) {
+        if (!w->present[a]) continue;
+        double diag_a = sqrt(w->length[a] * w->length[a] + w->width[a] * w->width[a]);
+        for (int64_t b = a + 1; b < w->N; b++) { /* vehicles after a, then the obstacles: highway-env's order */
+            if (!w->present[b]) continue;
+            double diag_b = sqrt(w->length[b] * w->length[b] + w->width[b] * w->width[b]);
+            double dx = w->x[b] - w->x[a], dy = w->y[b] - w->y[a];
+            double reach = (diag_a + diag_b) / 2 + w->speed[a] * dt;
+            if (!(fabs(dx) <= reach && fabs(dy) <= reach && hypot(dx, dy) <= reach)) continue;
+            double pa[4][2], pb[4][2], da[2], db[2], t[2];
+            polygon(w->x[a], w->y[a], w->heading[a], w->length[a], w->width[a], pa);
+            polygon(w->x[b], w->y[b], w->heading[b], w->length[b], w->width[b], pb);
+            da[0] = w->speed[a] * cos(w->heading[a]) * dt;
+            da[1] = w->speed[a] * sin(w->heading[a]) * dt;
+            db[0] = w->speed[b] * cos(w->heading[b]) * dt;
+            db[1] = w->speed[b] * sin(w->heading[b]) * dt;
+            int inter, will;
+            sat_pair(pa, pb, da, db, &inter, &will, t);
+            int b_vehicle = b < V;
+            if (inter) {
+                crashed[a] = 1;
+                if (b_vehicle) crashed[b] = 1;
+            }
+            if (will) {
+                double share = b_vehicle ? 0.5 : 1.0;
+                impact_x[a] = t[0] * share;
+                impact_y[a] = t[1] * share;
+                if (b_vehicle) {
+                    impact_x[b] = t[0] * -0.5;
+                    impact_y[b] = t[1] * -0.5;
+                }
+            }
+        }
+    }
+}
+
+/* ------------------------------------------------------------------ the frame */
+
+static void frame(const RoadT *R, Work *w, StateT *st, int64_t row, const int64_t *actions, const double *override,
+                  int first_frame) {
+    int64_t V = w->V, L = w->L;
+    double *x = st->x + row, *y = st->y + row, *heading = st->heading + row, *speed = st->speed + row;
+    const double *length = st->length + row, *delta = st->delta + row;
+    int64_t *lane = st->lane + row, *tl = st->target_lane + row;
+    double *ts = st->target_speed + row, *timer = st->timer + row, *ix = st->impact_x + row, *iy = st->impact_y + row;
+    uint8_t *crashed = st->crashed + row;
+    const uint8_t *is_cav = st->is_cav + row, *active = st->active + row;
+
+    for (int64_t i = 0; i < V; i++) { /* the vehicles' columns of the objects (positions from the state) */
+        w->x[i] = x[i];
+        w->y[i] = y[i];
+        w->heading[i] = heading[i];
+        w->speed[i] = speed[i];
+        w->lane[i] = lane[i];
+        w->target_speed[i] = ts[i];
+    }
+    if (first_frame) coordinates(R, w, 0, V); /* later frames: the coordinates the last step ended with */
+
+    /* 1. decisions */
+    if (actions) {
+        for (int64_t i = 0; i < V; i++) {
+            int64_t a = actions[i];
+            if (!(is_cav[i] && active[i]) || a < 0) continue;
+            if (S(w, i, tl[i]) > R->length[tl[i]] - VEHICLE_LENGTH / 2) tl[i] = next_lane(R, tl[i], x[i], y[i]);
+            if (a == 3 || a == 4) { /* FASTER / SLOWER */
+                int64_t n = R->n_grid;
+                double u = (speed[i] - R->grid[0]) / (R->grid[n - 1] - R->grid[0]);
+                int64_t index = (int64_t)np_clip(nearbyint(u * (double)(n - 1)), 0, (double)(n - 1));
+                int64_t next = a == 3 ? index + 1 : index - 1;
+                next = next < 0 ? 0 : (next > n - 1 ? n - 1 : next);
+                ts[i] = R->grid[next];
+                w->target_speed[i] = ts[i];
+            } else if (a == 0 || a == 2) { /* LANE_LEFT / LANE_RIGHT */
+                int64_t c = a == 0 ? R->command_left[tl[i]] : R->command_right[tl[i]];
+                double s = S(w, i, c), r = RR(w, i, c);
+                if ((fabs(r) <= 2 * R->width[c]) && (0 <= s) && (s < R->length[c] + VEHICLE_LENGTH) && !R->forbidden[c])
+                    tl[i] = c;
+            }
+        }
+    }
+
+    /* 2. act */
+    for (int64_t i = 0; i < V; i++) {
+        int hv = !is_cav[i] && active[i];
+        int acts = (is_cav[i] && active[i]) || (hv && !crashed[i]);
+        w->target_before[i] = tl[i];
+        int64_t t = tl[i];
+        if (acts && S(w, i, t) > R->length[t] - VEHICLE_LENGTH / 2) t = next_lane(R, t, x[i], y[i]);
+        w->target[i] = t;
+        w->mid[i] = hv && !crashed[i] && lane[i] != t;
+    }
+    for (int64_t i = 0; i < V; i++) { /* MOBIL for the HVs whose timer is due and that are not mid change */
+        int live_hv = !is_cav[i] && active[i] && !crashed[i];
+        if (!live_hv || w->mid[i] || !(LANE_CHANGE_DELAY < timer[i])) continue;
+        timer[i] = 0.0;
+        w->target[i] = mobil(R, w, i, w->target[i], delta[i]);
+    }
+    memcpy(w->final, w->target, V * sizeof(int64_t));
+    for (int64_t i = 0; i < V; i++) { /* the abort rule, in road order */
+        if (!w->mid[i]) continue;
+        if (R->road_group[lane[i]] != R->road_group[w->target[i]]) continue;
+        int64_t tgt = w->final[i], own = lane[i];
+        double s_i = S(w, i, own);
+        int abort = 0;
+        for (int64_t j = 0; j < V && !abort; j++) {
+            if (j == i || !w->present[j]) continue;
+            int64_t seen = j < i ? w->final[j] : w->target_before[j];
+            if (seen != tgt || lane[j] == tgt) continue;
+            double d = S(w, j, own) - s_i;
+            double gap = desired_gap(w->speed[i], w->heading[i], w->speed[j], w->heading[j], w->time_wanted[i]);
+            if (0 < d && d < gap) abort = 1;
+        }
+        if (abort) w->final[i] = own;
+    }
+    for (int64_t i = 0; i < V; i++) {
+        int hv = !is_cav[i] && active[i];
+        int acts = (is_cav[i] && active[i]) || (hv && !crashed[i]);
+        if (acts) tl[i] = w->final[i];
+    }
+
+    /* steering (both laws, the transcendental steps over all vehicles at once), then acceleration */
+    double *arg = w->t1, *val = w->t2, *future = w->t3;
+    for (int64_t i = 0; i < V; i++) { /* look-ahead heading on the target lane */
+        int64_t t = tl[i];
+        arg[i] = R->sine[t] ? R->slope_scale[t] * cos(R->pulsation[t] * (S(w, i, t) + speed[i] * TAU_PURSUIT) +
+                                                       R->phase[t])
+                            : 0.0;
+    }
+    ATAN_N(arg, val, V);
+    for (int64_t i = 0; i < V; i++) {
+        int64_t t = tl[i];
+        future[i] = R->sine[t] ? R->heading[t] + val[i] : R->heading[t];
+        double lateral_speed_command = -KP_LATERAL * RR(w, i, t);
+        arg[i] = np_clip(lateral_speed_command / not_zero(speed[i]), -1, 1);
+    }
+    ASIN_N(arg, val, V); /* heading command */
+    for (int64_t i = 0; i < V; i++) {
+        double v = not_zero(speed[i]);
+        double heading_ref = future[i] + np_clip(val[i], -M_PI / 4, M_PI / 4);
+        double heading_rate_command = KP_HEADING * wrap_to_pi(heading_ref - heading[i]);
+        arg[i] = np_clip(length[i] / 2 / v * heading_rate_command, -1, 1);
+    }
+    ASIN_N(arg, val, V); /* slip angle */
+    TAN_N(val, arg, V);
+    for (int64_t i = 0; i < V; i++) arg[i] = 2 * arg[i];
+    ATAN_N(arg, val, V);
+    for (int64_t i = 0; i < V; i++) {
+        int hv = !is_cav[i] && active[i];
+        int64_t t = tl[i];
+        double steer = np_clip(val[i], -M_PI / 3, M_PI / 3);
+        if (w->linear[i] && hv)
+            steer = linear_steering_law(RR(w, i, t), future[i], heading[i], not_zero(speed[i]), length[i]);
+        if (hv) steer = np_clip(steer, -M_PI / 3, M_PI / 3);
+        w->steer[i] = steer;
+        double acc = KP_A * (ts[i] - speed[i]);
+        if (is_cav[i] && active[i] && override && !isnan(override[i])) acc = override[i];
+        if (hv) {
+            int64_t own = lane[i], front;
+            int linear = w->linear[i];
+            neighbours(w, i, own, &front, NULL);
+            double hv_acc = acceleration(R, w, i, front, linear, delta[i], w->time_wanted[i], w->theta[i]);
+            if (own != t) {
+                neighbours(w, i, t, &front, NULL);
+                double target_acc = acceleration(R, w, i, front, linear, delta[i], w->time_wanted[i], w->theta[i]);
+                hv_acc = np_min(hv_acc, target_acc);
+            }
+            acc = np_clip(hv_acc, -ACC_MAX, ACC_MAX);
+        }
+        w->acc[i] = acc;
+    }
+
+    /* 3. step */
+    double dt = R->dt;
+    for (int64_t i = 0; i < V; i++) { /* clip_actions */
+        double v = speed[i];
+        if (crashed[i]) {
+            w->steer[i] = 0.0;
+            w->acc[i] = -1.0 * v;
+        }
+        if (v > MAX_SPEED) w->acc[i] = np_min(w->acc[i], 1.0 * (MAX_SPEED - v));
+        else if (v < MIN_SPEED) w->acc[i] = np_max(w->acc[i], 1.0 * (MIN_SPEED - v));
+    }
+    TAN_N(w->steer, arg, V);
+    for (int64_t i = 0; i < V; i++) arg[i] = 1.0 / 2 * arg[i];
+    ATAN_N(arg, val, V); /* slip angle at the centre of gravity */
+    for (int64_t i = 0; i < V; i++) {
+        if (!is_cav[i] && active[i]) timer[i] = timer[i] + dt;
+        double acc = w->acc[i], v = speed[i], beta = val[i];
+        double nx = x[i] + v * cos(heading[i] + beta) * dt;
+        double ny = y[i] + v * sin(heading[i] + beta) * dt;
+        if (!isnan(ix[i])) {
+            nx = nx + ix[i];
+            ny = ny + iy[i];
+            if (active[i]) crashed[i] = 1;
+        }
+        heading[i] = heading[i] + v * sin(beta) / (length[i] / 2) * dt;
+        speed[i] = v + acc * dt;
+        x[i] = nx;
+        y[i] = ny;
+        w->x[i] = x[i];
+        w->y[i] = y[i];
+        w->heading[i] = heading[i];
+        w->speed[i] = speed[i];
+    }
+    coordinates(R, w, 0, V);
+    /* on_state_update: the closest lane, heading included; the lane heading first (sine lanes: one batch
+       per lane); the distances accumulate in w->s's spare use below, lane by lane */
+    for (int64_t i = 0; i < V; i++) w->t3[i] = INFINITY;
+    for (int64_t l = 0; l < L; l++) {
+        double *lane_h = val;
+        if (R->sine[l]) {
+            for (int64_t i = 0; i < V; i++) arg[i] = R->slope_scale[l] * cos(R->pulsation[l] * S(w, i, l) + R->phase[l]);
+            ATAN_N(arg, lane_h, V);
+            for (int64_t i = 0; i < V; i++) lane_h[i] = R->heading[l] + lane_h[i];
+        } else {
+            for (int64_t i = 0; i < V; i++) lane_h[i] = R->heading[l];
+        }
+        for (int64_t i = 0; i < V; i++) {
+            if (!active[i]) continue;
+            double s = S(w, i, l);
+            double d = fabs(RR(w, i, l)) + np_max(s - R->length[l], 0.0) + np_max(-s, 0.0) +
+                       fabs(wrap_to_pi(heading[i] - lane_h[i]));
+            double best_d = w->t3[i];
+            /* first minimum; a NaN distance wins and stays (numpy's argmin) */
+            if (l == 0 || (!isnan(best_d) && (isnan(d) || d < best_d))) {
+                w->t3[i] = d;
+                lane[i] = l;
+                w->lane[i] = l;
+            }
+        }
+    }
+    handle_collisions(w, dt, crashed, ix, iy);
+}
+
+/* ------------------------------------------------------------------ the entry point */
+
+int64_t shieldpis_abi(void) { return ABI_VERSION; }
+
+/*
+ * Run n_frames frames of E scenes of V vehicles, in place on st.
+ * schedule (E, H, V): meta-action codes of the decisions (frames k with k % frames_per_decision == 0 take row
+ * k / frames_per_decision; -1 = no action), or NULL. accelerations (E, n_frames, V): CAV overrides (NaN: none),
+ * or NULL. rec_* (E, V, n_frames + 1 [, 4]): the states of every sample, sample 0 the input, or NULL.
+ * Returns 0, or -1 when out of memory.
+ */
+int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t n_frames, int64_t frames_per_decision,
+                      const int64_t *schedule, int64_t H, const double *accelerations, double *rec_states,
+                      uint8_t *rec_crashed, int64_t *rec_lane, int64_t *rec_target) {
+    int64_t O = R->n_obstacles, N = V + O, L = R->n_lanes, T = n_frames + 1;
+    Work w;
+    w.V = V;
+    w.N = N;
+    w.L = L;
+    size_t nd = 7 * N + 2 * N * L + 8 * V, ni = N + 3 * V, nb = 2 * N + N * L + 2 * V;
+    double *dbuf = malloc(nd * sizeof(double));
+    int64_t *ibuf = malloc(ni * sizeof(int64_t));
+    uint8_t *bbuf = malloc(nb);
+    const double **tbuf = malloc((V ? V : 1) * sizeof(double *));
+    if (!dbuf || !ibuf || !bbuf || !tbuf) {
+        free(dbuf), free(ibuf), free(bbuf), free(tbuf);
+        return -1;
+    }
+    double *dp = dbuf;
+    w.x = dp, dp += N;
+    w.y = dp, dp += N;
+    w.heading = dp, dp += N;
+    w.speed = dp, dp += N;
+    w.length = dp, dp += N;
+    w.width = dp, dp += N;
+    w.target_speed = dp, dp += N;
+    w.s = dp, dp += N * L;
+    w.r = dp, dp += N * L;
+    w.steer = dp, dp += V;
+    w.acc = dp, dp += V;
+    w.t1 = dp, dp += V;
+    w.t2 = dp, dp += V;
+    w.t3 = dp, dp += V;
+    w.time_wanted = dp, dp += V;
+    w.min_acc_gain = dp, dp += V;
+    w.lane = ibuf;
+    w.target = ibuf + N;
+    w.target_before = ibuf + N + V;
+    w.final = ibuf + N + 2 * V;
+    w.is_vehicle = bbuf;
+    w.present = bbuf + N;
+    w.on = bbuf + 2 * N;
+    w.linear = bbuf + 2 * N + N * L;
+    w.mid = w.linear + V;
+    w.theta = tbuf;
+
+    for (int64_t e = 0; e < E; e++) {
+        int64_t row = e * V;
+        for (int64_t i = 0; i < V; i++) {
+            int64_t style = st->style[row + i] < 0 ? 0 : st->style[row + i];
+            if (style > 2) style = 0;
+            w.linear[i] = (uint8_t)STYLE_IS_LINEAR[style];
+            w.time_wanted[i] = STYLE_TIME_WANTED[style];
+            w.min_acc_gain[i] = STYLE_MIN_ACC_GAIN[style];
+            w.theta[i] = R->theta + 3 * style;
+            w.length[i] = st->length[row + i];
+            w.width[i] = st->width[row + i];
+            w.is_vehicle[i] = 1;
+            w.present[i] = st->active[row + i];
+        }
+        for (int64_t o = 0; o < O; o++) {
+            const double *box = R->obstacles + 5 * o;
+            int64_t n = V + o;
+            w.x[n] = box[0];
+            w.y[n] = box[1];
+            w.heading[n] = box[2];
+            w.speed[n] = 0.0;
+            w.length[n] = box[3];
+            w.width[n] = box[4];
+            w.lane[n] = R->obstacle_lane[o];
+            w.target_speed[n] = NAN;
+            w.is_vehicle[n] = 0;
+            w.present[n] = 1;
+        }
+        coordinates(R, &w, V, N);
+
+#define RECORD(k)                                                                 \
+    if (rec_states) {                                                             \
+        for (int64_t i = 0; i < V; i++) {                                         \
+            double *p = rec_states + (((row + i) * T) + (k)) * 4;                 \
+            p[0] = st->x[row + i];                                                \
+            p[1] = st->y[row + i];                                                \
+            p[2] = st->heading[row + i];                                          \
+            p[3] = st->speed[row + i];                                            \
+            rec_crashed[(row + i) * T + (k)] = st->crashed[row + i];              \
+            rec_lane[(row + i) * T + (k)] = st->lane[row + i];                    \
+            rec_target[(row + i) * T + (k)] = st->target_lane[row + i];           \
+        }                                                                         \
+    }
+
+        RECORD(0)
+        for (int64_t k = 0; k < n_frames; k++) {
+            const int64_t *actions = NULL;
+            if (schedule && k % frames_per_decision == 0 && k / frames_per_decision < H)
+                actions = schedule + (e * H + k / frames_per_decision) * V;
+            const double *override = accelerations ? accelerations + (e * n_frames + k) * V : NULL;
+            frame(R, &w, st, row, actions, override, k == 0);
+            RECORD(k + 1)
+        }
+#undef RECORD
+    }
+    free(dbuf);
+    free(ibuf);
+    free(bbuf);
+    free(tbuf);
+    return 0;
+}
+
+static struct PyModuleDef kernel_module = {PyModuleDef_HEAD_INIT, "_kernel",
+                                           "The compiled simulation frame (used through ctypes).", -1, NULL};
+
+PyMODINIT_FUNC PyInit__kernel(void) { return PyModule_Create(&kernel_module); }
