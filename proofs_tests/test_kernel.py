@@ -35,11 +35,12 @@ def both(scene_or_state, road, grid, n_frames, schedule=None, accelerations=None
 
 
 def assert_agree(a, b):
-    (state_a, (xs_a, crashed_a, lane_a, target_a)), (state_b, (xs_b, crashed_b, lane_b, target_b)) = a, b
+    (state_a, (xs_a, crashed_a, lane_a, target_a, ts_a)), (state_b, (xs_b, crashed_b, lane_b, target_b, ts_b)) = a, b
     np.testing.assert_array_equal(crashed_a, crashed_b)
     np.testing.assert_array_equal(lane_a, lane_b)
     np.testing.assert_array_equal(target_a, target_b)
     np.testing.assert_allclose(xs_a, xs_b, rtol=0, atol=TOL)
+    np.testing.assert_allclose(ts_a, ts_b, rtol=0, atol=TOL)
     for name in ("timer", "target_speed"):
         np.testing.assert_allclose(getattr(state_a, name), getattr(state_b, name), rtol=0, atol=TOL)
     for name in ("impact_x", "impact_y"):
@@ -94,6 +95,40 @@ def test_kernel_equals_numpy_mid_episode(scene, seed):
     schedule = np.full((1, n // FRAMES + 1, scene.n_vehicles), -1, dtype=np.int64)
     schedule[0][:, scene.cav_indices] = rng.integers(0, 5, (n // FRAMES + 1, scene.n_cavs))
     assert_agree(*both([scene], scene.road, scene.cav_target_speeds, n, schedule))
+
+
+def with_kernel(kernel, fn, *args, **kwargs):
+    saved = os.environ.get("SHIELDPIS_KERNEL")
+    os.environ["SHIELDPIS_KERNEL"] = kernel
+    try:
+        return fn(*args, **kwargs)
+    finally:
+        if saved is None:
+            del os.environ["SHIELDPIS_KERNEL"]
+        else:
+            os.environ["SHIELDPIS_KERNEL"] = saved
+
+
+@settings(max_examples=at_least(100), deadline=None)
+@given(st.one_of(any_scenes(), env_scenes()), st.integers(0, 2**32 - 1), st.booleans())
+def test_intents_on_the_kernel_equal_numpy(scene, seed, overrides):
+    """The IGM's roll-out of lone CAVs (crashed ones, pending impacts, acceleration overrides included)."""
+    from shieldpis.intent import rollout_cavs
+
+    idx = np.repeat(scene.cav_indices, 5)
+    b = idx.size
+    rng = np.random.default_rng(seed)
+    schedule = rng.integers(0, 5, (b, HORIZON))
+    acc = None
+    if overrides:
+        acc = rng.uniform(-6, 4, (b, HORIZON * FRAMES))
+        acc[rng.random(acc.shape) < 0.5] = np.nan
+    args = (scene.road, scene.x[idx], scene.y[idx], scene.heading[idx], scene.speed[idx], scene.length[idx],
+            scene.target_lane[idx], scene.target_speed[idx], scene.crashed[idx], np.asarray(scene.cav_target_speeds),
+            schedule, FRAMES, 1 / 15, acc, scene.impact_x[idx], scene.impact_y[idx])
+    ours, ref = with_kernel("c", rollout_cavs, *args), with_kernel("numpy", rollout_cavs, *args)
+    for a, b_ in zip(ours, ref):
+        np.testing.assert_allclose(a, b_, rtol=0, atol=TOL)
 
 
 def test_single_frames_equal_one_run():

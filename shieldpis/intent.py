@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shieldpis.models import control, kinematics
+from shieldpis.models import TrafficState, _ckernel, control, kinematics
 from shieldpis.road import VEHICLE_LENGTH
 from shieldpis.scene import ACTIONS, Scene
 
@@ -124,6 +124,9 @@ def rollout_cavs(road, x, y, heading, speed, length, target_lane, target_speed, 
     ``target_speed (B, T + 1)``."""
     b, horizon = schedule.shape
     n = horizon * frames_per_decision
+    if b and _ckernel.resolve(None) == "c":  # the compiled frame, each CAV alone on the road
+        return _rollout_cavs_kernel(road, x, y, heading, speed, length, target_lane, target_speed, crashed, grid,
+                                    schedule, frames_per_decision, dt, accelerations, impact_x, impact_y)
     xs, ys, hs, vs = (np.empty((n + 1, b)) for _ in range(4))  # rows are contiguous: cheap to fill
     lanes = np.empty((n + 1, b), dtype=np.int64)
     speeds = np.empty((n + 1, b))
@@ -181,6 +184,39 @@ def rollout_cavs(road, x, y, heading, speed, length, target_lane, target_speed, 
             x, y, heading, speed, target_lane, target_speed)
     states = np.stack([xs.T, ys.T, hs.T, vs.T], axis=-1)
     return states, lanes.T.copy(), speeds.T.copy()
+
+
+_TABLES: dict = {}
+
+
+def _rollout_cavs_kernel(road, x, y, heading, speed, length, target_lane, target_speed, crashed, grid, schedule,
+                         frames_per_decision, dt, accelerations, impact_x, impact_y):
+    """:func:`rollout_cavs` on the compiled frame: B scenes of one CAV each, on the road without its obstacles
+    (an intent has no collisions); the CAV controllers and bicycle are the frame's, operation for operation.
+    A CAV's current lane steers nothing (it drives by its target lane), so its target lane stands in for it."""
+    grid = np.asarray(grid, dtype=float)
+    key = (id(road), grid.tobytes(), float(dt))
+    hit = _TABLES.get(key)
+    if hit is None or hit[0] is not road:
+        if len(_TABLES) > 32:
+            _TABLES.clear()
+        hit = _TABLES[key] = (road, _ckernel.RoadTables(road, np.zeros(0, dtype=np.int64), grid, dt, obstacles=False))
+    b, horizon = schedule.shape
+    n = horizon * frames_per_decision
+    col = lambda values, fill=None: (np.full((b, 1), fill) if values is None  # noqa: E731
+                                     else np.asarray(values).reshape(b, 1))
+    state = TrafficState(
+        x=col(x).astype(float), y=col(y).astype(float), heading=col(heading).astype(float),
+        speed=col(speed).astype(float), length=col(length).astype(float), width=np.full((b, 1), 2.0),
+        lane=col(target_lane), target_lane=col(target_lane), target_speed=col(target_speed).astype(float),
+        crashed=col(crashed).astype(bool), timer=np.zeros((b, 1)), delta=np.full((b, 1), 4.0),
+        impact_x=col(impact_x, np.nan).astype(float), impact_y=col(impact_y, np.nan).astype(float),
+        is_cav=np.ones((b, 1), dtype=bool), style=np.full((b, 1), -1, dtype=np.int64),
+        active=np.ones((b, 1), dtype=bool))
+    acc = None if accelerations is None else np.asarray(accelerations, dtype=float).reshape(b, n, 1)
+    _, recorded = _ckernel.run(hit[1], state, n, frames_per_decision, np.asarray(schedule)[:, :, None], acc,
+                               record=True)
+    return recorded[0][:, 0], recorded[3][:, 0], recorded[4][:, 0]
 
 
 def intents(scene: Scene, candidates: Mapping[str, Sequence[int]] | None = None, horizon: int = DEFAULT_HORIZON,

@@ -103,7 +103,7 @@ def joint_rollout_state(sim: Simulator, state: TrafficState, schedule: np.ndarra
     horizon = schedule.shape[1]
     state_after, recorded = sim.run(state, horizon * frames_per_decision, frames_per_decision, schedule,
                                     accelerations, record=True)
-    states, crashed, lanes, targets = recorded
+    states, crashed, lanes, targets, _ = recorded
     return states, crashed, lanes, targets, state_after
 
 

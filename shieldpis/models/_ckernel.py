@@ -17,7 +17,7 @@ import numpy as np
 
 from shieldpis.models.state import STYLE_THETA
 
-ABI_VERSION = 2
+ABI_VERSION = 3
 KERNELS = ("auto", "c", "numpy")
 
 _F64, _I64, _U8 = np.float64, np.int64, np.uint8
@@ -128,7 +128,7 @@ def _load():
             lib.shieldpis_set_math(*([None] * 8))
         lib.shieldpis_run.restype = ctypes.c_int64
         lib.shieldpis_run.argtypes = [ctypes.POINTER(_Road), ctypes.POINTER(_State)] + [ctypes.c_int64] * 4 + [
-            _P, ctypes.c_int64, _P, _P, _P, _P, _P]
+            _P, ctypes.c_int64, _P, _P, _P, _P, _P, _P]
         _LIB = lib
     except (ImportError, OSError, AttributeError) as exc:
         _LOAD_ERROR = str(exc) or type(exc).__name__
@@ -162,8 +162,8 @@ def _ptr(arr: np.ndarray) -> int:
 class RoadTables:
     """The kernel's view of one road, obstacles, speed grid and time step (arrays kept alive here)."""
 
-    def __init__(self, road, obstacle_lane: np.ndarray, grid: np.ndarray, dt: float) -> None:
-        self._args = (road, obstacle_lane, grid, dt)
+    def __init__(self, road, obstacle_lane: np.ndarray, grid: np.ndarray, dt: float, obstacles: bool = True) -> None:
+        self._args = (road, obstacle_lane, grid, dt, obstacles)
         keep = {
             "sx": road._sx, "sy": road._sy, "dx": road._dx, "dy": road._dy, "nx": road._nx, "ny": road._ny,
             "length": road.length, "width": road.width, "heading": road.heading, "amplitude": road.amplitude,
@@ -180,7 +180,8 @@ class RoadTables:
         self._keep = keep
         self.n_lanes = road.n_lanes
         self.struct = _Road(n_lanes=road.n_lanes, n_candidates=road.next_candidates.shape[1],
-                            n_obstacles=len(road.obstacle_boxes), along_x=int(road._along_x), n_grid=len(grid),
+                            n_obstacles=len(road.obstacle_boxes) if obstacles else 0, along_x=int(road._along_x),
+                            n_grid=len(grid),
                             dt=float(dt), **{k: _ptr(v) for k, v in keep.items()})
 
     def __reduce__(self):  # pointers do not pickle: rebuild from the road (Ray workers, checkpoints)
@@ -194,7 +195,8 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
     n_frames, V)``: CAV overrides (NaN: none).
 
     Returns ``(fields, recorded)``: the new state's fields as a dict, and with ``record`` the tuple (states
-    ``(E, V, n_frames + 1, 4)``, crashed, lane, target_lane ``(E, V, n_frames + 1)``), else None."""
+    ``(E, V, n_frames + 1, 4)``, crashed, lane, target_lane, target_speed ``(E, V, n_frames + 1)``), else
+    None."""
     lib = _load()
     e, v = state.shape
     arrays = {}
@@ -221,11 +223,11 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
             raise ValueError(f"accelerations: expected shape ({e}, {n_frames}, {v}), got {accelerations.shape}")
         acc_ptr = _ptr(accelerations)
     recorded = None
-    rec = (None,) * 4
+    rec = (None,) * 5
     if record:
         t = n_frames + 1
         recorded = (np.empty((e, v, t, 4)), np.empty((e, v, t), dtype=_U8), np.empty((e, v, t), dtype=_I64),
-                    np.empty((e, v, t), dtype=_I64))
+                    np.empty((e, v, t), dtype=_I64), np.empty((e, v, t)))
         rec = tuple(_ptr(a) for a in recorded)
     if lib.shieldpis_run(ctypes.byref(tables.struct), ctypes.byref(st), e, v, n_frames, frames_per_decision,
                          sched_ptr, horizon, acc_ptr, *rec) != 0:
@@ -237,5 +239,5 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
         if name not in WRITTEN:
             out[name] = getattr(state, name)  # the very arrays it was given: caches keyed on them stay valid
     if recorded is not None:
-        recorded = (recorded[0], recorded[1].view(bool), recorded[2], recorded[3])
+        recorded = (recorded[0], recorded[1].view(bool), *recorded[2:])
     return out, recorded

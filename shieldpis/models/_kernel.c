@@ -18,7 +18,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI_VERSION 2
+#define ABI_VERSION 3
 #define NONE (-1)
 
 /* highway-env 1.12.1 constants (names as in shieldpis.models) */
@@ -645,12 +645,13 @@ int64_t shieldpis_abi(void) { return ABI_VERSION; }
  * Run n_frames frames of E scenes of V vehicles, in place on st.
  * schedule (E, H, V): meta-action codes of the decisions (frames k with k % frames_per_decision == 0 take row
  * k / frames_per_decision; -1 = no action), or NULL. accelerations (E, n_frames, V): CAV overrides (NaN: none),
- * or NULL. rec_* (E, V, n_frames + 1 [, 4]): the states of every sample, sample 0 the input, or NULL.
+ * or NULL. rec_* (E, V, n_frames + 1 [, 4]): the states (x, y, heading, speed), crashed, lane, target lane and
+ * target speed of every sample, sample 0 the input; all NULL for no record.
  * Returns 0, or -1 when out of memory.
  */
 int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t n_frames, int64_t frames_per_decision,
                       const int64_t *schedule, int64_t H, const double *accelerations, double *rec_states,
-                      uint8_t *rec_crashed, int64_t *rec_lane, int64_t *rec_target) {
+                      uint8_t *rec_crashed, int64_t *rec_lane, int64_t *rec_target, double *rec_target_speed) {
     int64_t O = R->n_obstacles, N = V + O, L = R->n_lanes, T = n_frames + 1;
     Work w;
     w.V = V;
@@ -734,6 +735,7 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
             rec_crashed[(row + i) * T + (k)] = st->crashed[row + i];              \
             rec_lane[(row + i) * T + (k)] = st->lane[row + i];                    \
             rec_target[(row + i) * T + (k)] = st->target_lane[row + i];           \
+            rec_target_speed[(row + i) * T + (k)] = st->target_speed[row + i];    \
         }                                                                         \
     }
 

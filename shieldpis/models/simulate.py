@@ -66,7 +66,8 @@ class Simulator:
         n_frames, V)`` (NaN: none).
 
         Returns ``(state, recorded)``; with ``record``, recorded is (states ``(E, V, n_frames + 1, 4)`` x, y,
-        heading, speed; crashed, lane, target_lane ``(E, V, n_frames + 1)``), sample 0 the input; else None."""
+        heading, speed; crashed, lane, target_lane, target_speed ``(E, V, n_frames + 1)``), sample 0 the input;
+        else None."""
         if self.kernel == "c":
             fields, recorded = _ckernel.run(self._tables, state, n_frames, frames_per_decision, schedule,
                                             accelerations, record)
@@ -78,7 +79,7 @@ class Simulator:
         if record:
             t = n_frames + 1
             recorded = (np.empty((e, v, t, 4)), np.empty((e, v, t), dtype=bool), np.empty((e, v, t), dtype=np.int64),
-                        np.empty((e, v, t), dtype=np.int64))
+                        np.empty((e, v, t), dtype=np.int64), np.empty((e, v, t)))
         for k in range(n_frames + 1):
             if k:
                 row = k - 1
@@ -89,10 +90,11 @@ class Simulator:
                 override = accelerations[:, row] if accelerations is not None else None
                 state = self.frame(state, decision, override)
             if record:
-                states, crashed, lanes, targets = recorded
+                states, crashed, lanes, targets, speeds = recorded
                 states[:, :, k, 0], states[:, :, k, 1], states[:, :, k, 2], states[:, :, k, 3] = (
                     state.x, state.y, state.heading, state.speed)
                 crashed[:, :, k], lanes[:, :, k], targets[:, :, k] = state.crashed, state.lane, state.target_lane
+                speeds[:, :, k] = state.target_speed
         return state, recorded
 
     def frame(self, state: TrafficState, cav_actions: np.ndarray | None = None,
