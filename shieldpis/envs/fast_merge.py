@@ -388,13 +388,10 @@ class FastMergeEnv(VectorEnv):
             decision = np.full((e, v), control.NO_ACTION, dtype=np.int64)
             decision[:, :c] = np.where(self.agents_mask, codes, control.NO_ACTION)
             override = None
-            state = self.state
-            for frame in range(self.frames):
-                if acc is not None:
-                    override = np.full((e, v), np.nan)
-                    override[:, :c] = np.where(self.agents_mask, acc[:, :, frame], np.nan)
-                state = self.sim.frame(state, decision if frame == 0 else None, override)
-            self.state = state
+            if acc is not None:  # (E, frames, V): the CAVs' overrides of each frame, NaN elsewhere
+                override = np.full((e, self.frames, v), np.nan)
+                override[:, :, :c] = np.where(self.agents_mask[:, None, :], np.moveaxis(acc, 2, 1), np.nan)
+            self.state, _ = self.sim.run(self.state, self.frames, self.frames, decision[:, None, :], override)
         self.decisions += 1
         obs = self._observe()
         info = self._info(codes)

@@ -49,7 +49,7 @@ class _State(ctypes.Structure):
 
 _LIB = None
 _LOAD_ERROR: str | None = None
-EXACT_MATH = False  # numpy's own arctan / arcsin / tan / power loops are in use (else the C library's)
+EXACT_MATH = False  # numpy's own arctan / arcsin / tan / power loops are in use, and numpy's sin / cos are libm's
 _NPY_DOUBLE = 12  # numpy's type number of float64
 _LOOP = ctypes.CFUNCTYPE(None, ctypes.POINTER(ctypes.c_char_p), ctypes.POINTER(ctypes.c_ssize_t),
                          ctypes.POINTER(ctypes.c_ssize_t), ctypes.c_void_p)
@@ -104,6 +104,11 @@ def _numpy_math() -> list:
         if not np.array_equal(_call_loop(loop, data, *args), ufunc(*args), equal_nan=True):
             raise RuntimeError(f"numpy.{ufunc.__name__}: its float64 loop does not reproduce it")
         out += [loop, data]
+    import math  # the kernel's sin and cos are the C library's: numpy's must be the same functions here
+
+    for ufunc, fn in ((np.sin, math.sin), (np.cos, math.cos)):
+        if not np.array_equal(ufunc(x), np.array([fn(value) for value in x])):
+            raise RuntimeError(f"numpy.{ufunc.__name__} rounds differently from the C library's")
     return out
 
 

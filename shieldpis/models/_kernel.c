@@ -95,6 +95,16 @@ static inline void unary_n(loop_fn f, void *data, double (*fallback)(double), co
     const intptr_t steps[2] = {sizeof(double), sizeof(double)};
     f(args, &n, steps, data);
 }
+static inline void pow_n(const double *x, const double *y, double *out, intptr_t n) {
+    if (n <= 0) return;
+    if (!LOOP_POW) {
+        for (intptr_t i = 0; i < n; i++) out[i] = pow(x[i], y[i]);
+        return;
+    }
+    char *args[3] = {(char *)x, (char *)y, (char *)out};
+    const intptr_t steps[3] = {sizeof(double), sizeof(double), sizeof(double)};
+    LOOP_POW(args, &n, steps, DATA_POW);
+}
 #define ATAN_N(in, out, n) unary_n(LOOP_ATAN, DATA_ATAN, atan, in, out, n)
 #define ASIN_N(in, out, n) unary_n(LOOP_ASIN, DATA_ASIN, asin, in, out, n)
 #define TAN_N(in, out, n) unary_n(LOOP_TAN, DATA_TAN, tan, in, out, n)
@@ -128,7 +138,13 @@ static inline double np_remainder(double a, double b) { /* numpy's float %, the 
     return mod;
 }
 
-static inline double wrap_to_pi(double a) { return np_remainder(a + M_PI, 2 * M_PI) - M_PI; }
+static inline double wrap_to_pi(double a) {
+    double u = a + M_PI, b = 2 * M_PI;
+    /* np_remainder(u, b) without fmod where fmod(u, b) is u itself (|u| < b): the same value */
+    if (0 < u && u < b) return u - M_PI;
+    if (-b < u && u < 0) return (u + b) - M_PI;
+    return np_remainder(u, b) - M_PI;
+}
 
 /* ------------------------------------------------------------------ lane geometry (shieldpis.road) */
 
@@ -177,6 +193,9 @@ static int64_t next_lane(const RoadT *R, int64_t l, double x, double y) {
 typedef struct {
     int64_t V, N, L;
     double *x, *y, *heading, *speed, *length, *width, *target_speed; /* (N) */
+    double *cos_h, *sin_h;                                            /* (N) cos, sin of the headings */
+    double *diag;                                                     /* (N) box diagonals */
+    double *free_acc, *free_delta; /* (N) IDM free-road term of each object, for the delta it was made with */
     int64_t *lane;
     uint8_t *is_vehicle, *present;
     double *s, *r; /* (N, L) */
@@ -229,14 +248,15 @@ static void neighbours(const Work *w, int64_t ego, int64_t l, int64_t *front, in
     if (rear) *rear = best_r > -INFINITY ? b : NONE;
 }
 
-static inline double desired_gap(double v, double h, double vf, double hf, double time_wanted) {
-    double c = cos(h), s = sin(h);
-    double dv = ((v * c - vf * cos(hf)) * c + (v * s - vf * sin(hf)) * s);
+/* IDMVehicle.desired_gap of object e behind object f (cos / sin of the headings taken from the frame's cache) */
+static inline double desired_gap(const Work *w, int64_t e, int64_t f, double time_wanted) {
+    double v = w->speed[e], vf = w->speed[f], c = w->cos_h[e], s = w->sin_h[e];
+    double dv = ((v * c - vf * w->cos_h[f]) * c + (v * s - vf * w->sin_h[f]) * s);
     return DISTANCE_WANTED + v * time_wanted + v * dv / (2 * sqrt(-COMFORT_ACC_MAX * -5.0));
 }
 
 /* idm.acceleration: the evaluator's model acceleration of ego behind front */
-static double acceleration(const RoadT *R, const Work *w, int64_t ego, int64_t front, int linear, double delta,
+static double acceleration(const RoadT *R, Work *w, int64_t ego, int64_t front, int linear, double delta,
                            double time_wanted, const double *theta) {
     int has_ego = ego != NONE, has_front = front != NONE;
     int64_t ei = has_ego ? ego : 0, fi = has_front ? front : 0;
@@ -246,13 +266,20 @@ static double acceleration(const RoadT *R, const Work *w, int64_t ego, int64_t f
     double d = S(w, fi, lane) - S(w, ei, lane);
     double v_front = w->speed[fi];
     if (!linear) {
-        double v0_idm = np_clip(ego_is_vehicle ? v0 : 0.0, 0, R->speed_limit[lane]);
-        double free = COMFORT_ACC_MAX * (1 - np_pow(np_max(v, 0) / fabs(not_zero(v0_idm)), delta));
-        double gap = desired_gap(v, w->heading[ei], v_front, w->heading[fi], time_wanted);
+        if (!ego_is_vehicle) return 0.0; /* numpy's where(ego_is_vehicle, idm, 0), whatever idm is */
+        double v0_idm = np_clip(v0, 0, R->speed_limit[lane]);
+        double free;
+        if (w->free_delta[ei] == delta) { /* the same ego, speed, target and lane this frame: the same term */
+            free = w->free_acc[ei];
+        } else {
+            free = COMFORT_ACC_MAX * (1 - np_pow(np_max(v, 0) / fabs(not_zero(v0_idm)), delta));
+            w->free_acc[ei] = free;
+            w->free_delta[ei] = delta;
+        }
+        double gap = desired_gap(w, ei, fi, time_wanted);
         double q = gap / not_zero(d);
         double interaction = COMFORT_ACC_MAX * (q * q);
-        double idm = has_front ? free - interaction : free;
-        return ego_is_vehicle ? idm : 0.0;
+        return has_front ? free - interaction : free;
     }
     double vt = ego_is_vehicle ? v0 - v : 0.0;
     double d_safe = DISTANCE_WANTED + np_max(v, 0) * time_wanted;
@@ -263,7 +290,7 @@ static double acceleration(const RoadT *R, const Work *w, int64_t ego, int64_t f
 }
 
 /* mobil.mobil_targets for one eligible HV i */
-static int64_t mobil(const RoadT *R, const Work *w, int64_t i, int64_t chosen, double delta) {
+static int64_t mobil(const RoadT *R, Work *w, int64_t i, int64_t chosen, double delta) {
     int64_t own = w->lane[i];
     double x = w->x[i], y = w->y[i], v = w->speed[i];
     int64_t sides[2];
@@ -318,8 +345,8 @@ static inline double linear_steering_law(double r, double future_heading, double
 
 /* ------------------------------------------------------------------ collisions */
 
-static void polygon(double x, double y, double heading, double length, double width, double out[4][2]) {
-    double c = cos(heading), s = sin(heading), hl = length / 2, hw = width / 2;
+static void polygon(double x, double y, double c, double s, double length, double width, double out[4][2]) {
+    double hl = length / 2, hw = width / 2;
     const double lx[4] = {-hl, -hl, hl, hl}, ly[4] = {-hw, hw, hw, -hw};
     for (int k = 0; k < 4; k++) { /* numpy's (rotation @ local): the second product fused into the first */
         out[k][0] = fma(-s, ly[k], c * lx[k]) + x;
@@ -405,20 +432,20 @@ static void handle_collisions(const Work *w, double dt, uint8_t *crashed, double
     for (int64_t i = 0; i < V; i++) impact_x[i] = impact_y[i] = NAN;
     for (int64_t a = 0; a < V; a++) {
         if (!w->present[a]) continue;
-        double diag_a = sqrt(w->length[a] * w->length[a] + w->width[a] * w->width[a]);
+        double diag_a = w->diag[a];
         for (int64_t b = a + 1; b < w->N; b++) { /* vehicles after a, then the obstacles: highway-env's order */
             if (!w->present[b]) continue;
-            double diag_b = sqrt(w->length[b] * w->length[b] + w->width[b] * w->width[b]);
+            double diag_b = w->diag[b];
             double dx = w->x[b] - w->x[a], dy = w->y[b] - w->y[a];
             double reach = (diag_a + diag_b) / 2 + w->speed[a] * dt;
             if (!(fabs(dx) <= reach && fabs(dy) <= reach && hypot(dx, dy) <= reach)) continue;
             double pa[4][2], pb[4][2], da[2], db[2], t[2];
-            polygon(w->x[a], w->y[a], w->heading[a], w->length[a], w->width[a], pa);
-            polygon(w->x[b], w->y[b], w->heading[b], w->length[b], w->width[b], pb);
-            da[0] = w->speed[a] * cos(w->heading[a]) * dt;
-            da[1] = w->speed[a] * sin(w->heading[a]) * dt;
-            db[0] = w->speed[b] * cos(w->heading[b]) * dt;
-            db[1] = w->speed[b] * sin(w->heading[b]) * dt;
+            polygon(w->x[a], w->y[a], w->cos_h[a], w->sin_h[a], w->length[a], w->width[a], pa);
+            polygon(w->x[b], w->y[b], w->cos_h[b], w->sin_h[b], w->length[b], w->width[b], pb);
+            da[0] = w->speed[a] * w->cos_h[a] * dt;
+            da[1] = w->speed[a] * w->sin_h[a] * dt;
+            db[0] = w->speed[b] * w->cos_h[b] * dt;
+            db[1] = w->speed[b] * w->sin_h[b] * dt;
             int inter, will;
             sat_pair(pa, pb, da, db, &inter, &will, t);
             int b_vehicle = b < V;
@@ -459,7 +486,14 @@ static void frame(const RoadT *R, Work *w, StateT *st, int64_t row, const int64_
         w->lane[i] = lane[i];
         w->target_speed[i] = ts[i];
     }
-    if (first_frame) coordinates(R, w, 0, V); /* later frames: the coordinates the last step ended with */
+    if (first_frame) { /* later frames: the coordinates and trigonometry the last step ended with */
+        coordinates(R, w, 0, V);
+        for (int64_t i = 0; i < V; i++) {
+            w->cos_h[i] = cos(heading[i]);
+            w->sin_h[i] = sin(heading[i]);
+        }
+    }
+    for (int64_t n = 0; n < w->N; n++) w->free_delta[n] = NAN; /* no IDM free-road term cached yet */
 
     /* 1. decisions */
     if (actions) {
@@ -485,6 +519,20 @@ static void frame(const RoadT *R, Work *w, StateT *st, int64_t row, const int64_
     }
 
     /* 2. act */
+    {   /* the IDM free-road term of every vehicle for its own delta (the HVs' own accelerations need it, and
+           MOBIL's evaluations whenever the evaluator's delta is the same), in one call of numpy's power */
+        double *base = w->t1, *ex = w->t2, *val = w->t3;
+        for (int64_t i = 0; i < V; i++) {
+            double v0_idm = np_clip(w->target_speed[i], 0, R->speed_limit[w->lane[i]]);
+            base[i] = np_max(w->speed[i], 0) / fabs(not_zero(v0_idm));
+            ex[i] = delta[i];
+        }
+        pow_n(base, ex, val, V);
+        for (int64_t i = 0; i < V; i++) {
+            w->free_acc[i] = COMFORT_ACC_MAX * (1 - val[i]);
+            w->free_delta[i] = delta[i];
+        }
+    }
     for (int64_t i = 0; i < V; i++) {
         int hv = !is_cav[i] && active[i];
         int acts = (is_cav[i] && active[i]) || (hv && !crashed[i]);
@@ -512,7 +560,7 @@ static void frame(const RoadT *R, Work *w, StateT *st, int64_t row, const int64_
             int64_t seen = j < i ? w->final[j] : w->target_before[j];
             if (seen != tgt || lane[j] == tgt) continue;
             double d = S(w, j, own) - s_i;
-            double gap = desired_gap(w->speed[i], w->heading[i], w->speed[j], w->heading[j], w->time_wanted[i]);
+            double gap = desired_gap(w, i, j, w->time_wanted[i]);
             if (0 < d && d < gap) abort = 1;
         }
         if (abort) w->final[i] = own;
@@ -606,6 +654,8 @@ static void frame(const RoadT *R, Work *w, StateT *st, int64_t row, const int64_
         w->y[i] = y[i];
         w->heading[i] = heading[i];
         w->speed[i] = speed[i];
+        w->cos_h[i] = cos(heading[i]);
+        w->sin_h[i] = sin(heading[i]);
     }
     coordinates(R, w, 0, V);
     /* on_state_update: the closest lane, heading included; the lane heading first (sine lanes: one batch
@@ -657,7 +707,7 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
     w.V = V;
     w.N = N;
     w.L = L;
-    size_t nd = 7 * N + 2 * N * L + 8 * V, ni = N + 3 * V, nb = 2 * N + N * L + 2 * V;
+    size_t nd = 12 * N + 2 * N * L + 8 * V, ni = N + 3 * V, nb = 2 * N + N * L + 2 * V;
     double *dbuf = malloc(nd * sizeof(double));
     int64_t *ibuf = malloc(ni * sizeof(int64_t));
     uint8_t *bbuf = malloc(nb);
@@ -674,6 +724,11 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
     w.length = dp, dp += N;
     w.width = dp, dp += N;
     w.target_speed = dp, dp += N;
+    w.cos_h = dp, dp += N;
+    w.diag = dp, dp += N;
+    w.sin_h = dp, dp += N;
+    w.free_acc = dp, dp += N;
+    w.free_delta = dp, dp += N;
     w.s = dp, dp += N * L;
     w.r = dp, dp += N * L;
     w.steer = dp, dp += V;
@@ -719,10 +774,13 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
             w.width[n] = box[4];
             w.lane[n] = R->obstacle_lane[o];
             w.target_speed[n] = NAN;
+            w.cos_h[n] = cos(box[2]);
+            w.sin_h[n] = sin(box[2]);
             w.is_vehicle[n] = 0;
             w.present[n] = 1;
         }
         coordinates(R, &w, V, N);
+        for (int64_t n = 0; n < N; n++) w.diag[n] = sqrt(w.length[n] * w.length[n] + w.width[n] * w.width[n]);
 
 #define RECORD(k)                                                                 \
     if (rec_states) {                                                             \

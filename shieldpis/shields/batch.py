@@ -192,25 +192,13 @@ def _rollout(sim: Simulator, state: TrafficState, schedule: np.ndarray, frames: 
     """``joint_rollout_state`` that also keeps the state after the first decision (``frames`` frames).
 
     Returns states (K, V, T + 1, 4), crashed and target lanes (K, V, T + 1), the kept state (or None)."""
-    k, horizon, v = schedule.shape
-    t = horizon * frames
-    states = np.empty((k, v, t + 1, 4))
-    crashed = np.empty((k, v, t + 1), dtype=bool)
-    targets = np.empty((k, v, t + 1), dtype=np.int64)
-
-    def record(j, st):
-        states[:, :, j, 0], states[:, :, j, 1], states[:, :, j, 2], states[:, :, j, 3] = (
-            st.x, st.y, st.heading, st.speed)
-        crashed[:, :, j], targets[:, :, j] = st.crashed, st.target_lane
-
-    record(0, state)
-    kept = None
-    for j in range(t):
-        decision = schedule[:, j // frames] if j % frames == 0 else None
-        state = sim.frame(state, decision)
-        if keep_next and j + 1 == frames:
-            kept = state
-        record(j + 1, state)
+    horizon = schedule.shape[1]
+    if not keep_next:
+        _, (states, crashed, _, targets, _) = sim.run(state, horizon * frames, frames, schedule, record=True)
+        return states, crashed, targets, None
+    kept, first = sim.run(state, frames, frames, schedule[:, :1], record=True)
+    _, rest = sim.run(kept, (horizon - 1) * frames, frames, schedule[:, 1:], record=True)
+    states, crashed, targets = (np.concatenate([first[i], rest[i][:, :, 1:]], axis=2) for i in (0, 1, 3))
     return states, crashed, targets, kept
 
 
