@@ -10,7 +10,7 @@ setup(
             "shieldpis.models._kernel",
             ["shieldpis/models/_kernel.c"],
             # IEEE arithmetic as written: no contraction into fused multiply-adds, no fast-math reassociation
-            extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math", "-std=c99"],
+            extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math", "-fno-math-errno", "-std=c99"],
             optional=True,
         )
     ]

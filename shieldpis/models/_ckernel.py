@@ -35,6 +35,9 @@ STATE_FIELDS = (("x", _F64), ("y", _F64), ("heading", _F64), ("speed", _F64), ("
                 ("lane", _I64), ("target_lane", _I64), ("target_speed", _F64), ("crashed", _U8), ("timer", _F64),
                 ("delta", _F64), ("impact_x", _F64), ("impact_y", _F64), ("is_cav", _U8), ("style", _I64),
                 ("active", _U8))
+_BY_DTYPE = {dtype: [name for name, d in STATE_FIELDS if d is dtype] for dtype in (_F64, _I64, _U8)}
+# the struct's field order, as positions into the blocks' fields in _BY_DTYPE order
+_STRUCT_ORDER = [[name for names in _BY_DTYPE.values() for name in names].index(name) for name, _ in STATE_FIELDS]
 WRITTEN = frozenset(("x", "y", "heading", "speed", "lane", "target_lane", "target_speed", "crashed", "timer",
                      "impact_x", "impact_y"))
 
@@ -204,17 +207,17 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
     None."""
     lib = _load()
     e, v = state.shape
-    arrays = {}
-    for name, dtype in STATE_FIELDS:
-        value = getattr(state, name)
-        if name in WRITTEN:  # a fresh copy: the kernel writes into it
-            arrays[name] = np.array(value, dtype=dtype, order="C", copy=True)
-        else:
-            arrays[name] = np.ascontiguousarray(value, dtype=dtype)
-    lanes = arrays["lane"], arrays["target_lane"]
-    if e * v and (min(a.min() for a in lanes) < 0 or max(a.max() for a in lanes) >= tables.n_lanes):
-        raise ValueError("state.lane: lane indices must lie in 0 .. n_lanes - 1")
-    st = _State(**{name: _ptr(a) for name, a in arrays.items()})
+    # the fields, copied into one block per dtype (one pointer each, the fields at fixed offsets)
+    blocks = {dtype: np.empty((len(names), e, v), dtype=dtype) for dtype, names in _BY_DTYPE.items()}
+    for dtype, names in _BY_DTYPE.items():
+        block = blocks[dtype]
+        for k, name in enumerate(names):
+            block[k] = getattr(state, name)
+    pointers = []
+    for block in blocks.values():
+        base, stride = _ptr(block), block.strides[0]
+        pointers += [base + k * stride for k in range(block.shape[0])]
+    st = _State(*[pointers[k] for k in _STRUCT_ORDER])
     sched_ptr, horizon = None, 0
     if schedule is not None:
         schedule = np.ascontiguousarray(schedule, dtype=_I64)
@@ -234,15 +237,19 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
         recorded = (np.empty((e, v, t, 4)), np.empty((e, v, t), dtype=_U8), np.empty((e, v, t), dtype=_I64),
                     np.empty((e, v, t), dtype=_I64), np.empty((e, v, t)))
         rec = tuple(_ptr(a) for a in recorded)
-    if lib.shieldpis_run(ctypes.byref(tables.struct), ctypes.byref(st), e, v, n_frames, frames_per_decision,
-                         sched_ptr, horizon, acc_ptr, *rec) != 0:
+    code = lib.shieldpis_run(ctypes.byref(tables.struct), ctypes.byref(st), e, v, n_frames, frames_per_decision,
+                             sched_ptr, horizon, acc_ptr, *rec)
+    if code == -2:
+        raise ValueError("state.lane: lane indices must lie in 0 .. n_lanes - 1")
+    if code != 0:
         raise MemoryError("shieldpis kernel: out of memory")
     out = {}
-    for name, _ in STATE_FIELDS:
-        a = arrays[name]
-        out[name] = a.view(bool) if a.dtype == _U8 and getattr(state, name).dtype == bool else a
-        if name not in WRITTEN:
-            out[name] = getattr(state, name)  # the very arrays it was given: caches keyed on them stay valid
+    for dtype, names in _BY_DTYPE.items():
+        for k, name in enumerate(names):
+            if name not in WRITTEN:  # the very arrays it was given: caches keyed on them stay valid
+                out[name] = getattr(state, name)
+            else:
+                out[name] = blocks[dtype][k].view(bool) if dtype is _U8 else blocks[dtype][k]
     if recorded is not None:
         recorded = (recorded[0], recorded[1].view(bool), *recorded[2:])
     return out, recorded

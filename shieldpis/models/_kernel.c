@@ -193,34 +193,72 @@ static int64_t next_lane(const RoadT *R, int64_t l, double x, double y) {
 typedef struct {
     int64_t V, N, L;
     double *x, *y, *heading, *speed, *length, *width, *target_speed; /* (N) */
-    double *cos_h, *sin_h;                                            /* (N) cos, sin of the headings */
+    double *cos_h, *sin_h; /* (N) cos, sin of the headings, where trig_done (evaluated when first needed) */
+    uint8_t *trig_done;
     double *diag;                                                     /* (N) box diagonals */
     double *free_acc, *free_delta; /* (N) IDM free-road term of each object, for the delta it was made with */
     int64_t *lane;
     uint8_t *is_vehicle, *present;
     double *s, *r; /* (N, L) */
-    uint8_t *on;
+    uint8_t *on, *r_done;
     /* per vehicle */
     int64_t *target, *target_before, *final;
-    double *steer, *acc, *t1, *t2, *t3;
+    double *steer, *acc, *t1, *t2, *t3, *dist, *heading_error;
+    int64_t *idx, *heading_group;
     uint8_t *linear, *mid;
     double *time_wanted, *min_acc_gain;
     const double **theta;
 } Work;
 
 #define S(w, n, l) ((w)->s[(n) * (w)->L + (l)])
-#define RR(w, n, l) ((w)->r[(n) * (w)->L + (l)])
+static inline void trig(Work *w, int64_t n) {
+    if (!w->trig_done[n]) {
+        w->cos_h[n] = cos(w->heading[n]);
+        w->sin_h[n] = sin(w->heading[n]);
+        w->trig_done[n] = 1;
+    }
+}
+
+#define R_AT(w, n, l) ((w)->r[(n) * (w)->L + (l)])
 #define ON(w, n, l) ((w)->on[(n) * (w)->L + (l)])
+
+/* The lateral coordinate of object n on lane l. On a sine lane it is evaluated when first asked for: until then
+   r holds the straight part r_s, and r = r_s - A sin(w s + phi) (lane_sr's operations) replaces it. */
+static inline double RR(const RoadT *R, Work *w, int64_t n, int64_t l) {
+    int64_t k = n * w->L + l;
+    if (!w->r_done[k]) {
+        w->r[k] = w->r[k] - R->amplitude[l] * sin(R->pulsation[l] * w->s[k] + R->phase[l]);
+        w->r_done[k] = 1;
+    }
+    return w->r[k];
+}
+
+/* A lower bound of |r| on a sine lane from its straight part: |r_s - A sin| >= |r_s| - |A| exactly, rounding
+   is monotonic, and |A sin| rounds to at most |A|; so the computed |r| is never below this. */
+static inline double abs_r_bound(const RoadT *R, const Work *w, int64_t n, int64_t l) {
+    return fabs(w->r[n * w->L + l]) - fabs(R->amplitude[l]);
+}
 
 static void coordinates(const RoadT *R, Work *w, int64_t from, int64_t to) {
     for (int64_t n = from; n < to; n++) {
         for (int64_t l = 0; l < w->L; l++) {
-            double s, r;
-            lane_sr(R, l, w->x[n], w->y[n], &s, &r);
-            S(w, n, l) = s;
-            RR(w, n, l) = r;
-            ON(w, n, l) = (fabs(r) <= R->width[l] / 2 + ON_LANE_MARGIN) && (-VEHICLE_LENGTH <= s) &&
-                          (s < R->length[l] + VEHICLE_LENGTH) && w->present[n];
+            int64_t k = n * w->L + l;
+            double ex = w->x[n] - R->sx[l], ey = w->y[n] - R->sy[l], s, r;
+            if (R->along_x) {
+                s = ex;
+                r = ey;
+            } else {
+                s = ex * R->dx[l] + ey * R->dy[l];
+                r = ex * R->nx[l] + ey * R->ny[l];
+            }
+            w->s[k] = s;
+            w->r[k] = r;
+            w->r_done[k] = !R->sine[l];
+            double half = R->width[l] / 2 + ON_LANE_MARGIN;
+            int in_range = (-VEHICLE_LENGTH <= s) && (s < R->length[l] + VEHICLE_LENGTH) && w->present[n];
+            if (!in_range) ON(w, n, l) = 0;
+            else if (R->sine[l] && abs_r_bound(R, w, n, l) > half) ON(w, n, l) = 0; /* |r| > half for sure */
+            else ON(w, n, l) = fabs(RR(R, w, n, l)) <= half;
         }
     }
 }
@@ -249,7 +287,9 @@ static void neighbours(const Work *w, int64_t ego, int64_t l, int64_t *front, in
 }
 
 /* IDMVehicle.desired_gap of object e behind object f (cos / sin of the headings taken from the frame's cache) */
-static inline double desired_gap(const Work *w, int64_t e, int64_t f, double time_wanted) {
+static inline double desired_gap(Work *w, int64_t e, int64_t f, double time_wanted) {
+    trig(w, e);
+    trig(w, f);
     double v = w->speed[e], vf = w->speed[f], c = w->cos_h[e], s = w->sin_h[e];
     double dv = ((v * c - vf * w->cos_h[f]) * c + (v * s - vf * w->sin_h[f]) * s);
     return DISTANCE_WANTED + v * time_wanted + v * dv / (2 * sqrt(-COMFORT_ACC_MAX * -5.0));
@@ -427,7 +467,7 @@ static void sat_pair(double pa[4][2], double pb[4][2], const double da[2], const
 }
 
 /* collision.handle_collisions: crashes (OR-ed into crashed) and the impacts of the next step */
-static void handle_collisions(const Work *w, double dt, uint8_t *crashed, double *impact_x, double *impact_y) {
+static void handle_collisions(Work *w, double dt, uint8_t *crashed, double *impact_x, double *impact_y) {
     int64_t V = w->V;
     for (int64_t i = 0; i < V; i++) impact_x[i] = impact_y[i] = NAN;
     for (int64_t a = 0; a < V; a++) {
@@ -440,6 +480,8 @@ static void handle_collisions(const Work *w, double dt, uint8_t *crashed, double
             double reach = (diag_a + diag_b) / 2 + w->speed[a] * dt;
             if (!(fabs(dx) <= reach && fabs(dy) <= reach && hypot(dx, dy) <= reach)) continue;
             double pa[4][2], pb[4][2], da[2], db[2], t[2];
+            trig(w, a);
+            trig(w, b);
             polygon(w->x[a], w->y[a], w->cos_h[a], w->sin_h[a], w->length[a], w->width[a], pa);
             polygon(w->x[b], w->y[b], w->cos_h[b], w->sin_h[b], w->length[b], w->width[b], pb);
             da[0] = w->speed[a] * w->cos_h[a] * dt;
@@ -488,10 +530,7 @@ static void frame(const RoadT *R, Work *w, StateT *st, int64_t row, const int64_
     }
     if (first_frame) { /* later frames: the coordinates and trigonometry the last step ended with */
         coordinates(R, w, 0, V);
-        for (int64_t i = 0; i < V; i++) {
-            w->cos_h[i] = cos(heading[i]);
-            w->sin_h[i] = sin(heading[i]);
-        }
+        for (int64_t i = 0; i < V; i++) w->trig_done[i] = 0;
     }
     for (int64_t n = 0; n < w->N; n++) w->free_delta[n] = NAN; /* no IDM free-road term cached yet */
 
@@ -511,7 +550,7 @@ static void frame(const RoadT *R, Work *w, StateT *st, int64_t row, const int64_
                 w->target_speed[i] = ts[i];
             } else if (a == 0 || a == 2) { /* LANE_LEFT / LANE_RIGHT */
                 int64_t c = a == 0 ? R->command_left[tl[i]] : R->command_right[tl[i]];
-                double s = S(w, i, c), r = RR(w, i, c);
+                double s = S(w, i, c), r = RR(R, w, i, c);
                 if ((fabs(r) <= 2 * R->width[c]) && (0 <= s) && (s < R->length[c] + VEHICLE_LENGTH) && !R->forbidden[c])
                     tl[i] = c;
             }
@@ -573,17 +612,19 @@ static void frame(const RoadT *R, Work *w, StateT *st, int64_t row, const int64_
 
     /* steering (both laws, the transcendental steps over all vehicles at once), then acceleration */
     double *arg = w->t1, *val = w->t2, *future = w->t3;
-    for (int64_t i = 0; i < V; i++) { /* look-ahead heading on the target lane */
+    int64_t m = 0;
+    for (int64_t i = 0; i < V; i++) { /* look-ahead heading on the target lane (the sine lanes' slope) */
         int64_t t = tl[i];
-        arg[i] = R->sine[t] ? R->slope_scale[t] * cos(R->pulsation[t] * (S(w, i, t) + speed[i] * TAU_PURSUIT) +
-                                                       R->phase[t])
-                            : 0.0;
+        if (!R->sine[t]) continue;
+        w->idx[m] = i;
+        arg[m++] = R->slope_scale[t] * cos(R->pulsation[t] * (S(w, i, t) + speed[i] * TAU_PURSUIT) + R->phase[t]);
     }
-    ATAN_N(arg, val, V);
+    ATAN_N(arg, val, m);
+    for (int64_t i = 0; i < V; i++) future[i] = R->heading[tl[i]];
+    for (int64_t k = 0; k < m; k++) future[w->idx[k]] = R->heading[tl[w->idx[k]]] + val[k];
     for (int64_t i = 0; i < V; i++) {
         int64_t t = tl[i];
-        future[i] = R->sine[t] ? R->heading[t] + val[i] : R->heading[t];
-        double lateral_speed_command = -KP_LATERAL * RR(w, i, t);
+        double lateral_speed_command = -KP_LATERAL * RR(R, w, i, t);
         arg[i] = np_clip(lateral_speed_command / not_zero(speed[i]), -1, 1);
     }
     ASIN_N(arg, val, V); /* heading command */
@@ -602,7 +643,7 @@ static void frame(const RoadT *R, Work *w, StateT *st, int64_t row, const int64_
         int64_t t = tl[i];
         double steer = np_clip(val[i], -M_PI / 3, M_PI / 3);
         if (w->linear[i] && hv)
-            steer = linear_steering_law(RR(w, i, t), future[i], heading[i], not_zero(speed[i]), length[i]);
+            steer = linear_steering_law(RR(R, w, i, t), future[i], heading[i], not_zero(speed[i]), length[i]);
         if (hv) steer = np_clip(steer, -M_PI / 3, M_PI / 3);
         w->steer[i] = steer;
         double acc = KP_A * (ts[i] - speed[i]);
@@ -654,35 +695,63 @@ static void frame(const RoadT *R, Work *w, StateT *st, int64_t row, const int64_
         w->y[i] = y[i];
         w->heading[i] = heading[i];
         w->speed[i] = speed[i];
-        w->cos_h[i] = cos(heading[i]);
-        w->sin_h[i] = sin(heading[i]);
+        w->trig_done[i] = 0;
     }
     coordinates(R, w, 0, V);
-    /* on_state_update: the closest lane, heading included; the lane heading first (sine lanes: one batch
-       per lane); the distances accumulate in w->s's spare use below, lane by lane */
-    for (int64_t i = 0; i < V; i++) w->t3[i] = INFINITY;
+    /* on_state_update: the closest lane, heading included (numpy's argmin: the first minimum). The straight
+       lanes first; a sine lane whose distance is certainly above their minimum (its |r| bound alone exceeds it)
+       cannot be the argmin and is not evaluated; the others get their exact distance, the lane headings of
+       those in one call of numpy's arctan per lane. */
+    double *best_straight = w->t3;
+    for (int64_t i = 0; i < V; i++) best_straight[i] = INFINITY;
     for (int64_t l = 0; l < L; l++) {
-        double *lane_h = val;
-        if (R->sine[l]) {
-            for (int64_t i = 0; i < V; i++) arg[i] = R->slope_scale[l] * cos(R->pulsation[l] * S(w, i, l) + R->phase[l]);
-            ATAN_N(arg, lane_h, V);
-            for (int64_t i = 0; i < V; i++) lane_h[i] = R->heading[l] + lane_h[i];
-        } else {
-            for (int64_t i = 0; i < V; i++) lane_h[i] = R->heading[l];
-        }
+        if (R->sine[l]) continue;
+        int64_t g = w->heading_group[l];
         for (int64_t i = 0; i < V; i++) {
-            if (!active[i]) continue;
             double s = S(w, i, l);
-            double d = fabs(RR(w, i, l)) + np_max(s - R->length[l], 0.0) + np_max(-s, 0.0) +
-                       fabs(wrap_to_pi(heading[i] - lane_h[i]));
-            double best_d = w->t3[i];
-            /* first minimum; a NaN distance wins and stays (numpy's argmin) */
-            if (l == 0 || (!isnan(best_d) && (isnan(d) || d < best_d))) {
-                w->t3[i] = d;
-                lane[i] = l;
-                w->lane[i] = l;
+            /* the heading error, once per group of straight lanes of equal heading (the same value) */
+            double he = g == l ? fabs(wrap_to_pi(heading[i] - R->heading[l])) : w->heading_error[i * L + g];
+            w->heading_error[i * L + l] = he;
+            double d = fabs(R_AT(w, i, l)) + np_max(s - R->length[l], 0.0) + np_max(-s, 0.0) + he;
+            w->dist[i * L + l] = d;
+            if (d < best_straight[i]) best_straight[i] = d;
+        }
+    }
+    for (int64_t l = 0; l < L; l++) {
+        if (!R->sine[l]) continue;
+        int64_t m = 0;
+        for (int64_t i = 0; i < V; i++) {
+            double s = S(w, i, l);
+            double bound = abs_r_bound(R, w, i, l) + np_max(s - R->length[l], 0.0) + np_max(-s, 0.0);
+            if (!active[i] || bound > best_straight[i]) {
+                w->dist[i * L + l] = INFINITY; /* above a straight lane's distance (or no vehicle): not the minimum */
+                continue;
+            }
+            w->idx[m] = i;
+            arg[m] = R->slope_scale[l] * cos(R->pulsation[l] * s + R->phase[l]);
+            m++;
+        }
+        ATAN_N(arg, val, m);
+        for (int64_t k = 0; k < m; k++) {
+            int64_t i = w->idx[k];
+            double s = S(w, i, l);
+            w->dist[i * L + l] = fabs(RR(R, w, i, l)) + np_max(s - R->length[l], 0.0) + np_max(-s, 0.0) +
+                                 fabs(wrap_to_pi(heading[i] - (R->heading[l] + val[k])));
+        }
+    }
+    for (int64_t i = 0; i < V; i++) {
+        if (!active[i]) continue;
+        int64_t best = 0;
+        double best_d = w->dist[i * L];
+        for (int64_t l = 1; l < L && !isnan(best_d); l++) {
+            double d = w->dist[i * L + l];
+            if (isnan(d) || d < best_d) {
+                best = l;
+                best_d = d;
             }
         }
+        lane[i] = best;
+        w->lane[i] = best;
     }
     handle_collisions(w, dt, crashed, ix, iy);
 }
@@ -697,17 +766,19 @@ int64_t shieldpis_abi(void) { return ABI_VERSION; }
  * k / frames_per_decision; -1 = no action), or NULL. accelerations (E, n_frames, V): CAV overrides (NaN: none),
  * or NULL. rec_* (E, V, n_frames + 1 [, 4]): the states (x, y, heading, speed), crashed, lane, target lane and
  * target speed of every sample, sample 0 the input; all NULL for no record.
- * Returns 0, or -1 when out of memory.
+ * Returns 0; -1 when out of memory; -2 when a lane or target lane index is not a lane of the road.
  */
 int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t n_frames, int64_t frames_per_decision,
                       const int64_t *schedule, int64_t H, const double *accelerations, double *rec_states,
                       uint8_t *rec_crashed, int64_t *rec_lane, int64_t *rec_target, double *rec_target_speed) {
     int64_t O = R->n_obstacles, N = V + O, L = R->n_lanes, T = n_frames + 1;
+    for (int64_t k = 0; k < E * V; k++)
+        if (st->lane[k] < 0 || st->lane[k] >= L || st->target_lane[k] < 0 || st->target_lane[k] >= L) return -2;
     Work w;
     w.V = V;
     w.N = N;
     w.L = L;
-    size_t nd = 12 * N + 2 * N * L + 8 * V, ni = N + 3 * V, nb = 2 * N + N * L + 2 * V;
+    size_t nd = 12 * N + 2 * N * L + 8 * V + 2 * V * L, ni = N + 4 * V + L, nb = 3 * N + 2 * N * L + 2 * V;
     double *dbuf = malloc(nd * sizeof(double));
     int64_t *ibuf = malloc(ni * sizeof(int64_t));
     uint8_t *bbuf = malloc(nb);
@@ -736,17 +807,31 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
     w.t1 = dp, dp += V;
     w.t2 = dp, dp += V;
     w.t3 = dp, dp += V;
+    w.dist = dp, dp += V * L;
+    w.heading_error = dp, dp += V * L;
     w.time_wanted = dp, dp += V;
     w.min_acc_gain = dp, dp += V;
     w.lane = ibuf;
     w.target = ibuf + N;
     w.target_before = ibuf + N + V;
     w.final = ibuf + N + 2 * V;
+    w.idx = ibuf + N + 3 * V;
+    w.heading_group = ibuf + N + 4 * V;
+    for (int64_t l = 0; l < L; l++) { /* the first straight lane of the same heading */
+        w.heading_group[l] = l;
+        for (int64_t m = 0; m < l; m++)
+            if (!R->sine[m] && !R->sine[l] && R->heading[m] == R->heading[l]) {
+                w.heading_group[l] = m;
+                break;
+            }
+    }
     w.is_vehicle = bbuf;
     w.present = bbuf + N;
     w.on = bbuf + 2 * N;
     w.linear = bbuf + 2 * N + N * L;
     w.mid = w.linear + V;
+    w.r_done = w.mid + V;
+    w.trig_done = w.r_done + N * L;
     w.theta = tbuf;
 
     for (int64_t e = 0; e < E; e++) {
@@ -774,8 +859,7 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
             w.width[n] = box[4];
             w.lane[n] = R->obstacle_lane[o];
             w.target_speed[n] = NAN;
-            w.cos_h[n] = cos(box[2]);
-            w.sin_h[n] = sin(box[2]);
+            w.trig_done[n] = 0;
             w.is_vehicle[n] = 0;
             w.present[n] = 1;
         }
