@@ -204,7 +204,8 @@ typedef struct {
     /* per vehicle */
     int64_t *target, *target_before, *final;
     double *steer, *acc, *t1, *t2, *t3, *dist, *heading_error;
-    int64_t *idx, *heading_group;
+    int64_t *idx, *heading_group, *order, *pairs; /* objects sorted by x; candidate pairs a N + b */
+    int64_t n_order;
     uint8_t *linear, *mid;
     double *time_wanted, *min_acc_gain;
     const double **theta;
@@ -467,45 +468,98 @@ static void sat_pair(double pa[4][2], double pb[4][2], const double da[2], const
 }
 
 /* collision.handle_collisions: crashes (OR-ed into crashed) and the impacts of the next step */
-static void handle_collisions(Work *w, double dt, uint8_t *crashed, double *impact_x, double *impact_y) {
+/* One checked pair (a, b), a a vehicle before b in road order: highway-env's tests and effects */
+static void collide_pair(Work *w, int64_t a, int64_t b, double dt, uint8_t *crashed, double *impact_x,
+                         double *impact_y) {
     int64_t V = w->V;
-    for (int64_t i = 0; i < V; i++) impact_x[i] = impact_y[i] = NAN;
-    for (int64_t a = 0; a < V; a++) {
-        if (!w->present[a]) continue;
-        double diag_a = w->diag[a];
-        for (int64_t b = a + 1; b < w->N; b++) { /* vehicles after a, then the obstacles: highway-env's order */
-            if (!w->present[b]) continue;
-            double diag_b = w->diag[b];
-            double dx = w->x[b] - w->x[a], dy = w->y[b] - w->y[a];
-            double reach = (diag_a + diag_b) / 2 + w->speed[a] * dt;
-            if (!(fabs(dx) <= reach && fabs(dy) <= reach && hypot(dx, dy) <= reach)) continue;
-            double pa[4][2], pb[4][2], da[2], db[2], t[2];
-            trig(w, a);
-            trig(w, b);
-            polygon(w->x[a], w->y[a], w->cos_h[a], w->sin_h[a], w->length[a], w->width[a], pa);
-            polygon(w->x[b], w->y[b], w->cos_h[b], w->sin_h[b], w->length[b], w->width[b], pb);
-            da[0] = w->speed[a] * w->cos_h[a] * dt;
-            da[1] = w->speed[a] * w->sin_h[a] * dt;
-            db[0] = w->speed[b] * w->cos_h[b] * dt;
-            db[1] = w->speed[b] * w->sin_h[b] * dt;
-            int inter, will;
-            sat_pair(pa, pb, da, db, &inter, &will, t);
-            int b_vehicle = b < V;
-            if (inter) {
-                crashed[a] = 1;
-                if (b_vehicle) crashed[b] = 1;
-            }
-            if (will) {
-                double share = b_vehicle ? 0.5 : 1.0;
-                impact_x[a] = t[0] * share;
-                impact_y[a] = t[1] * share;
-                if (b_vehicle) {
-                    impact_x[b] = t[0] * -0.5;
-                    impact_y[b] = t[1] * -0.5;
-                }
-            }
+    double dx = w->x[b] - w->x[a], dy = w->y[b] - w->y[a];
+    double reach = (w->diag[a] + w->diag[b]) / 2 + w->speed[a] * dt;
+    if (!(fabs(dx) <= reach && fabs(dy) <= reach && hypot(dx, dy) <= reach)) return;
+    double pa[4][2], pb[4][2], da[2], db[2], t[2];
+    trig(w, a);
+    trig(w, b);
+    polygon(w->x[a], w->y[a], w->cos_h[a], w->sin_h[a], w->length[a], w->width[a], pa);
+    polygon(w->x[b], w->y[b], w->cos_h[b], w->sin_h[b], w->length[b], w->width[b], pb);
+    da[0] = w->speed[a] * w->cos_h[a] * dt;
+    da[1] = w->speed[a] * w->sin_h[a] * dt;
+    db[0] = w->speed[b] * w->cos_h[b] * dt;
+    db[1] = w->speed[b] * w->sin_h[b] * dt;
+    int inter, will;
+    sat_pair(pa, pb, da, db, &inter, &will, t);
+    int b_vehicle = b < V;
+    if (inter) {
+        crashed[a] = 1;
+        if (b_vehicle) crashed[b] = 1;
+    }
+    if (will) {
+        double share = b_vehicle ? 0.5 : 1.0;
+        impact_x[a] = t[0] * share;
+        impact_y[a] = t[1] * share;
+        if (b_vehicle) {
+            impact_x[b] = t[0] * -0.5;
+            impact_y[b] = t[1] * -0.5;
         }
     }
+}
+
+/* collision.handle_collisions: crashes (OR-ed into crashed) and the impacts of the next step.
+
+   Pairs are checked in highway-env's order (for each vehicle a: the vehicles after it, then the obstacles); a
+   later pair overwrites an earlier impact. Only pairs that can pass the first test, |dx| <= reach, are
+   visited: with the present objects sorted by x, a pair more than B = max diagonal + max speed dt apart in x
+   fails it (reach = (d_a + d_b) / 2 + v_a dt rounds to at most B, rounding being monotonic, and so does every
+   pair further along the sorted order), so each object's scan stops there. The candidates are then taken
+   in road order, and each runs the full test. Non-finite positions or speeds take the plain double loop. */
+static void handle_collisions(Work *w, double dt, uint8_t *crashed, double *impact_x, double *impact_y) {
+    int64_t V = w->V, N = w->N, m = 0;
+    for (int64_t i = 0; i < V; i++) impact_x[i] = impact_y[i] = NAN;
+    double max_diag = 0, max_speed = 0;
+    int finite = 1;
+    for (int64_t n = 0; n < N; n++) {
+        if (!w->present[n]) continue;
+        if (!isfinite(w->x[n]) || !isfinite(w->speed[n]) || !isfinite(w->diag[n])) finite = 0;
+        if (w->diag[n] > max_diag) max_diag = w->diag[n];
+        if (fabs(w->speed[n]) > max_speed) max_speed = fabs(w->speed[n]);
+    }
+    if (!finite) {
+        for (int64_t a = 0; a < V; a++) {
+            if (!w->present[a]) continue;
+            for (int64_t b = a + 1; b < N; b++)
+                if (w->present[b]) collide_pair(w, a, b, dt, crashed, impact_x, impact_y);
+        }
+        return;
+    }
+    int64_t *order = w->order; /* the present objects (a scene's presence is fixed), in the last frame's x
+                                  order: nearly sorted, so insertion sort is cheap */
+    m = w->n_order;
+    for (int64_t k = 1; k < m; k++) {
+        int64_t o = order[k], j = k - 1;
+        while (j >= 0 && w->x[order[j]] > w->x[o]) {
+            order[j + 1] = order[j];
+            j--;
+        }
+        order[j + 1] = o;
+    }
+    double bound = max_diag + max_speed * dt;
+    int64_t n_cand = 0, *cand = w->pairs;
+    for (int64_t p = 0; p < m; p++) {
+        int64_t u = order[p];
+        for (int64_t q = p + 1; q < m; q++) {
+            int64_t v = order[q];
+            if (w->x[v] - w->x[u] > bound) break;
+            int64_t a = u < v ? u : v, b = u < v ? v : u;
+            if (a < V) cand[n_cand++] = a * N + b; /* obstacle pairs are not checked */
+        }
+    }
+    for (int64_t k = 1; k < n_cand; k++) { /* road order */
+        int64_t c = cand[k], j = k - 1;
+        while (j >= 0 && cand[j] > c) {
+            cand[j + 1] = cand[j];
+            j--;
+        }
+        cand[j + 1] = c;
+    }
+    for (int64_t k = 0; k < n_cand; k++) collide_pair(w, cand[k] / N, cand[k] % N, dt, crashed, impact_x, impact_y);
 }
 
 /* ------------------------------------------------------------------ the frame */
@@ -778,7 +832,7 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
     w.V = V;
     w.N = N;
     w.L = L;
-    size_t nd = 12 * N + 2 * N * L + 8 * V + 2 * V * L, ni = N + 4 * V + L, nb = 3 * N + 2 * N * L + 2 * V;
+    size_t nd = 12 * N + 2 * N * L + 8 * V + 2 * V * L, ni = N + 4 * V + L + N + N * N, nb = 3 * N + 2 * N * L + 2 * V;
     double *dbuf = malloc(nd * sizeof(double));
     int64_t *ibuf = malloc(ni * sizeof(int64_t));
     uint8_t *bbuf = malloc(nb);
@@ -817,6 +871,8 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
     w.final = ibuf + N + 2 * V;
     w.idx = ibuf + N + 3 * V;
     w.heading_group = ibuf + N + 4 * V;
+    w.order = w.heading_group + L;
+    w.pairs = w.order + N;
     for (int64_t l = 0; l < L; l++) { /* the first straight lane of the same heading */
         w.heading_group[l] = l;
         for (int64_t m = 0; m < l; m++)
@@ -863,6 +919,9 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
             w.is_vehicle[n] = 0;
             w.present[n] = 1;
         }
+        w.n_order = 0; /* the scene's present objects, for the collision pass's x order */
+        for (int64_t n = 0; n < N; n++)
+            if (w.present[n]) w.order[w.n_order++] = n;
         coordinates(R, &w, V, N);
         for (int64_t n = 0; n < N; n++) w.diag[n] = sqrt(w.length[n] * w.length[n] + w.width[n] * w.width[n]);
 
