@@ -112,12 +112,14 @@ def format_compare(report: dict) -> list[str]:
              f"seeds {report['seed']}-{report['seed'] + report['episodes'] - 1}), random policy over each CAV's "
              "available actions, the same episodes for every shield",
              f"{'shield':<7} {'steps':>7} {'collision rate':>14} {'(as coded)':>10} {'CAV speed [m/s]':>15} "
-             f"{'interventions':>13} {'accel. deviation [m/s2]':>23} {'uncertified':>11} {'shield ms':>9}"]
+             f"{'interventions':>13} {'accel. deviation [m/s2]':>23} {'uncertified':>11} {'shield ms':>9} "
+             f"{'certified-step crashes':>22}"]
     for r in report["rows"]:
         lines.append(f"{r['shield']:<7} {r['steps']:>7d} {r['collision_rate']:>14.3f} "
                      f"{r['collision_rate_as_coded']:>10.4f} {r['mean_cav_speed']:>15.2f} "
                      f"{r['intervention_rate']:>13.4f} {_num(r['mean_acceleration_deviation'], 23, 3)} "
-                     f"{r['uncertified_step_fraction']:>11.4f} {r['shield_median_ms']:>9.2f}")
+                     f"{r['uncertified_step_fraction']:>11.4f} {r['shield_median_ms']:>9.2f} "
+                     f"{r['certified_step_collisions']:>22d}")
     lines += [f"note: {note}" for note in report["skipped"]]
     return lines
 
