@@ -195,9 +195,12 @@ def test_interventions_on_reference_env_decisions_are_certified_profiles_or_repo
     profiles = 0
     for _, scene, proposal, _ in _decision_scenes(40, 1):
         result = assert_sound(shield, scene, proposal)
-        if result.extra.get("fallback"):
+        if result.extra.get("fallback") == "sem":
             assert result.extra["fallback_reason"] and all(
                 c.fallback.startswith("sem") for c in result.certificates.values())
+        elif result.extra.get("fallback") == "alternative":  # the QP path on another action certifies all
+            assert result.certified and result.extra["fallback_reason"] and result.extra["alternative"]
+            _recheck(scene, result)
         elif result.accelerations:
             profiles += 1
             assert result.certified

@@ -52,7 +52,11 @@ current actions and overrides (the CAVs of higher priority with their decided pr
    check). When it does not certify every CAV, or OSQP reported anything but ``solved`` for a CAV whose
    action could not be dropped, the result is the SEM's (run on the same scene and proposal) and says so:
    ``extra["fallback"] = "sem"``, ``extra["fallback_reason"]``, and each certificate's ``fallback``
-   starts with ``sem``. Infeasibility is reported, never absorbed by a slack variable.
+   starts with ``sem``. Infeasibility is reported, never absorbed by a slack variable;
+5. when the SEM's result leaves a CAV uncertified, each of that CAV's other available actions goes through
+   steps 1-4 (the other CAVs at the result's actions); the first whose final roll-out certifies every CAV is
+   the result (``extra["fallback"] = "alternative"``, ``extra["alternative"]``): a discrete action the SEM
+   rejects under its speed controller can be safe with a profile.
 
 The profile is applied as a continuous acceleration override (``ShieldResult.accelerations``: one value per
 sample interval, replacing the CAV's speed controller; steering stays with its lateral controller), which
@@ -66,7 +70,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from shieldpis.geometry.sat import TOUCH_TOL
-from shieldpis.intent import DEFAULT_HORIZON, FRAMES_PER_DECISION, SIM_DT, action_schedule, rollout_cavs
+from shieldpis.intent import (
+    DEFAULT_HORIZON,
+    FRAMES_PER_DECISION,
+    SIM_DT,
+    action_schedule,
+    available_actions,
+    rollout_cavs,
+)
 from shieldpis.models import Simulator, TrafficState
 from shieldpis.models.control import IDLE, LANE_LEFT, LANE_RIGHT
 from shieldpis.predict import Trajectories, cav_actions, joint_rollout_state
@@ -389,17 +400,48 @@ class QPShield:
         with Timer() as timer:
             proposed = cav_actions(scene, actions)
             outcome = self._correct(scene, proposed)
-            if outcome["fallback_reason"] is None:
-                result = base_result(self.name, scene, proposed, outcome["actions"], outcome["traj"],
-                                     self.safety_distance, self.intent_model, self.prediction_model, self.horizon,
-                                     0.0, accelerations=outcome["accelerations"] or None,
-                                     extra=outcome["extra"], separation=outcome["separation"])
-                if not result.certified:
-                    bad = [cid for cid, c in result.certificates.items() if not c.certified]
-                    outcome["fallback_reason"] = f"the final joint roll-out does not certify {', '.join(bad)}"
+            result = self._result(scene, proposed, outcome)
             if outcome["fallback_reason"] is not None:
-                result = self._fallback(scene, proposed, outcome)
+                result = self._improve(scene, proposed, self._fallback(scene, proposed, outcome))
         return replace(result, timing_ms=timer.ms)
+
+    def _result(self, scene: Scene, proposed: np.ndarray, outcome: dict) -> ShieldResult | None:
+        """The certified result of a QP outcome; None (and the reason in the outcome) when it has none."""
+        if outcome["fallback_reason"] is not None:
+            return None
+        result = base_result(self.name, scene, proposed, outcome["actions"], outcome["traj"], self.safety_distance,
+                             self.intent_model, self.prediction_model, self.horizon, 0.0,
+                             accelerations=outcome["accelerations"] or None, extra=outcome["extra"],
+                             separation=outcome["separation"])
+        if not result.certified:
+            bad = [cid for cid, c in result.certificates.items() if not c.certified]
+            outcome["fallback_reason"] = f"the final joint roll-out does not certify {', '.join(bad)}"
+            return None
+        return result
+
+    def _improve(self, scene: Scene, proposed: np.ndarray, result: ShieldResult) -> ShieldResult:
+        """After the SEM fallback, a CAV it left uncertified tries each of its other available actions (the
+        other CAVs at the result's actions) through the QP path; the first that certifies every CAV is taken
+        (``extra["fallback"] = "alternative"``). The SEM judges discrete actions under their own speed
+        controllers; with a profile, an action it rejected (a lane change away from the merge-lane end that
+        needs braking, say) can be safe. So an uncertified CAV of a QP result has no single action the QP
+        path certifies, which is what ``proofs_tests/test_proofs.py`` (fallback honesty) checks."""
+        mask = available_actions(scene)
+        for c, cid in enumerate(scene.cav_ids):
+            cert = result.certificates[cid]
+            if cert.certified or (cert.first_conflict is not None and cert.first_conflict[0] == 0):
+                continue  # certified, or in conflict in the scene itself, which no action removes
+            for a in np.flatnonzero(mask[c]):
+                if a == result.actions[cid]:
+                    continue
+                trial = cav_actions(scene, {**result.actions, cid: int(a)})
+                outcome = self._correct(scene, trial)
+                found = self._result(scene, proposed, outcome)
+                if found is not None:
+                    extra = {**found.extra, "fallback": "alternative", "alternative": {cid: ACTIONS[int(a)]},
+                             "fallback_reason": result.extra.get("fallback_reason")}
+                    return replace(found, extra=extra)
+        return result
 
     def _fallback(self, scene: Scene, proposed: np.ndarray, outcome: dict) -> ShieldResult:
         sem = self._sem.correct(scene, proposed)
