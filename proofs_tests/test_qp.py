@@ -225,6 +225,27 @@ def test_a_cav_closing_on_a_slow_leader_gets_the_closest_safe_profile():
     assert report["solves"][-1]["status"] == "solved" and not report["dropped_lane_change"]
 
 
+def test_an_sem_fallback_that_leaves_a_cav_uncertified_tries_its_other_actions():
+    """A CAV standing 6 m behind an HV that brakes for the merge-lane end: IDLE's QP is infeasible, the SEM
+    rejects LANE_LEFT under its own speed controller and leaves the CAV uncertified; LANE_LEFT with a QP
+    profile is safe, and is the result (found by the fallback-honesty property on a clean run)."""
+    from shieldpis import Scene
+
+    scene = Scene.from_dict({"schema": "shieldpis.scene/1", "road": "paper-merge", "vehicles": [
+        {"id": "hv0", "kind": "hv", "style": "normal", "x": 417.5, "y": 0.0, "heading": 0.0, "speed": 2.0,
+         "length": 5.0, "width": 2.0, "lane": ["b", "c", 0], "target_lane": ["b", "c", 0], "target_speed": 2.0},
+        {"id": "hv1", "kind": "hv", "style": "normal", "x": 417.5, "y": 4.0, "heading": 0.0, "speed": 11.0,
+         "length": 5.0, "width": 1.8, "lane": ["b", "c", 1], "target_lane": ["b", "c", 1], "target_speed": 0.0},
+        {"id": "cav0", "kind": "cav", "x": 411.5, "y": 4.0, "heading": 0.0, "speed": 0.0, "length": 5.0,
+         "width": 2.0, "lane": ["b", "c", 1], "target_lane": ["b", "c", 1], "target_speed": 10.0}]})
+    assert not make_shield("sem").correct(scene, {"cav0": 1}).certified
+    result = assert_sound(make_shield("qp"), scene, {"cav0": 1})
+    assert result.certified and result.actions == {"cav0": 0} and result.accelerations
+    assert result.extra["fallback"] == "alternative" and result.extra["alternative"] == {"cav0": "LANE_LEFT"}
+    assert "IDLE" in result.extra["fallback_reason"] and result.intervened == ["cav0"]
+    _recheck(scene, result)
+
+
 def test_an_infeasible_qp_falls_back_to_the_sem_and_says_so():
     """At 25 m/s, 22 m before the obstacle at the merge-lane end, no profile within the braking bound stops in
     time: OSQP reports infeasible, the result is the SEM's, and every certificate names the fallback."""
