@@ -1,4 +1,5 @@
-"""Hypothesis profiles: ``ci`` (fast, the default, used by ``make test``) and ``thorough`` (``make proofs``).
+"""Hypothesis profiles: ``ci`` (fast, derandomized, the default, used by ``make test``) and ``thorough``
+(``make proofs``: 10,000 random examples per property).
 
 Select with ``HYPOTHESIS_PROFILE=thorough``. On failure Hypothesis prints the falsifying example and a
 ``@reproduce_failure`` blob; the example database lives in ``.hypothesis/`` so a rerun replays it first.
@@ -8,8 +9,11 @@ import os
 
 from hypothesis import HealthCheck, Verbosity, settings
 
+# ci: the same examples on every run (derived from each test's source), so that `make test` on a clean clone
+# gives what it gave here; new examples are `thorough`'s job
 settings.register_profile(
-    "ci", max_examples=60, deadline=None, print_blob=True, suppress_health_check=[HealthCheck.too_slow]
+    "ci", max_examples=60, deadline=None, print_blob=True, derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow]
 )
 settings.register_profile(
     "thorough", max_examples=10_000, deadline=None, print_blob=True, verbosity=Verbosity.normal,
