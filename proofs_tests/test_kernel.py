@@ -208,3 +208,17 @@ def test_numpy_loops_are_in_use_on_this_build():
 
 def test_default_kernel_is_what_the_environment_says():
     assert _ckernel.resolve(None) == ("numpy" if os.environ.get("SHIELDPIS_KERNEL") == "numpy" else "c")
+
+
+def test_no_vehicles_and_no_obstacles():
+    """Zero-sized buffers (an empty batch row on a road without obstacles) are not an allocation failure."""
+    from shieldpis import Road
+    from shieldpis.road import Lane
+
+    road = Road.from_lanes([Lane(("a", "b", 0), (0.0, 0.0), (100.0, 0.0))])
+    dtypes = {"lane": np.int64, "target_lane": np.int64, "style": np.int64, "crashed": bool, "is_cav": bool,
+              "active": bool}
+    state = TrafficState(**{name: np.zeros((2, 0), dtype=dtypes.get(name, float))
+                            for name in TrafficState.__dataclass_fields__})
+    _, recorded = Simulator(road, kernel="c").run(state, 3, record=True)
+    assert recorded[0].shape == (2, 0, 4, 4)

@@ -833,10 +833,11 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
     w.N = N;
     w.L = L;
     size_t nd = 12 * N + 2 * N * L + 8 * V + 2 * V * L, ni = N + 4 * V + L + N + N * N, nb = 3 * N + 2 * N * L + 2 * V;
-    double *dbuf = malloc(nd * sizeof(double));
-    int64_t *ibuf = malloc(ni * sizeof(int64_t));
-    uint8_t *bbuf = malloc(nb);
-    const double **tbuf = malloc((V ? V : 1) * sizeof(double *));
+    /* at least one element each: malloc(0) may return NULL, which would read as out of memory */
+    double *dbuf = malloc((nd + 1) * sizeof(double));
+    int64_t *ibuf = malloc((ni + 1) * sizeof(int64_t));
+    uint8_t *bbuf = malloc(nb + 1);
+    const double **tbuf = malloc((V + 1) * sizeof(double *));
     if (!dbuf || !ibuf || !bbuf || !tbuf) {
         free(dbuf), free(ibuf), free(bbuf), free(tbuf);
         return -1;
