@@ -246,6 +246,25 @@ def test_an_sem_fallback_that_leaves_a_cav_uncertified_tries_its_other_actions()
     _recheck(scene, result)
 
 
+def test_a_certified_correction_through_a_dropped_lane_change_is_a_fixed_point():
+    """A CAV standing on the merge lane while an HV passes: LANE_LEFT's QP is infeasible and the dropped lane
+    change ends at IDLE with a certified profile; proposing that IDLE again must give IDLE again, though IDLE's
+    own QP (linearised on its own roll-out) is infeasible (found by the thorough profile)."""
+    from shieldpis import Scene
+
+    scene = Scene.from_dict({"schema": "shieldpis.scene/1", "road": "paper-merge", "vehicles": [
+        {"id": "cav0", "kind": "cav", "x": 401.5, "y": 4.0, "heading": 0.0, "speed": 0.0, "length": 5.0,
+         "width": 2.0, "lane": ["b", "c", 1], "target_lane": ["b", "c", 1], "target_speed": 30.0},
+        {"id": "hv0", "kind": "hv", "style": "normal", "x": 388.5, "y": 0.0, "heading": 0.0, "speed": 23.0,
+         "length": 5.0, "width": 2.0, "lane": ["b", "c", 0], "target_lane": ["b", "c", 0], "target_speed": 21.0,
+         "delta": 3.5}]})
+    first = assert_idempotent(make_shield("qp"), scene, {"cav0": 0})
+    assert first.certified and first.actions == {"cav0": 1}
+    again = make_shield("qp").correct(scene, first.actions)
+    assert again.certified and again.extra["linearised_on"] == {"cav0": "LANE_LEFT"}
+    _recheck(scene, again)
+
+
 def test_an_infeasible_qp_falls_back_to_the_sem_and_says_so():
     """At 25 m/s, 22 m before the obstacle at the merge-lane end, no profile within the braking bound stops in
     time: OSQP reports infeasible, the result is the SEM's, and every certificate names the fallback."""

@@ -53,7 +53,12 @@ current actions and overrides (the CAVs of higher priority with their decided pr
    action could not be dropped, the result is the SEM's (run on the same scene and proposal) and says so:
    ``extra["fallback"] = "sem"``, ``extra["fallback_reason"]``, and each certificate's ``fallback``
    starts with ``sem``. Infeasibility is reported, never absorbed by a slack variable;
-5. when the SEM's result leaves a CAV uncertified, each of that CAV's other available actions goes through
+5. before that fallback, the procedure is started from each CAV's other available actions in turn; an outcome
+   whose final actions are the proposal's and which certifies every CAV is the result
+   (``extra["linearised_on"]``): the QP linearises the others on the current joint roll-out, so a start from
+   another action can find a certified profile for the proposed one (this keeps certified corrections fixed
+   points of the shield);
+6. when the SEM's result leaves a CAV uncertified, each of that CAV's other available actions goes through
    steps 1-4 (the other CAVs at the result's actions); the first whose final roll-out certifies every CAV is
    the result (``extra["fallback"] = "alternative"``, ``extra["alternative"]``): a discrete action the SEM
    rejects under its speed controller can be safe with a profile.
@@ -401,9 +406,32 @@ class QPShield:
             proposed = cav_actions(scene, actions)
             outcome = self._correct(scene, proposed)
             result = self._result(scene, proposed, outcome)
-            if outcome["fallback_reason"] is not None:
+            if result is None:
+                result = self._keeping(scene, proposed)
+            if result is None:
                 result = self._improve(scene, proposed, self._fallback(scene, proposed, outcome))
         return replace(result, timing_ms=timer.ms)
+
+    def _keeping(self, scene: Scene, proposed: np.ndarray) -> ShieldResult | None:
+        """When the proposal's own QP fails: a certified outcome that keeps every proposed action, found by
+        starting the procedure from one CAV's other available action (its QP then linearised on that
+        action's joint roll-out, the others reacting to it; a dropped lane change, say, ends at the proposed
+        IDLE with a profile the proposal's own roll-out did not lead to). ``extra["linearised_on"]`` names
+        the start. This is what keeps a certified correction of such a scene a fixed point of the shield."""
+        mask = available_actions(scene)
+        for c, cid in enumerate(scene.cav_ids):
+            for a in np.flatnonzero(mask[c]):
+                if a == proposed[c]:
+                    continue
+                start = proposed.copy()
+                start[c] = a
+                outcome = self._correct(scene, start)
+                if not np.array_equal(outcome["actions"], proposed):
+                    continue
+                found = self._result(scene, proposed, outcome)
+                if found is not None:
+                    return replace(found, extra={**found.extra, "linearised_on": {cid: ACTIONS[int(a)]}})
+        return None
 
     def _result(self, scene: Scene, proposed: np.ndarray, outcome: dict) -> ShieldResult | None:
         """The certified result of a QP outcome; None (and the reason in the outcome) when it has none."""
