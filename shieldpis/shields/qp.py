@@ -418,20 +418,24 @@ class QPShield:
         action's joint roll-out, the others reacting to it; a dropped lane change, say, ends at the proposed
         IDLE with a profile the proposal's own roll-out did not lead to). ``extra["linearised_on"]`` names
         the start. This is what keeps a certified correction of such a scene a fixed point of the shield."""
-        mask = available_actions(scene)
-        for c, cid in enumerate(scene.cav_ids):
-            for a in np.flatnonzero(mask[c]):
-                if a == proposed[c]:
-                    continue
-                start = proposed.copy()
-                start[c] = a
-                outcome = self._correct(scene, start)
-                if not np.array_equal(outcome["actions"], proposed):
-                    continue
-                found = self._result(scene, proposed, outcome)
-                if found is not None:
-                    return replace(found, extra={**found.extra, "linearised_on": {cid: ACTIONS[int(a)]}})
+        for cid, a, outcome in self._single_changes(scene, proposed, range(scene.n_cavs)):
+            if not np.array_equal(outcome["actions"], proposed):
+                continue
+            found = self._result(scene, proposed, outcome)
+            if found is not None:
+                return replace(found, extra={**found.extra, "linearised_on": {cid: ACTIONS[a]}})
         return None
+
+    def _single_changes(self, scene: Scene, base: np.ndarray, cavs):
+        """``(cav id, action, outcome of _correct)`` for each other available action of each CAV in ``cavs``
+        (indices, in order), the other CAVs at ``base``; lazily, so a caller that stops early pays no more."""
+        mask = available_actions(scene)
+        for c in cavs:
+            for a in np.flatnonzero(mask[c]):
+                if a != base[c]:
+                    start = base.copy()
+                    start[c] = a
+                    yield scene.cav_ids[c], int(a), self._correct(scene, start)
 
     def _result(self, scene: Scene, proposed: np.ndarray, outcome: dict) -> ShieldResult | None:
         """The certified result of a QP outcome; None (and the reason in the outcome) when it has none."""
@@ -454,21 +458,15 @@ class QPShield:
         controllers; with a profile, an action it rejected (a lane change away from the merge-lane end that
         needs braking, say) can be safe. So an uncertified CAV of a QP result has no single action the QP
         path certifies, which is what ``proofs_tests/test_proofs.py`` (fallback honesty) checks."""
-        mask = available_actions(scene)
-        for c, cid in enumerate(scene.cav_ids):
-            cert = result.certificates[cid]
-            if cert.certified or (cert.first_conflict is not None and cert.first_conflict[0] == 0):
-                continue  # certified, or in conflict in the scene itself, which no action removes
-            for a in np.flatnonzero(mask[c]):
-                if a == result.actions[cid]:
-                    continue
-                trial = cav_actions(scene, {**result.actions, cid: int(a)})
-                outcome = self._correct(scene, trial)
-                found = self._result(scene, proposed, outcome)
-                if found is not None:
-                    extra = {**found.extra, "fallback": "alternative", "alternative": {cid: ACTIONS[int(a)]},
-                             "fallback_reason": result.extra.get("fallback_reason")}
-                    return replace(found, extra=extra)
+        certs = [result.certificates[cid] for cid in scene.cav_ids]
+        stuck = [c for c, cert in enumerate(certs)  # uncertified, and not by a conflict no action removes
+                 if not cert.certified and not (cert.first_conflict is not None and cert.first_conflict[0] == 0)]
+        for cid, a, outcome in self._single_changes(scene, cav_actions(scene, result.actions), stuck):
+            found = self._result(scene, proposed, outcome)
+            if found is not None:
+                extra = {**found.extra, "fallback": "alternative", "alternative": {cid: ACTIONS[a]},
+                         "fallback_reason": result.extra.get("fallback_reason")}
+                return replace(found, extra=extra)
         return result
 
     def _fallback(self, scene: Scene, proposed: np.ndarray, outcome: dict) -> ShieldResult:
