@@ -225,6 +225,54 @@ def test_a_cav_closing_on_a_slow_leader_gets_the_closest_safe_profile():
     assert report["solves"][-1]["status"] == "solved" and not report["dropped_lane_change"]
 
 
+def test_a_certified_profile_proposed_again_is_kept_as_it_is():
+    """A result with a profile, proposed again with it (``accelerations=``), comes back unchanged: the joint
+    roll-out of actions and profiles is conflict-free, so no QP runs and nothing counts as an intervention."""
+    scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
+                    _hv("hv0", 222.0, 0.0, 12.0, ["a", "b", 0])], {"cav0": 3})
+    shield = make_shield("qp")
+    first = shield.correct(scene)
+    assert first.certified and first.accelerations
+    again = shield.correct(scene, first.actions, accelerations=first.accelerations)
+    assert again.actions == first.actions and again.accelerations == first.accelerations
+    assert again.certified and again.intervened == [] and again.extra["passes"] == 0
+    assert again.proposed_accelerations == first.accelerations
+    assert again.to_dict()["proposed_accelerations"] == first.accelerations
+    np.testing.assert_array_equal(again.trajectories.states, first.trajectories.states)
+    _recheck(scene, again)
+
+
+def test_a_proposed_profile_in_conflict_is_the_qps_reference():
+    """IDLE with a proposed full-throttle profile into a slow leader: the QP corrects the profile (the
+    minimal deviation from the proposed one, not from IDLE's speed controller) and the result is certified."""
+    scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
+                    _hv("hv0", 225.0, 0.0, 12.0, ["a", "b", 0])], {"cav0": 1})
+    shield = make_shield("qp")
+    throttle = [qp.A_MAX] * N
+    result = shield.correct(scene, accelerations={"cav0": throttle})
+    assert result.certified and result.intervened == ["cav0"] and result.actions == {"cav0": 1}
+    acc = np.array(result.accelerations["cav0"])
+    assert acc.min() < 0 and abs(acc[-1] - qp.A_MAX) < 1e-6  # brakes early, back to the proposed throttle
+    plain = shield.correct(scene)  # IDLE under its speed controller: a correction further from the throttle
+    plain_acc = np.array(plain.accelerations["cav0"]) if plain.accelerations else np.zeros(N)
+    assert np.sum((acc - qp.A_MAX) ** 2) < np.sum((plain_acc - qp.A_MAX) ** 2)
+    _recheck(scene, result)
+    assert_sound(shield, scene, {"cav0": 1})
+
+
+@pytest.mark.parametrize("accelerations, message", [
+    ([1.0] * N, "accelerations: must be a mapping"),
+    ({"cav9": [0.0] * N}, "accelerations.cav9: no CAV has this id"),
+    ({"cav0": [0.0] * (N - 1)}, "accelerations.cav0: must be 24 finite numbers"),
+    ({"cav0": [float("nan")] * N}, "accelerations.cav0: must be 24 finite numbers"),
+    ({"cav0": ["fast"] * N}, "accelerations.cav0: must be 24 numbers"),
+])
+def test_proposed_profile_errors_name_the_field(accelerations, message):
+    scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0])], {"cav0": 1})
+    with pytest.raises(ValueError, match=message):
+        make_shield("qp").correct(scene, accelerations=accelerations)
+
+
 def test_an_sem_fallback_that_leaves_a_cav_uncertified_tries_its_other_actions():
     """A CAV standing 6 m behind an HV that brakes for the merge-lane end: IDLE's QP is infeasible, the SEM
     rejects LANE_LEFT under its own speed controller and leaves the CAV uncertified; LANE_LEFT with a QP

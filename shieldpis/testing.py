@@ -283,11 +283,19 @@ def assert_sound(shield, scene: Scene, actions=None, result=None):
 
 
 def assert_idempotent(shield, scene: Scene, actions=None):
-    """Correcting a certified correction changes nothing."""
+    """Correcting a certified correction changes nothing: proposed again, with its acceleration profiles
+    (``accelerations=``, for a shield whose result has them), a certified result comes back with the same
+    actions and the same profiles."""
     first = shield.correct(scene, actions)
     if first.certified:
-        again = shield.correct(scene, first.actions)
+        if first.accelerations:
+            again = shield.correct(scene, first.actions, accelerations=first.accelerations)
+        else:
+            again = shield.correct(scene, first.actions)
         assert again.actions == first.actions, f"correcting {first.actions} again gave {again.actions}"
+        assert (again.accelerations or None) == (first.accelerations or None), (
+            f"correcting the certified profiles of {sorted(first.accelerations or {})} again gave profiles of "
+            f"{sorted(again.accelerations or {})}, or other values")
     return first
 
 

@@ -56,7 +56,8 @@ class Certificate:
 @dataclass(frozen=True)
 class ShieldResult:
     """What a shield returns. ``actions``: the final action of every CAV; ``proposed``: what was proposed;
-    ``accelerations``: optional per-sample CAV acceleration overrides; ``trajectories``: every vehicle in
+    ``accelerations``: optional per-sample CAV acceleration overrides (``proposed_accelerations``: those
+    proposed with the actions, for shields that take them); ``trajectories``: every vehicle in
     the final joint roll-out (the CAVs' final intents, the HVs' predictions); ``intervened``: CAVs whose
     action was changed; ``certificates`` per CAV; ``timing_ms``: the time ``correct`` took."""
 
@@ -73,6 +74,7 @@ class ShieldResult:
     timing_ms: float
     accelerations: dict[str, list[float]] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    proposed_accelerations: dict[str, list[float]] | None = None
 
     @property
     def certified(self) -> bool:
@@ -81,8 +83,9 @@ class ShieldResult:
 
     @property
     def intervened(self) -> list[str]:
+        acc, before = self.accelerations or {}, self.proposed_accelerations or {}
         return [cid for cid in self.actions if self.actions[cid] != self.proposed[cid]
-                or (self.accelerations is not None and cid in self.accelerations)]
+                or acc.get(cid) != before.get(cid)]
 
     @property
     def certificate(self) -> dict[str, Certificate]:
@@ -113,12 +116,16 @@ class ShieldResult:
         }
         if self.accelerations is not None:
             d["accelerations"] = {k: [float(a) for a in v] for k, v in self.accelerations.items()}
+        if self.proposed_accelerations is not None:
+            d["proposed_accelerations"] = {k: [float(a) for a in v] for k, v in self.proposed_accelerations.items()}
         return d
 
 
 @runtime_checkable
 class Shield(Protocol):
-    """Anything that corrects proposed CAV actions of a scene and says what it certifies."""
+    """Anything that corrects proposed CAV actions of a scene and says what it certifies. A shield whose
+    results carry ``accelerations`` also takes them back, ``correct(scene, actions, accelerations=...)``, as
+    proposed profiles (the ``qp`` shield does): that is how a result is proposed again."""
 
     name: str
 
@@ -227,7 +234,8 @@ class Timer:
 
 def base_result(shield: str, scene: Scene, proposed: np.ndarray, final: np.ndarray, traj: Trajectories,
                 safety_distance: float, intent_model: str, prediction_model: str, horizon: int, timing_ms: float,
-                fallbacks=None, accelerations=None, extra=None, separation=None) -> ShieldResult:
+                fallbacks=None, accelerations=None, extra=None, separation=None,
+                proposed_accelerations=None) -> ShieldResult:
     ids = scene.cav_ids
     return ShieldResult(
         shield=shield,
@@ -243,6 +251,7 @@ def base_result(shield: str, scene: Scene, proposed: np.ndarray, final: np.ndarr
         timing_ms=timing_ms,
         accelerations=accelerations,
         extra=dict(extra or {}),
+        proposed_accelerations=proposed_accelerations,
     )
 
 

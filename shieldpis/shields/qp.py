@@ -70,6 +70,7 @@ both envs accept for the next decision step (:mod:`shieldpis.envs.overrides`).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -395,63 +396,96 @@ class QPShield:
         return states[0]
 
     def _conflicts(self, scene: Scene, traj: Trajectories):
+        """Per CAV: not certified on ``traj`` (the expression of :func:`certify_trajectories`)."""
         sep = pairwise_separation(scene, traj)
-        bad = (sep[0] <= self.safety_distance + TOUCH_TOL).any(axis=(1, 2)) | traj.crashed[scene.cav_indices].any(1)
+        bad = (sep[0] - self.safety_distance <= TOUCH_TOL).any(axis=(1, 2)) | traj.crashed[scene.cav_indices].any(1)
         return bad, sep
 
     # ------------------------------------------------------------------ correction
 
-    def correct(self, scene: Scene, actions=None) -> ShieldResult:
+    def correct(self, scene: Scene, actions=None, accelerations=None) -> ShieldResult:
+        """Correct the proposed ``actions``; ``accelerations`` (optional, ``{cav id: N values}`` [m/s2], one
+        per sample interval, as in :attr:`ShieldResult.accelerations`) are proposed profiles that replace
+        those CAVs' speed controllers. A proposal whose joint roll-out is conflict-free, profiles included,
+        is returned as it is; so a certified result, proposed again with its accelerations, is a fixed point."""
         with Timer() as timer:
             proposed = cav_actions(scene, actions)
-            outcome = self._correct(scene, proposed)
-            result = self._result(scene, proposed, outcome)
+            acc0 = self._proposed_profiles(scene, accelerations)
+            outcome = self._correct(scene, proposed, acc0)
+            result = self._result(scene, proposed, outcome, acc0)
             if result is None:
-                result = self._keeping(scene, proposed)
+                result = self._keeping(scene, proposed, acc0)
             if result is None:
-                result = self._improve(scene, proposed, self._fallback(scene, proposed, outcome))
+                result = self._improve(scene, proposed, acc0, self._fallback(scene, proposed, acc0, outcome))
         return replace(result, timing_ms=timer.ms)
 
-    def _keeping(self, scene: Scene, proposed: np.ndarray) -> ShieldResult | None:
+    def _proposed_profiles(self, scene: Scene, accelerations) -> np.ndarray:
+        """The proposed profiles as overrides ``(N, V)`` (NaN: none); ValueError naming the field."""
+        n = self.horizon * self.frames_per_decision
+        acc = np.full((n, scene.n_vehicles), np.nan)
+        if accelerations is None:
+            return acc
+        if not isinstance(accelerations, Mapping):
+            raise ValueError("accelerations: must be a mapping of CAV id -> one acceleration [m/s2] per sample "
+                             f"interval, got {type(accelerations).__name__}")
+        ids = scene.cav_ids
+        for cid, values in accelerations.items():
+            if cid not in ids:
+                raise ValueError(f"accelerations.{cid}: no CAV has this id")
+            where = f"accelerations.{cid}"
+            try:
+                arr = np.asarray(values, dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError(f"{where}: must be {n} numbers (m/s2, one per sample interval)") from None
+            if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+                raise ValueError(f"{where}: must be {n} finite numbers (m/s2, one per sample interval of the "
+                                 f"horizon), got shape {arr.shape}")
+            acc[:, scene.cav_indices[ids.index(cid)]] = arr
+        return acc
+
+    def _keeping(self, scene: Scene, proposed: np.ndarray, acc0: np.ndarray) -> ShieldResult | None:
         """When the proposal's own QP fails: a certified outcome that keeps every proposed action, found by
         starting the procedure from one CAV's other available action (its QP then linearised on that
         action's joint roll-out, the others reacting to it; a dropped lane change, say, ends at the proposed
         IDLE with a profile the proposal's own roll-out did not lead to). ``extra["linearised_on"]`` names
         the start. This is what keeps a certified correction of such a scene a fixed point of the shield."""
-        for cid, a, outcome in self._single_changes(scene, proposed, range(scene.n_cavs)):
+        for cid, a, outcome in self._single_changes(scene, proposed, acc0, range(scene.n_cavs)):
             if not np.array_equal(outcome["actions"], proposed):
                 continue
-            found = self._result(scene, proposed, outcome)
+            found = self._result(scene, proposed, outcome, acc0)
             if found is not None:
                 return replace(found, extra={**found.extra, "linearised_on": {cid: ACTIONS[a]}})
         return None
 
-    def _single_changes(self, scene: Scene, base: np.ndarray, cavs):
+    def _single_changes(self, scene: Scene, base: np.ndarray, acc0: np.ndarray, cavs):
         """``(cav id, action, outcome of _correct)`` for each other available action of each CAV in ``cavs``
-        (indices, in order), the other CAVs at ``base``; lazily, so a caller that stops early pays no more."""
+        (indices, in order), the other CAVs at ``base`` with their profiles in ``acc0`` (the changed CAV
+        without one); lazily, so a caller that stops early pays no more."""
         mask = available_actions(scene)
         for c in cavs:
             for a in np.flatnonzero(mask[c]):
                 if a != base[c]:
-                    start = base.copy()
+                    start, start_acc = base.copy(), acc0.copy()
                     start[c] = a
-                    yield scene.cav_ids[c], int(a), self._correct(scene, start)
+                    start_acc[:, scene.cav_indices[c]] = np.nan
+                    yield scene.cav_ids[c], int(a), self._correct(scene, start, start_acc)
 
-    def _result(self, scene: Scene, proposed: np.ndarray, outcome: dict) -> ShieldResult | None:
+    def _result(self, scene: Scene, proposed: np.ndarray, outcome: dict, acc0: np.ndarray) -> ShieldResult | None:
         """The certified result of a QP outcome; None (and the reason in the outcome) when it has none."""
         if outcome["fallback_reason"] is not None:
             return None
         result = base_result(self.name, scene, proposed, outcome["actions"], outcome["traj"], self.safety_distance,
                              self.intent_model, self.prediction_model, self.horizon, 0.0,
                              accelerations=outcome["accelerations"] or None, extra=outcome["extra"],
-                             separation=outcome["separation"])
+                             separation=outcome["separation"],
+                             proposed_accelerations=_profiles(scene, acc0) or None)
         if not result.certified:
             bad = [cid for cid, c in result.certificates.items() if not c.certified]
             outcome["fallback_reason"] = f"the final joint roll-out does not certify {', '.join(bad)}"
             return None
         return result
 
-    def _improve(self, scene: Scene, proposed: np.ndarray, result: ShieldResult) -> ShieldResult:
+    def _improve(self, scene: Scene, proposed: np.ndarray, acc0: np.ndarray, result: ShieldResult) -> ShieldResult:
         """After the SEM fallback, a CAV it left uncertified tries each of its other available actions (the
         other CAVs at the result's actions) through the QP path; the first that certifies every CAV is taken
         (``extra["fallback"] = "alternative"``). The SEM judges discrete actions under their own speed
@@ -461,15 +495,16 @@ class QPShield:
         certs = [result.certificates[cid] for cid in scene.cav_ids]
         stuck = [c for c, cert in enumerate(certs)  # uncertified, and not by a conflict no action removes
                  if not cert.certified and not (cert.first_conflict is not None and cert.first_conflict[0] == 0)]
-        for cid, a, outcome in self._single_changes(scene, cav_actions(scene, result.actions), stuck):
-            found = self._result(scene, proposed, outcome)
+        none = np.full_like(acc0, np.nan)  # the SEM's actions, without profiles
+        for cid, a, outcome in self._single_changes(scene, cav_actions(scene, result.actions), none, stuck):
+            found = self._result(scene, proposed, outcome, acc0)
             if found is not None:
                 extra = {**found.extra, "fallback": "alternative", "alternative": {cid: ACTIONS[a]},
                          "fallback_reason": result.extra.get("fallback_reason")}
                 return replace(found, extra=extra)
         return result
 
-    def _fallback(self, scene: Scene, proposed: np.ndarray, outcome: dict) -> ShieldResult:
+    def _fallback(self, scene: Scene, proposed: np.ndarray, acc0: np.ndarray, outcome: dict) -> ShieldResult:
         sem = self._sem.correct(scene, proposed)
         certs = {cid: replace(c, fallback="sem" if c.fallback is None else f"sem, {c.fallback}")
                  for cid, c in sem.certificates.items()}
@@ -477,19 +512,19 @@ class QPShield:
         extra.update({"fallback": "sem", "fallback_reason": outcome["fallback_reason"],
                       "sem": {"priority_order": sem.extra.get("priority_order"),
                               "rollouts": sem.extra.get("rollouts")}})
-        return replace(sem, shield=self.name, certificates=certs, extra=extra)
+        return replace(sem, shield=self.name, certificates=certs, extra=extra,
+                       proposed_accelerations=_profiles(scene, acc0) or None)
 
-    def _correct(self, scene: Scene, proposed: np.ndarray) -> dict:
+    def _correct(self, scene: Scene, proposed: np.ndarray, acc0: np.ndarray) -> dict:
         n = self.horizon * self.frames_per_decision
-        v_count = scene.n_vehicles
         cav = scene.cav_indices
         current = proposed.copy()
-        acc = np.full((n, v_count), np.nan)  # overrides per sample interval and vehicle
+        acc = acc0.copy()  # overrides per sample interval and vehicle (NaN: none), from the proposed profiles
         traj = self._joint(scene, current, acc)
         rollouts = 1
         conflict, separation = self._conflicts(scene, traj)
         reports: dict[str, dict] = {}
-        out = {"actions": current, "traj": traj, "accelerations": {}, "separation": separation,
+        out = {"actions": current, "traj": traj, "accelerations": _profiles(scene, acc), "separation": separation,
                "fallback_reason": None, "extra": {}}
         order = list(np.argsort(-self._sem.priorities(scene), kind="stable")) if len(cav) else []
         out["extra"] = {"priority_order": [scene.cav_ids[c] for c in order], "qp": reports}
@@ -502,6 +537,7 @@ class QPShield:
         sizes = np.concatenate([np.stack([scene.length, scene.width], -1), obst[:, 3:5]], axis=0)  # (V + O, 2)
         solver = self._solver_for(n, scene)
         passes = 0
+        decided: set[int] = set()  # CAVs with a profile from an earlier pass: linearised on their joint states
         while conflict.any() and passes < self.max_passes:
             passes += 1
             states = np.concatenate([_uncrashed(traj, scene.crashed), obst_states], axis=0)  # (V + O, N + 1, 4)
@@ -515,10 +551,11 @@ class QPShield:
                 if current[c] in (LANE_LEFT, LANE_RIGHT):
                     tried.append(IDLE)
                 a_star = None
+                profile = None if np.isnan(acc0[:, i]).all() else acc0[:, i]  # the proposed one, if any
                 for action in tried:
-                    ref_states = self._cav_states(scene, i, action, None)
-                    a_ref = np.diff(ref_states[:, 3]) / self.dt
-                    lin = ref_states if np.isnan(acc[:, i]).all() or action != current[c] else states[i]
+                    ref_states = self._cav_states(scene, i, action, profile)
+                    a_ref = np.diff(ref_states[:, 3]) / self.dt if profile is None else profile
+                    lin = states[i] if i in decided and action == current[c] else ref_states
                     others = np.delete(states, i, axis=0)
                     inst = build_instance(scene, i, lin, a_ref, others, np.delete(sizes, i, axis=0), self.dt,
                                           self.time_headway, self.standstill_distance, self.hard_gap,
@@ -539,15 +576,20 @@ class QPShield:
                     out["extra"].update(rollouts=rollouts, passes=passes)
                     return out
                 acc[:, i] = a_star
+                decided.add(i)
                 report["max_deviation"] = float(np.max(np.abs(a_star - a_ref)))
                 states[i] = self._cav_states(scene, i, int(current[c]), a_star)  # exact, for the CAVs after it
             traj = self._joint(scene, current, acc)
             rollouts += 1
             conflict, separation = self._conflicts(scene, traj)
-        out.update(actions=current, traj=traj, separation=separation,
-                   accelerations={scene.ids[i]: acc[:, i].tolist() for i in cav if not np.isnan(acc[:, i]).all()})
+        out.update(actions=current, traj=traj, separation=separation, accelerations=_profiles(scene, acc))
         out["extra"].update(rollouts=rollouts, passes=passes)
         return out
+
+
+def _profiles(scene: Scene, acc: np.ndarray) -> dict[str, list[float]]:
+    """``{cav id: profile}`` of the CAVs with overrides in ``acc (N, V)`` (NaN: none)."""
+    return {scene.ids[i]: acc[:, i].tolist() for i in scene.cav_indices if not np.isnan(acc[:, i]).all()}
 
 
 def _uncrashed(traj: Trajectories, crashed0: np.ndarray) -> np.ndarray:
