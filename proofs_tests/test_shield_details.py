@@ -249,13 +249,19 @@ def test_the_batched_sem_equals_the_sem_on_dense_and_random_scenes(batch, data):
         assert got.actions == want.actions
         assert got.certificates == want.certificates
         np.testing.assert_array_equal(got.trajectories.states, want.trajectories.states)
+        for key in ("priority_order", "rollouts", "trace", "repaired"):  # the same procedure, step by step
+            assert got.extra[key] == want.extra[key], key
 
 
+@pytest.mark.parametrize("config", [{}, {"safety_distance": 1.5}, {"safety_distance": 0.4, "fallback": "max-margin"}])
 @settings(max_examples=at_least(25), deadline=None)
-@given(st.lists(dense_scenes(max_cavs=3, max_hvs=4), min_size=1, max_size=3), st.data())
-def test_the_envs_batched_sem_path_equals_the_sem_on_near_touching_queues(batch, data):
+@given(st.lists(st.one_of(dense_scenes(max_cavs=3, max_hvs=4), scenes(min_cavs=1, max_cavs=3, max_hvs=4)),
+                min_size=1, max_size=3), st.data())
+def test_the_envs_batched_sem_path_equals_the_sem_on_near_touching_queues(config, batch, data):
     """``correct_state`` (the fast env's path: no Scene objects, pairs pruned by a proved distance bound)
-    decides and certifies near-touching merge-end queues as the per-scene SEM does."""
+    decides and certifies near-touching merge-end queues and random scenes as the per-scene SEM does, step
+    by step (priority order, trace, repairs, fallbacks, roll-out count), also with a safety distance, where
+    the pruning bound's sqrt(2) matters."""
     from shieldpis.models import Simulator
     from shieldpis.models.state import TrafficState
     from shieldpis.shields.batch import correct_state
@@ -270,11 +276,106 @@ def test_the_envs_batched_sem_path_equals_the_sem_on_near_touching_queues(batch,
     for k, sc in enumerate(ordered):
         codes[k, : sc.n_cavs] = [data.draw(st.integers(0, 4)) for _ in range(sc.n_cavs)]
     road = ordered[0].road
-    out = correct_state(make_shield("sem"), road, TrafficState.from_scenes(ordered), n_cavs, codes,
+    out = correct_state(make_shield("sem", **config), road, TrafficState.from_scenes(ordered), n_cavs, codes,
                         Simulator(road, ordered[0].cav_target_speeds))
-    shield = make_shield("sem")
+    shield = make_shield("sem", **config)
     for k, sc in enumerate(ordered):
         n = sc.n_cavs
         want = shield.correct(sc, {f"cav{i}": int(codes[k, i]) for i in range(n)})
         assert [want.actions[f"cav{i}"] for i in range(n)] == out.actions[k, :n].tolist()
         assert [want.certificates[f"cav{i}"].certified for i in range(n)] == out.certified[k, :n].tolist()
+        assert [f"cav{i}" for i in out.order[k]] == want.extra["priority_order"]
+        assert [t[:n].tolist() for t in out.trace[k]] == want.extra["trace"]
+        assert [f"cav{i}" for i in out.repaired[k]] == want.extra["repaired"]
+        assert int(out.rollouts[k]) == want.extra["rollouts"]
+        assert {f"cav{i}": text for i, text in out.fallbacks[k].items()} == {
+            cid: c.fallback for cid, c in want.certificates.items() if c.fallback is not None}
+        np.testing.assert_array_equal(out.states[k, : sc.n_vehicles], want.trajectories.states)
+
+
+@st.composite
+def _box_rollouts(draw):
+    """K roll-outs of V boxes crowded in a 30 m square near the merge-lane end (so that every pruning bound
+    is met from both sides: overlapping, touching, diagonal neighbours, far pairs), random headings."""
+    k, v, t1 = draw(st.integers(1, 3)), draw(st.integers(2, 6)), draw(st.integers(1, 4))
+    f = st.floats
+    xy = np.array(draw(st.lists(f(395.0, 425.0), min_size=k * v * t1 * 2, max_size=k * v * t1 * 2)))
+    heading = np.array(draw(st.lists(st.one_of(st.sampled_from([0.0, np.pi / 4, np.pi / 2]), f(-np.pi, np.pi)),
+                                     min_size=k * v * t1, max_size=k * v * t1)))
+    states = np.zeros((k, v, t1, 4))
+    states[..., 0], states[..., 1] = xy[: k * v * t1].reshape(k, v, t1), xy[k * v * t1:].reshape(k, v, t1) - 410.0
+    states[..., 2] = heading.reshape(k, v, t1)
+    c = draw(st.integers(1, v))
+    n_cavs = np.array([draw(st.integers(0, c)) for _ in range(k)])
+    length = np.array(draw(st.lists(f(2.0, 12.0), min_size=k * v, max_size=k * v))).reshape(k, v)
+    width = np.array(draw(st.lists(f(1.0, 3.0), min_size=k * v, max_size=k * v))).reshape(k, v)
+    active = np.array(draw(st.lists(st.booleans(), min_size=k * v, max_size=k * v))).reshape(k, v)
+    base = draw(st.sampled_from([0.0, 0.5, 2.0, 7.0]))
+    n_cavs[0] = max(n_cavs[0], 1)
+    for e in range(k):  # some vehicles diagonal neighbours of vehicle 0, both gaps near the threshold
+        active[e, 0] = True
+        for j in range(1, v):
+            if j == 1 or draw(st.booleans()):  # vehicle 1 always
+                gx, gy = (base * draw(f(0.5, 1.1)) - draw(f(0.0, 0.1)) for _ in range(2))
+                sx, sy = draw(st.sampled_from([-1.0, 1.0])), draw(st.sampled_from([-1.0, 1.0]))
+                states[e, j, :, 0] = states[e, 0, :, 0] + sx * ((length[e, 0] + length[e, j]) / 2 + gx)
+                states[e, j, :, 1] = states[e, 0, :, 1] + sy * ((width[e, 0] + width[e, j]) / 2 + gy)
+                states[e, j, :, 2] = states[e, 0, :, 2] = 0.0
+    threshold = base + 1e-9
+    return states, n_cavs, c, length, width, active, threshold
+
+
+@settings(max_examples=at_least(60), deadline=None)
+@given(_box_rollouts())
+def test_far_pair_pruning_keeps_every_separation_within_the_threshold(case):
+    """``_separation`` with a threshold (the env path) against the full array: every separation within the
+    threshold is computed, equal to the full one, and every pair left +inf is beyond it (padded slots,
+    inactive vehicles and a CAV against itself are +inf in both)."""
+    from types import SimpleNamespace
+
+    from shieldpis.road import paper_merge
+    from shieldpis.shields.batch import _separation
+
+    states, n_cavs, c, length, width, active, threshold = case
+    k = states.shape[0]
+    road = paper_merge()
+    state = SimpleNamespace(length=length, width=width, active=active)
+    valid = np.arange(c)[None, :] < n_cavs[:, None]
+    cav_cols = np.broadcast_to(np.arange(c), (k, c))
+    rows = np.arange(k)
+    full = _separation(road, state, rows, cav_cols, valid, states)
+    pruned = _separation(road, state, rows, cav_cols, valid, states, threshold)
+    assert pruned.shape == full.shape
+    within = full <= threshold
+    np.testing.assert_array_equal(pruned[within], full[within])
+    assert np.all(pruned[~within] > threshold)
+    computed = np.isfinite(pruned)
+    np.testing.assert_array_equal(pruned[computed], full[computed])  # what it computes is exact
+
+
+@pytest.mark.parametrize("threshold", [0.5, 2.0, 7.0])
+@pytest.mark.parametrize("moving", [False, True])
+def test_far_pair_pruning_keeps_diagonal_neighbours_within_the_threshold(threshold, moving):
+    """Two 5 x 2 m boxes diagonal neighbours with both gaps 0.9 of the threshold: the SAT separation (the
+    larger projected gap) is within the threshold while the centres are farther apart than the half
+    diagonals plus the threshold, which is why the pruning bound carries sqrt(2). Moving: the pair is far
+    apart at the first samples, so the per-sample test and the x / y range test both decide."""
+    from types import SimpleNamespace
+
+    from shieldpis.road import paper_merge
+    from shieldpis.shields.batch import _separation
+
+    t1 = 3 if moving else 1
+    g = 0.9 * threshold
+    states = np.zeros((1, 3, t1, 4))
+    states[0, 0, :, :2] = (100.0, 0.0)
+    states[0, 1, :, 0] = 100.0 + 5.0 + g + (np.array([60.0, 30.0, 0.0]) if moving else 0.0)
+    states[0, 1, :, 1] = -(2.0 + g)
+    states[0, 2, :, :2] = (100.0 - 5.0 - g, 2.0 + g)  # the other diagonal
+    state = SimpleNamespace(length=np.full((1, 3), 5.0), width=np.full((1, 3), 2.0), active=np.ones((1, 3), bool))
+    args = (paper_merge(), state, np.arange(1), np.zeros((1, 1), np.int64), np.ones((1, 1), bool), states)
+    full, pruned = _separation(*args), _separation(*args, threshold + 1e-9)
+    np.testing.assert_allclose(full[0, 0, 1:3, -1], g, rtol=0, atol=1e-9)
+    assert np.hypot(5.0 + g, 2.0 + g) > np.hypot(5.0, 2.0) + threshold  # beyond the bound without sqrt(2)
+    np.testing.assert_array_equal(pruned[0, 0, 1:3, -1], full[0, 0, 1:3, -1])
+    assert np.all(np.isinf(pruned[0, 0, 0])) and np.all(np.isinf(pruned[0, 0, 3:]))  # itself; obstacles far
