@@ -8,7 +8,7 @@ TORCH  := torch==2.13.0
 EXTRAS := train,ray,dev
 PYTEST_WORKERS ?= 2
 
-.PHONY: demo test proofs mutation mutation-sample lint install clean
+.PHONY: demo test proofs mutation mutation-sample plants lint install clean
 
 install: $(STAMP)
 
@@ -36,6 +36,10 @@ mutation: $(STAMP)
 # the same on a seeded random sample of 200 mutants: a quick score with its 95% band
 mutation-sample: $(STAMP)
 	$(BIN)/python scripts/mutation_sample.py --n 200 --max-children $(PYTEST_WORKERS)
+
+# plant known bugs in the shields one at a time (in a temporary copy) and show the suite catches each
+plants: $(STAMP)
+	$(BIN)/python scripts/planted_bugs.py --workers $(PYTEST_WORKERS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check shieldpis trainers proofs_tests examples

@@ -325,6 +325,7 @@ def test_an_infeasible_qp_falls_back_to_the_sem_and_says_so():
     assert result.extra["qp"]["cav0"]["solves"] == [
         {**result.extra["qp"]["cav0"]["solves"][0], "action": "IDLE", "status": "primal infeasible"}]
     assert result.certified == sem.certified
+    assert result.extra["rollouts"] == 1 and result.extra["passes"] == 1  # the QP's own count, before the SEM
     assert_sound(make_shield("qp"), scene, {"cav0": 1})
 
 
@@ -337,6 +338,9 @@ def test_a_lane_change_without_a_feasible_profile_is_dropped_and_solved_again():
     assert [(s["action"], s["status"]) for s in solves] == [("LANE_LEFT", "primal infeasible"), ("IDLE", "solved")]
     assert result.extra["qp"]["cav0"]["dropped_lane_change"]
     assert result.actions == {"cav0": 1} and result.certified and "fallback" not in result.extra
+    assert all(set(s) == {"action", "status", "iterations", "solve_ms", "pass"} for s in solves)
+    assert all(isinstance(s["iterations"], int) and s["iterations"] > 0 for s in solves)  # OSQP ran both
+    assert result.extra["passes"] == 1 and result.extra["rollouts"] == 2
     _recheck(scene, result)
 
 
@@ -349,9 +353,31 @@ def test_same_seed_same_result():
 
 def test_config_errors_name_the_key():
     for key, value in (("time_headway", -1.0), ("a_min", 1.0), ("a_max", "x"), ("max_passes", 0),
-                       ("prediction_model", "constant-velocity"), ("hard_gap", float("nan")), ("seed", 1.5)):
+                       ("prediction_model", "constant-velocity"), ("hard_gap", float("nan")), ("seed", 1.5),
+                       ("max_passes", 11), ("time_headway", 10.5), ("standstill_distance", True)):
         with pytest.raises(ValueError, match=key):
             make_shield("qp", **{key: value})
+    with pytest.raises(ValueError, match="a_min: must be below a_max"):
+        make_shield("qp", a_min=0.0, a_max=0.0)
+
+
+def test_config_bounds_are_inclusive():
+    shield = make_shield("qp", time_headway=10.0, standstill_distance=0.0, hard_gap=50.0, a_min=-50.0, a_max=50.0,
+                         max_passes=10)
+    assert (shield.time_headway, shield.standstill_distance, shield.hard_gap, shield.a_bounds, shield.max_passes) == (
+        10.0, 0.0, 50.0, (-50.0, 50.0), 10)
+    assert make_shield("qp", max_passes=1).max_passes == 1
+
+
+def test_equal_bounds_are_a_feasible_qp():
+    """Rows whose lower and upper bounds coincide (a fixed acceleration) are an equality, not a crossing:
+    OSQP solves it, and the solution is that acceleration."""
+    v_lin = 20.0 + DT * np.arange(N + 1)
+    inf = np.full(N, np.inf)
+    inst = qp.QPInstance(np.zeros(N), v_lin, inf, inf, -inf, np.inf, DT, 1.0, 1.0, (1.0, 1.0), (0.0, 40.0))
+    status, a, _ = qp.OSQPSolver(N, DT, 1.0, 1.0).solve(inst)
+    assert status == "solved"
+    np.testing.assert_allclose(a, 1.0, atol=1e-6)
 
 
 # ---------------------------------------------------------------------------------- env overrides

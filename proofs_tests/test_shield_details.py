@@ -379,3 +379,92 @@ def test_far_pair_pruning_keeps_diagonal_neighbours_within_the_threshold(thresho
     assert np.hypot(5.0 + g, 2.0 + g) > np.hypot(5.0, 2.0) + threshold  # beyond the bound without sqrt(2)
     np.testing.assert_array_equal(pruned[0, 0, 1:3, -1], full[0, 0, 1:3, -1])
     assert np.all(np.isinf(pruned[0, 0, 0])) and np.all(np.isinf(pruned[0, 0, 3:]))  # itself; obstacles far
+
+
+def test_motion_bound_of_a_box_translating_at_any_heading_is_half_its_displacement():
+    """No rotation, whatever the heading: rho is half the relative displacement (the rotation terms are the
+    heading *changes*)."""
+    for heading in (0.0, 1.0, -2.5):
+        a0 = np.array([[0.0, 0.0, heading, 5.0, 2.0]])
+        a1 = np.array([[3.0, 4.0, heading, 5.0, 2.0]])
+        b = np.array([[50.0, 0.0, -heading, 5.0, 2.0]])
+        np.testing.assert_allclose(gfcl.motion_bound(a0, a1, b, b), [2.5], rtol=0, atol=1e-12)
+    turned = np.array([[3.0, 4.0, 1.0 + np.pi / 2, 5.0, 2.0]])  # a quarter turn: 2 R sin(pi / 8) more
+    np.testing.assert_allclose(gfcl.motion_bound(a0[:1] * [1, 1, 0, 1, 1] + [0, 0, 1.0, 0, 0], turned, b, b),
+                               [2.5 + np.hypot(5.0, 2.0) * np.sin(np.pi / 8)], rtol=0, atol=1e-12)
+
+
+def test_trajectory_collisions_of_no_boxes_are_an_empty_bool_array():
+    out = gfcl.trajectories_collide(np.zeros((0, 5)), np.zeros((0, 5)))
+    assert out.shape == (0,) and out.dtype == bool
+
+
+def test_intents_report_the_sample_interval():
+    scene = Scene.from_dict(EXAMPLE)
+    out = intents(scene)
+    assert out.dt == pytest.approx(1 / 15) and out.model == "repeat"
+
+
+def test_a_name_registered_to_another_shield_is_refused_by_name():
+    from shieldpis.shields.base import register_shield, registered_shields
+
+    assert "sem" in registered_shields()  # the built-ins loaded: the name is taken
+    with pytest.raises(ValueError, match="shield 'sem' is already registered"):
+        register_shield("sem")(type("Other", (), {"correct": lambda self, scene, actions=None: None}))
+
+
+def test_shield_defaults_are_the_documented_ones():
+    for name in ("sem", "fcl", "qp"):
+        shield = make_shield(name)
+        assert shield.safety_distance == 0.0 and shield.horizon == 8 and shield.intent_model == "repeat", name
+    assert make_shield("fcl").continuous is True
+
+
+def test_fcl_on_a_scene_without_cavs():
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"] = [v for v in d["vehicles"] if v["kind"] != "cav"]
+    d["actions"] = {}
+    result = make_shield("fcl").correct(Scene.from_dict(d))
+    assert result.certified and result.certificates == {} and result.actions == {}
+    assert result.extra["continuous_time"] is True and result.to_dict()["continuous_time_certified"] == []
+
+
+def test_set_points_step_the_speed_index():
+    """FASTER / SLOWER step the index of the current speed on the grid (20, 25, 30), the others keep the
+    set-point; at the ends of the grid (10, ..., 30 m/s) they stay."""
+    from shieldpis.shields.sem import set_points
+
+    d = copy.deepcopy(EXAMPLE)
+    for speed, up, down in ((25.0, 30.0, 20.0), (10.0, 15.0, 10.0), (30.0, 30.0, 25.0)):
+        d["vehicles"] = [{"id": "cav0", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0, "speed": speed,
+                          "lane": ["a", "b", 0], "target_speed": 25.0}]
+        d["actions"] = {}
+        got = set_points(Scene.from_dict(d), 0, np.array([3, 4, 1, 0, 2]))
+        np.testing.assert_array_equal(got, [up, down, 25.0, 25.0, 25.0])
+
+
+def test_the_lane_change_margin_is_the_distance_to_the_nearest_neighbour_either_side():
+    """The paper's d_sm for a lane change: the smallest |s| distance to the leaders and followers of both
+    lanes over the horizon, a follower behind counting by its distance (never negative)."""
+    from shieldpis.shields.sem import MARGIN_CAP, safety_margins
+
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"] = [  # on the merge lane, a follower behind it; a leader ahead on the main lane
+        {"id": "cav0", "kind": "cav", "x": 340.0, "y": 4.0, "heading": 0.0, "speed": 25.0, "lane": ["b", "c", 1],
+         "target_speed": 25.0},
+        {"id": "hv0", "kind": "hv", "x": 328.0, "y": 4.0, "heading": 0.0, "speed": 25.0, "lane": ["b", "c", 1],
+         "target_speed": 25.0},
+        {"id": "hv1", "kind": "hv", "x": 375.0, "y": 0.0, "heading": 0.0, "speed": 25.0, "lane": ["b", "c", 0],
+         "target_speed": 25.0}]
+    d["actions"] = {}
+    scene = Scene.from_dict(d)
+    cands = np.array([0, 1])  # LANE_LEFT, IDLE
+    trajs = [joint_rollout(scene, {"cav0": int(a)}) for a in cands]
+    states = np.stack([t.states for t in trajs])
+    targets = np.stack([t.target_lane for t in trajs])
+    got = safety_margins(scene, 0, cands, states, targets)
+    s = states[:, :, :, 0]  # a straight lane along x
+    follower = np.abs(s[0, 1] - s[0, 0]).min()
+    assert got[0] == pytest.approx(min(follower, np.abs(s[0, 2] - s[0, 0]).min())) and 0 < got[0] < 14
+    obstacle = scene.road.obstacle_boxes[0, 0]  # IDLE: the leader on its own lane is the merge-lane end
+    assert got[1] == pytest.approx((obstacle - s[1, 0]).min()) and got[1] < MARGIN_CAP

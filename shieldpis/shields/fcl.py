@@ -208,8 +208,7 @@ class FCLShield(SEMShield):
         with Timer() as timer:
             proposed = cav_actions(scene, actions)
             final, states, crashed, targets, fallbacks, order, n_rollouts, check = self._correct(scene, proposed)
-            if check is None:  # no CAV: nothing was checked
-                check = self.check(scene, states[None], crashed[None])[0]
+            # (check is None without CAVs: there is nothing to certify)
             lanes = np.empty(crashed.shape, dtype=np.int64)  # highway-env's lane_index: the closest lane
             lanes[:, 0] = scene.lane
             lanes[:, 1:] = scene.road.closest_lane(states[:, 1:, :2], states[:, 1:, 2])
