@@ -467,3 +467,56 @@ def test_every_replacement_has_the_largest_clearance_among_acceptable_candidates
     shield = make_shield("fcl")
     checked = sum(_replacements_checked(shield, scene, proposal) for _, scene, proposal, _ in _decision_scenes(30, 0))
     assert checked >= 3
+
+
+def _pass_through_scene():
+    """Two CAVs and two HVs with hand-made trajectories (4 samples): hv0 passes through cav0 between samples
+    1 and 2 (both samples 3 m clear); hv1 passes cav1 side by side 0.6 m apart between samples 1 and 2
+    (samples 3 m clear longitudinally)."""
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"] = [{"id": vid, "kind": kind, "x": 50.0 + 100 * k, "y": 0.0, "heading": 0.0, "speed": 20.0,
+                      "lane": ["a", "b", 0]} for k, (vid, kind) in enumerate(
+                          [("cav0", "cav"), ("cav1", "cav"), ("hv0", "hv"), ("hv1", "hv")])]
+    d["actions"] = {}
+    scene = Scene.from_dict(d)
+    states = np.zeros((1, 4, 4, 4))
+    k = np.arange(4)
+    states[0, 0, :, 0] = 50.0 + 10 * k  # cav0
+    states[0, 2, :, 0] = states[0, 0, :, 0] + np.array([24.0, 8.0, -8.0, -24.0])  # hv0 through cav0
+    states[0, 1, :, 0] = 150.0 + 10 * k  # cav1
+    states[0, 3, :, 0] = states[0, 1, :, 0] + np.array([24.0, 8.0, -8.0, -24.0])  # hv1 beside cav1
+    states[0, 3, :, 1] = 2.6
+    return scene, states, np.zeros((1, 4, 4), dtype=bool)
+
+
+@pytest.mark.parametrize("safety_distance", [0.0, 1.0])
+def test_the_continuous_check_finds_a_pass_through_in_a_later_interval(safety_distance):
+    """FCLShield.check on given trajectories: the pass-through is a conflict of interval 1 only, of cav0
+    only; with a safety distance of 1 m the side-by-side pass at 0.6 m is one of cav1 too. The certificates
+    name the interval and the other vehicle."""
+    scene, states, crashed = _pass_through_scene()
+    shield = make_shield("fcl", safety_distance=safety_distance)
+    check = shield.check(scene, states, crashed)[0]
+    assert not check.sample_conflict.any()
+    cav1_too = safety_distance > 0.6
+    expected = np.zeros((2, 6, 3), dtype=bool)
+    expected[0, 2, 1] = True
+    expected[1, 3, 1] = cav1_too
+    np.testing.assert_array_equal(check.interval_conflict[:, :4], expected[:, :4])
+    assert not check.interval_conflict[:, 4:].any()  # the obstacles
+    np.testing.assert_array_equal(check.cav_conflicts(), [True, cav1_too])
+    certs = shield.certificates(scene, check, {})
+    assert certs["cav0"].first_conflict == (1, "hv0") and "between samples 1 and 2" in certs["cav0"].reason
+    assert certs["cav1"].certified is not cav1_too
+    if cav1_too:
+        assert certs["cav1"].first_conflict == (1, "hv1")
+    off = make_shield("fcl", continuous=False, safety_distance=safety_distance).check(scene, states, crashed)[0]
+    assert off.interval_conflict is None and not off.cav_conflicts().any()
+
+
+def test_fcl_result_fields():
+    result = make_shield("fcl").correct(Scene.from_dict(EXAMPLE))
+    d = result.to_dict()
+    assert d["continuous"] is True and result.trajectories.model == "idm-mobil"
+    assert make_shield("fcl", continuous=False).correct(Scene.from_dict(EXAMPLE)).to_dict()["continuous"] is False
+    assert make_shield("fcl").seed == 0 and result.timing_ms > 0

@@ -2,6 +2,7 @@
 overrides in both envs."""
 
 import copy
+import re
 from dataclasses import replace
 
 import gymnasium as gym
@@ -238,6 +239,7 @@ def test_a_certified_profile_proposed_again_is_kept_as_it_is():
     assert again.certified and again.intervened == [] and again.extra["passes"] == 0
     assert again.proposed_accelerations == first.accelerations
     assert again.to_dict()["proposed_accelerations"] == first.accelerations
+    assert again.to_dict()["accelerations"] == first.to_dict()["accelerations"] == first.accelerations
     np.testing.assert_array_equal(again.trajectories.states, first.trajectories.states)
     _recheck(scene, again)
 
@@ -269,7 +271,7 @@ def test_a_proposed_profile_in_conflict_is_the_qps_reference():
 ])
 def test_proposed_profile_errors_name_the_field(accelerations, message):
     scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0])], {"cav0": 1})
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError, match="^" + re.escape(message)):
         make_shield("qp").correct(scene, accelerations=accelerations)
 
 
@@ -327,6 +329,30 @@ def test_an_infeasible_qp_falls_back_to_the_sem_and_says_so():
     assert result.certified == sem.certified
     assert result.extra["rollouts"] == 1 and result.extra["passes"] == 1  # the QP's own count, before the SEM
     assert_sound(make_shield("qp"), scene, {"cav0": 1})
+
+
+def test_the_sem_fallback_corrects_the_given_proposal():
+    """The fallback is the SEM on the proposal passed to ``correct``, not on the scene's own actions."""
+    scene = _scene([_cav(395.0, 4.0, 25.0, ["b", "c", 1])], {"cav0": 1})
+    result = make_shield("qp").correct(scene, {"cav0": 3})
+    assert result.extra["fallback"] == "sem" and result.proposed == {"cav0": 3}
+    assert result.actions == make_shield("sem").correct(scene, {"cav0": 3}).actions
+
+
+@pytest.mark.parametrize("name", ["qp", "sem"])
+def test_timing_set_after_construction_is_what_the_shield_predicts_with(name):
+    """The wrapper sets ``dt`` and ``frames_per_decision`` on a built shield: its next correction predicts
+    with them (a cached simulator of the old timing is not reused)."""
+    scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
+                    _hv("hv0", 222.0, 0.0, 12.0, ["a", "b", 0])], {"cav0": 3})
+    shield = make_shield(name)
+    shield.correct(scene)
+    shield.dt, shield.frames_per_decision = 0.1, 2
+    got = shield.correct(scene)
+    want = make_shield(name, dt=0.1, frames_per_decision=2).correct(scene)
+    assert got.actions == want.actions and got.accelerations == want.accelerations
+    np.testing.assert_array_equal(got.trajectories.states, want.trajectories.states)
+    assert got.trajectories.dt == 0.1 and got.trajectories.states.shape[1] == 8 * 2 + 1
 
 
 def test_a_lane_change_without_a_feasible_profile_is_dropped_and_solved_again():
@@ -512,3 +538,39 @@ def test_compare_cli_bad_input_is_one_line(capsys):
     assert main(["compare", "--plot", "/no/such/folder/x.png", "--episodes", "1"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "plot:" in err
+
+
+def test_the_constraint_rows_of_a_hand_made_instance():
+    """build_instance on hand-made trajectories, every row computed by hand: a CAV at 20 m/s; o0 a leader
+    45 m ahead at 20 m/s (contact and headway rows); o1 a vehicle standing 20 m ahead of the CAV's last
+    sample (contact rows with the closing speed, and the stopping row, relaxed to what the linearisation
+    has); o2 a follower 10 m behind that enters the CAV's corridor at sample 1 (it was beside at sample 0)."""
+    scene = _scene([_cav(100.0, 0.0, 20.0, ["a", "b", 0])], {"cav0": 1})
+    k = np.arange(N + 1)
+    x = 100.0 + 20.0 * DT * k
+    lin = np.stack([x, np.zeros(N + 1), np.zeros(N + 1), np.full(N + 1, 20.0)], -1)
+    others = np.zeros((3, N + 1, 4))
+    others[0, :, 0], others[0, :, 3] = x + 50.0, 20.0
+    others[1, :, 0] = x[-1] + 25.0  # standing: bumper gap 20 m at sample N
+    others[2, :, 0], others[2, :, 3] = x - 15.0, 20.0
+    others[2, 0, 1] = 4.0  # beside at sample 0, behind on the CAV's lane after
+    inst = qp.build_instance(scene, 0, lin, np.zeros(N), others, np.full((3, 2), [5.0, 2.0]), DT)
+    gap1 = x[-1] + 20.0 - x[1:]  # o1's bumper gap at samples 1 .. N
+    np.testing.assert_allclose(inst.lead_room, np.minimum(45.0 - qp.HARD_GAP, gap1 - qp.HARD_GAP - 20.0 * DT),
+                               rtol=0, atol=1e-9)
+    np.testing.assert_allclose(inst.lead_headway_room, 45.0 - 2.0 + max(2.0 + 20.0 - 45.0, 0.0), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(inst.follow_room, 0.0, rtol=0, atol=1e-9)  # max(0.5 - 10, min(2 + 20 - 10, 0))
+    t_s = 30.0 / (2 * 9.0)
+    assert inst.stop_headway == pytest.approx(t_s)
+    assert inst.stop_room == pytest.approx(20.0 - 2.0 + max(2.0 + t_s * 20.0 - 20.0, 0.0))
+    assert inst.v_bounds == (0.0, 30.0) and inst.a_bounds == (qp.A_MIN, qp.A_MAX)
+
+
+def test_crossing_bounds_are_reported_infeasible_without_osqp():
+    """A leader and a follower that leave no room between them (ds_k <= -1 m ahead, ds_k >= 0 behind): the
+    rows cross, and the solver says ``primal infeasible`` after 0 iterations."""
+    v_lin = np.full(N + 1, 20.0)
+    inf = np.full(N, np.inf)
+    inst = qp.QPInstance(np.zeros(N), v_lin, np.full(N, -1.0), inf, np.zeros(N), np.inf, DT, 1.0, 1.0,
+                         (qp.A_MIN, qp.A_MAX), (0.0, 40.0))
+    assert qp.OSQPSolver(N, DT, 1.0, 1.0).solve(inst) == ("primal infeasible", None, 0)

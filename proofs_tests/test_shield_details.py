@@ -253,7 +253,8 @@ def test_the_batched_sem_equals_the_sem_on_dense_and_random_scenes(batch, data):
             assert got.extra[key] == want.extra[key], key
 
 
-@pytest.mark.parametrize("config", [{}, {"safety_distance": 1.5}, {"safety_distance": 0.4, "fallback": "max-margin"}])
+@pytest.mark.parametrize("config", [{}, {"safety_distance": 1.5}, {"safety_distance": 0.4, "fallback": "max-margin"},
+                                    {"dt": 0.1, "frames_per_decision": 2}])
 @settings(max_examples=at_least(25), deadline=None)
 @given(st.lists(st.one_of(dense_scenes(max_cavs=3, max_hvs=4), scenes(min_cavs=1, max_cavs=3, max_hvs=4)),
                 min_size=1, max_size=3), st.data())
@@ -468,3 +469,145 @@ def test_the_lane_change_margin_is_the_distance_to_the_nearest_neighbour_either_
     assert got[0] == pytest.approx(min(follower, np.abs(s[0, 2] - s[0, 0]).min())) and 0 < got[0] < 14
     obstacle = scene.road.obstacle_boxes[0, 0]  # IDLE: the leader on its own lane is the merge-lane end
     assert got[1] == pytest.approx((obstacle - s[1, 0]).min()) and got[1] < MARGIN_CAP
+
+
+def test_sat_overlap_is_strict_penetration():
+    from shieldpis.geometry.sat import overlap
+
+    a = np.array([0.0, 0.0, 0.0, 5.0, 2.0])
+    assert not overlap(a, np.array([5.5, 0.0, 0.0, 5.0, 2.0]))  # 0.5 m apart
+    assert not overlap(a, np.array([5.0, 0.0, 0.0, 5.0, 2.0]))  # touching
+    assert overlap(a, np.array([4.9, 0.0, 0.0, 5.0, 2.0]))
+
+
+def test_a_crashed_cav_overlapping_another_is_reported_by_the_overlap():
+    """Crashed and overlapping at the same sample: the reason names the box conflict (the more specific
+    fact), not the simulator's crash rule."""
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"] = [{"id": "cav0", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0, "speed": 10.0,
+                      "lane": ["a", "b", 0], "crashed": True},
+                     {"id": "hv0", "kind": "hv", "x": 103.0, "y": 0.0, "heading": 0.0, "speed": 10.0,
+                      "lane": ["a", "b", 0]}]
+    d["actions"] = {}
+    scene = Scene.from_dict(d)
+    cert = certify_trajectories(scene, joint_rollout(scene, {"cav0": 1}), 0.0)["cav0"]
+    assert not cert.certified and cert.first_conflict == (0, "hv0") and cert.reason == "box within 0.0 m of hv0"
+
+
+def test_timings_are_the_elapsed_milliseconds():
+    import time
+
+    from shieldpis.shields.base import Timer
+
+    with Timer() as t:
+        time.sleep(0.02)
+    assert 15.0 <= t.ms < 1000.0
+    scene = Scene.from_dict(EXAMPLE)
+    for name in ("none", "sem", "fcl", "qp"):
+        assert make_shield(name).correct(scene).timing_ms > 0, name
+
+
+def test_the_none_shield_reports_the_margins_it_does_not_certify():
+    scene = Scene.from_dict(EXAMPLE)
+    rolled = make_shield("none").correct(scene)
+    assert all(np.isfinite(c.min_margin) and not c.certified for c in rolled.certificates.values())
+    cheap = make_shield("none", rollout=False).correct(scene)
+    assert all(np.isnan(c.min_margin) for c in cheap.certificates.values())
+    np.testing.assert_array_equal(cheap.trajectories.lane, scene.lane[:, None])
+    np.testing.assert_array_equal(cheap.trajectories.target_lane, scene.target_lane[:, None])
+    assert cheap.trajectories.states.shape == (scene.n_vehicles, 1, 4)
+
+
+def test_intents_arguments():
+    """The CAV ids in order, a one-decision horizon, and the sample interval the roll-out uses."""
+    scene = Scene.from_dict(EXAMPLE)
+    one = intents(scene, horizon=1)
+    assert one.cav_ids == scene.cav_ids and one.states.shape[2] == 1 * 3 + 1
+    slow = intents(scene, dt=0.1)
+    code = int(slow.candidates[0, 0])
+    np.testing.assert_allclose(slow.states[0, 0], joint_rollout(
+        scene, {scene.cav_ids[0]: code}, dt=0.1).states[scene.cav_indices[0]], rtol=0, atol=1e-9)
+    assert slow.dt == 0.1
+    with pytest.raises(ValueError, match="horizon"):
+        intents(scene, horizon=0)
+
+
+def _two_lane_scene():
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"] = [  # on the merge lane with a follower; a leader and a follower on the main lane
+        {"id": "cav0", "kind": "cav", "x": 340.0, "y": 4.0, "heading": 0.0, "speed": 25.0, "lane": ["b", "c", 1],
+         "target_speed": 25.0},
+        {"id": "hv0", "kind": "hv", "x": 328.0, "y": 4.0, "heading": 0.0, "speed": 25.0, "lane": ["b", "c", 1],
+         "target_speed": 25.0},
+        {"id": "hv1", "kind": "hv", "x": 375.0, "y": 0.0, "heading": 0.0, "speed": 25.0, "lane": ["b", "c", 0],
+         "target_speed": 25.0},
+        {"id": "hv2", "kind": "hv", "x": 331.0, "y": 0.0, "heading": 0.0, "speed": 24.0, "lane": ["b", "c", 0],
+         "target_speed": 24.0}]
+    d["actions"] = {}
+    return Scene.from_dict(d)
+
+
+def test_the_batched_margins_and_priorities_are_the_sems():
+    """``batch._margins`` and ``batch._priorities`` against ``sem.safety_margins`` and
+    ``SEMShield.priorities`` on a lane change with followers on both lanes (their distance counts, never a
+    signed gap), value for value."""
+    from shieldpis.models.neighbours import Objects
+    from shieldpis.models.state import TrafficState, obstacle_lanes
+    from shieldpis.shields.batch import _margins, _priorities
+    from shieldpis.shields.sem import safety_margins
+
+    scene = _two_lane_scene()
+    cands = np.array([0, 1, 3, 4])
+    trajs = [joint_rollout(scene, {"cav0": int(a)}) for a in cands]
+    states, targets = np.stack([t.states for t in trajs]), np.stack([t.target_lane for t in trajs])
+    want = safety_margins(scene, 0, cands, states, targets)
+    state = TrafficState.from_scene(scene)
+    objects = Objects.gather(scene.road, state, obstacle_lanes(scene.road))
+    got = _margins(scene.road, objects, state, np.zeros(4, dtype=np.int64), np.zeros(4, dtype=np.int64), cands,
+                   states, targets)
+    np.testing.assert_array_equal(got, want)
+    assert got[0] == pytest.approx(9.0)  # LANE_LEFT: hv2, the follower on the main lane, 9 m behind at sample 0
+    valid = np.ones((1, 1), dtype=bool)
+    sem_a, sem_b = make_shield("sem", seed=5), make_shield("sem", seed=5)
+    np.testing.assert_array_equal(_priorities(sem_a, scene.road, state, np.zeros((1, 1), np.int64), valid)[0],
+                                  sem_b.priorities(scene))
+
+
+def test_correct_state_without_a_simulator_and_with_the_qp_profiles():
+    """``correct_state`` builds its own simulator when given none; a shield without a batched path (qp) is
+    asked scene by scene, and its profiles come back as float overrides, NaN where a CAV has none."""
+    from shieldpis.models.state import TrafficState
+    from shieldpis.shields.batch import correct_state
+
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"] = [
+        {"id": "cav0", "kind": "cav", "x": 200.0, "y": 0.0, "heading": 0.0, "speed": 25.0, "lane": ["a", "b", 0],
+         "target_speed": 25.0},
+        {"id": "cav1", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0, "speed": 20.0, "lane": ["a", "b", 0],
+         "target_speed": 20.0},
+        {"id": "hv0", "kind": "hv", "x": 222.0, "y": 0.0, "heading": 0.0, "speed": 12.0, "lane": ["a", "b", 0],
+         "target_speed": 12.0}]
+    d["actions"] = {}
+    scene = Scene.from_dict(d)
+    state = TrafficState.from_scenes([scene])
+    codes = np.array([[3, 1]])
+    out = correct_state(make_shield("sem"), scene.road, state, np.array([2]), codes)
+    want = make_shield("sem").correct(scene, {"cav0": 3, "cav1": 1})
+    assert out.actions[0].tolist() == [want.actions["cav0"], want.actions["cav1"]]
+    qp_out = correct_state(make_shield("qp"), scene.road, state, np.array([2]), codes)
+    qp_want = make_shield("qp").correct(scene, {"cav0": 3, "cav1": 1})
+    assert qp_out.accelerations.dtype == float and qp_out.accelerations.shape == (1, 2, 24)
+    np.testing.assert_array_equal(qp_out.accelerations[0, 0], qp_want.accelerations["cav0"])
+    assert np.isnan(qp_out.accelerations[0, 1]).all() and "cav1" not in qp_want.accelerations
+    assert qp_out.intervened.tolist() == [[True, False]]
+
+
+def test_correct_batch_takes_the_batched_path_and_reports_each_scenes_share_of_the_time():
+    from shieldpis.shields.batch import correct_batch
+
+    scene = Scene.from_dict(EXAMPLE)
+    shield = make_shield("sem")
+    results = correct_batch(shield, [scene, scene], [None, None])
+    assert getattr(shield, "_batch_simulator", None) is not None  # one batched simulation, not two corrections
+    assert all(r.timing_ms > 0 for r in results) and results[0].timing_ms == results[1].timing_ms
+    assert results[0].actions == make_shield("sem").correct(scene).actions

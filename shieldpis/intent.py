@@ -203,15 +203,15 @@ def _rollout_cavs_kernel(road, x, y, heading, speed, length, target_lane, target
         hit = _TABLES[key] = (road, _ckernel.RoadTables(road, np.zeros(0, dtype=np.int64), grid, dt, obstacles=False))
     b, horizon = schedule.shape
     n = horizon * frames_per_decision
+    # one column per scene; the kernel copies every field into blocks of its own dtype (float64, int64, uint8)
     col = lambda values, fill=None: (np.full((b, 1), fill) if values is None  # noqa: E731
                                      else np.asarray(values).reshape(b, 1))
+    unused = np.zeros((b, 1))  # width (no collisions here), the MOBIL timer and the IDM delta (HVs only)
     state = TrafficState(
-        x=col(x).astype(float), y=col(y).astype(float), heading=col(heading).astype(float),
-        speed=col(speed).astype(float), length=col(length).astype(float), width=np.full((b, 1), 2.0),
-        lane=col(target_lane), target_lane=col(target_lane), target_speed=col(target_speed).astype(float),
-        crashed=col(crashed).astype(bool), timer=np.zeros((b, 1)), delta=np.full((b, 1), 4.0),
-        impact_x=col(impact_x, np.nan).astype(float), impact_y=col(impact_y, np.nan).astype(float),
-        is_cav=np.ones((b, 1), dtype=bool), style=np.full((b, 1), -1, dtype=np.int64),
+        x=col(x), y=col(y), heading=col(heading), speed=col(speed), length=col(length), width=unused,
+        lane=col(target_lane), target_lane=col(target_lane), target_speed=col(target_speed),
+        crashed=col(crashed), timer=unused, delta=unused, impact_x=col(impact_x, np.nan),
+        impact_y=col(impact_y, np.nan), is_cav=np.ones((b, 1), dtype=bool), style=np.full((b, 1), -1),
         active=np.ones((b, 1), dtype=bool))
     acc = None if accelerations is None else np.asarray(accelerations, dtype=float).reshape(b, n, 1)
     _, recorded = _ckernel.run(hit[1], state, n, frames_per_decision, np.asarray(schedule)[:, :, None], acc,

@@ -385,7 +385,14 @@ class _Batch:
         self.frames = shield.frames_per_decision
         self.rows_all = np.arange(self.e)
         self.objects = None
-        self.available = None
+        self._available = None
+
+    @property
+    def available(self) -> np.ndarray:
+        """``intent.available_actions`` of every CAV slot ``(E, C, 5)``, computed when first needed."""
+        if self._available is None:
+            self._available = _available(self.road, self.state, self.cav_cols, self.grid)
+        return self._available
 
     def rollouts(self, rows: np.ndarray, sets: np.ndarray):
         """Roll-outs of scenes ``rows (K,)`` with CAV actions ``sets (K, C)``; (states, crashed, targets, kept,
@@ -448,8 +455,6 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
         need = conflict[at_rank, slot]
         scenes, slots = at_rank[need], slot[need]
         if len(scenes):
-            if b.available is None:
-                b.available = _available(road, state, cav_cols, grid)
             pairs_row, pairs_cand, owner = [], [], []
             for j, (k, i) in enumerate(zip(scenes, slots)):
                 cands = [a for a in _CANDIDATE_ORDER if b.available[k, i, a]]
@@ -489,8 +494,6 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
 
     # the repair pass, rank by rank in priority order, on the final joint roll-outs
     if conflict.any():
-        if b.available is None:
-            b.available = _available(road, state, cav_cols, grid)
         for r in range(c):
             at_rank = np.flatnonzero(counts > r)
             slot = order[at_rank, r]
