@@ -224,8 +224,9 @@ def test_no_vehicles_and_no_obstacles():
     assert recorded[0].shape == (2, 0, 4, 4)
 
 
+@pytest.mark.parametrize("speeds", [(39.5, 39.5), (40.5, 40.0)])  # (40.5, 40.0): one over, one at the limit
 @pytest.mark.parametrize("crashed", [False, True])
-def test_intents_above_the_speed_limit_on_the_kernel_equal_numpy(crashed):
+def test_intents_above_the_speed_limit_on_the_kernel_equal_numpy(crashed, speeds):
     """Overrides that push a CAV past highway-env's MAX_SPEED (40 m/s): the speed limit of both paths
     (which the numpy path may skip only without overrides, crashes and impacts) gives the same states."""
     from shieldpis import Scene
@@ -235,17 +236,21 @@ def test_intents_above_the_speed_limit_on_the_kernel_equal_numpy(crashed):
     from .test_scene import EXAMPLE
 
     d = {**EXAMPLE, "vehicles": [{"id": "cav0", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0,
-                                  "speed": 39.5, "lane": ["a", "b", 0], "crashed": crashed}], "actions": {}}
+                                  "speed": 30.0, "lane": ["a", "b", 0], "crashed": crashed}], "actions": {}}
     scene = Scene.from_dict(d)
     idx = np.repeat(scene.cav_indices, 2)
     schedule = np.array([[3] * HORIZON, [1] * HORIZON])  # FASTER, IDLE
     acc = np.full((2, HORIZON * FRAMES), 6.0)
-    args = (scene.road, scene.x[idx], scene.y[idx], scene.heading[idx], scene.speed[idx], scene.length[idx],
+    args = (scene.road, scene.x[idx], scene.y[idx], scene.heading[idx], np.array(speeds), scene.length[idx],
             scene.target_lane[idx], scene.target_speed[idx], scene.crashed[idx], np.asarray(scene.cav_target_speeds),
             schedule, FRAMES, 1 / 15, acc)
     ours, ref = with_kernel("c", rollout_cavs, *args), with_kernel("numpy", rollout_cavs, *args)
     for a, b_ in zip(ours, ref):
         np.testing.assert_allclose(a, b_, rtol=0, atol=TOL)
+    no_impacts = np.full(2, np.nan)  # given as NaN or left out: the same roll-out, on both paths
+    for kernel, want in (("c", ours), ("numpy", ref)):
+        for a, b_ in zip(with_kernel(kernel, rollout_cavs, *args, impact_x=no_impacts, impact_y=no_impacts), want):
+            np.testing.assert_array_equal(a, b_)
     if not crashed:  # past the limit, highway-env caps the acceleration at MAX_SPEED - v: back towards 40
         v = ref[0][:, :, 3]
         assert v.max() > kinematics.MAX_SPEED and np.all(v[:, -1] < v.max(axis=1))

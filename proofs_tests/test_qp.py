@@ -381,7 +381,7 @@ def test_config_errors_name_the_key():
     for key, value in (("time_headway", -1.0), ("a_min", 1.0), ("a_max", "x"), ("max_passes", 0),
                        ("prediction_model", "constant-velocity"), ("hard_gap", float("nan")), ("seed", 1.5),
                        ("max_passes", 11), ("time_headway", 10.5), ("standstill_distance", True)):
-        with pytest.raises(ValueError, match=key):
+        with pytest.raises(ValueError, match=f"^{key}: "):
             make_shield("qp", **{key: value})
     with pytest.raises(ValueError, match="a_min: must be below a_max"):
         make_shield("qp", a_min=0.0, a_max=0.0)
@@ -574,3 +574,44 @@ def test_crossing_bounds_are_reported_infeasible_without_osqp():
     inst = qp.QPInstance(np.zeros(N), v_lin, np.full(N, -1.0), inf, np.zeros(N), np.inf, DT, 1.0, 1.0,
                          (qp.A_MIN, qp.A_MAX), (0.0, 40.0))
     assert qp.OSQPSolver(N, DT, 1.0, 1.0).solve(inst) == ("primal infeasible", None, 0)
+
+
+def test_an_instance_without_other_vehicles_has_no_rows_to_keep():
+    scene = _scene([_cav(100.0, 0.0, 20.0, ["a", "b", 0])], {"cav0": 1})
+    lin = np.zeros((N + 1, 4))
+    lin[:, 0], lin[:, 3] = 100.0 + 20.0 * DT * np.arange(N + 1), 20.0
+    inst = qp.build_instance(scene, 0, lin, np.zeros(N), np.zeros((0, N + 1, 4)), np.zeros((0, 2)), DT)
+    assert np.all(np.isinf(inst.lead_room)) and np.all(np.isinf(inst.lead_headway_room))
+    assert np.all(inst.follow_room == -np.inf) and inst.stop_room == np.inf
+
+
+def test_a_solver_refuses_an_instance_of_another_size():
+    inf = np.full(N, np.inf)
+    inst = qp.QPInstance(np.zeros(N), np.full(N + 1, 20.0), inf, inf, -inf, np.inf, DT, 1.0, 1.0,
+                         (qp.A_MIN, qp.A_MAX), (0.0, 40.0))
+    with pytest.raises(ValueError, match=re.escape("instance: its (N, dt, T_h, T_s) differ from the solver's")):
+        qp.OSQPSolver(N, DT, 2.0, 1.0).solve(inst)
+
+
+def test_a_vehicle_crashed_in_the_rollout_continues_at_constant_velocity_for_the_qp():
+    """``_uncrashed``: from its last sample before the crash, a vehicle hit during the roll-out moves on at
+    its speed and heading there (x, y advance, heading and speed stay); one crashed from the start is left."""
+    from shieldpis.predict import Trajectories
+
+    states = np.zeros((2, 5, 4))
+    states[0, :, 0] = [0.0, 1.0, 2.0, 2.2, 2.3]
+    states[0, :, 1] = [0.0, 0.5, 1.0, 1.0, 1.0]
+    states[0, :, 2], states[0, :, 3] = 0.3, [10.0, 10.0, 10.0, 3.0, 0.0]
+    states[1, :, 0] = 50.0
+    crashed = np.zeros((2, 5), dtype=bool)
+    crashed[0, 3:] = True  # becomes crashed at sample 3
+    crashed[1] = True  # crashed from the start
+    traj = Trajectories(("a", "b"), states, crashed, np.zeros((2, 5), int), np.zeros((2, 5), int), 0.1, "idm-mobil")
+    out = qp._uncrashed(traj, np.array([False, True]))
+    k = np.arange(1, 3) * 0.1
+    np.testing.assert_allclose(out[0, 3:, 0], 2.0 + 10.0 * np.cos(0.3) * k)
+    np.testing.assert_allclose(out[0, 3:, 1], 1.0 + 10.0 * np.sin(0.3) * k)
+    np.testing.assert_array_equal(out[0, 3:, 2], 0.3)
+    np.testing.assert_array_equal(out[0, 3:, 3], 10.0)
+    np.testing.assert_array_equal(out[0, :3], states[0, :3])
+    np.testing.assert_array_equal(out[1], states[1])

@@ -611,3 +611,70 @@ def test_correct_batch_takes_the_batched_path_and_reports_each_scenes_share_of_t
     assert getattr(shield, "_batch_simulator", None) is not None  # one batched simulation, not two corrections
     assert all(r.timing_ms > 0 for r in results) and results[0].timing_ms == results[1].timing_ms
     assert results[0].actions == make_shield("sem").correct(scene).actions
+
+
+def test_a_certified_cav_keeps_its_fallback_label():
+    """A CAV that fell back (no conflict-free action when it was decided) and still ends conflict-free is
+    certified with the fallback named (certify_trajectories and the fcl shield's certificates alike)."""
+    scene = Scene.from_dict(EXAMPLE)
+    traj = joint_rollout(scene, scene.actions)
+    cid = scene.cav_ids[0]
+    plain = certify_trajectories(scene, traj, 0.0)
+    assert plain[cid].certified and plain[cid].fallback is None
+    labelled = certify_trajectories(scene, traj, 0.0, {cid: "brake: SLOWER"})
+    assert labelled[cid] == Certificate(True, plain[cid].min_margin, None, "brake: SLOWER")
+    shield = make_shield("fcl")
+    check = shield.check(scene, traj.states[None], traj.crashed[None])[0]
+    cert = shield.certificates(scene, check, {cid: "brake: SLOWER"})[cid]
+    assert cert.certified and cert.first_conflict is None and cert.fallback == "brake: SLOWER"
+
+
+def test_result_bookkeeping_of_each_shield():
+    scene = Scene.from_dict(EXAMPLE)
+    for name in ("sem", "fcl"):
+        result = make_shield(name).correct(scene)
+        assert result.trajectories.model == "idm-mobil", name
+        np.testing.assert_array_equal(result.trajectories.target_lane,
+                                      joint_rollout(scene, result.actions).target_lane)
+    assert make_shield("fcl").correct(scene).extra["geometry_ms"] > 0
+    none = make_shield("none").correct(scene)
+    assert none.trajectories.model == "idm-mobil"
+    assert make_shield("none", rollout=False).correct(scene).trajectories.model == "none"
+    assert {c.reason for c in none.certificates.values()} == {"the none shield certifies nothing"}
+    assert make_shield("sem").seed == 0 and make_shield("qp").seed == 0
+
+
+def test_intents_of_ragged_candidates_report_their_model_and_interval():
+    scene = Scene.from_dict(EXAMPLE)
+    cid = scene.cav_ids[0]
+    out = intents(scene, {cid: [1, 3]}, model="once", dt=0.1)
+    assert out.model == "once" and out.dt == 0.1 and out.cav_ids == scene.cav_ids
+
+
+def test_interval_clearance_witnesses_an_instant_within_the_threshold():
+    """Side by side 0.6 m apart between two samples 3 m clear: not proved farther than 1 m, and witnessed
+    (an interpolated instant is within 1 m, found by the exact distance, the boxes never overlap); proved
+    farther than 0.2 m (after halving the interval)."""
+    a0, a1 = np.array([[0.0, 0.0, 0.0, 5.0, 2.0]]), np.array([[0.0, 0.0, 0.0, 5.0, 2.0]])
+    b0, b1 = np.array([[8.0, 2.6, 0.0, 5.0, 2.0]]), np.array([[-8.0, 2.6, 0.0, 5.0, 2.0]])
+    proved, witness = gfcl.interval_clearance(a0, a1, b0, b1, 1.0)
+    assert proved.tolist() == [False] and witness.tolist() == [True]
+    proved, witness = gfcl.interval_clearance(a0, a1, b0, b1, 0.2)
+    assert proved.tolist() == [True] and witness.tolist() == [False]
+
+
+def test_distance_bounds_on_rotated_boxes():
+    """SAT separation as sat.separation computes it, and the lower bound below python-fcl's distance."""
+    from shieldpis.geometry.sat import separation
+
+    rng = np.random.default_rng(4)
+    a = np.column_stack([rng.uniform(-5, 5, 200), rng.uniform(-5, 5, 200), rng.uniform(-np.pi, np.pi, 200),
+                         rng.uniform(2, 8, 200), rng.uniform(1, 3, 200)])
+    b = np.column_stack([rng.uniform(-5, 5, 200), rng.uniform(-5, 5, 200), rng.uniform(-np.pi, np.pi, 200),
+                         rng.uniform(2, 8, 200), rng.uniform(1, 3, 200)])
+    sep, lower = gfcl.distance_bounds(a, b)
+    np.testing.assert_allclose(sep, separation(a, b), rtol=0, atol=1e-9)
+    exact = gfcl.distances(a, b)
+    clear = sep > 0
+    assert clear.sum() > 50
+    assert np.all(lower[clear] <= exact[clear] + 1e-9) and np.all(lower[clear] >= sep[clear] - 1e-12)
