@@ -255,6 +255,7 @@ def test_a_proposed_profile_in_conflict_is_the_qps_reference():
     assert result.certified and result.intervened == ["cav0"] and result.actions == {"cav0": 1}
     acc = np.array(result.accelerations["cav0"])
     assert acc.min() < 0 and abs(acc[-1] - qp.A_MAX) < 1e-6  # brakes early, back to the proposed throttle
+    assert result.extra["qp"]["cav0"]["dropped_lane_change"] is False
     plain = shield.correct(scene)  # IDLE under its speed controller: a correction further from the throttle
     plain_acc = np.array(plain.accelerations["cav0"]) if plain.accelerations else np.zeros(N)
     assert np.sum((acc - qp.A_MAX) ** 2) < np.sum((plain_acc - qp.A_MAX) ** 2)
@@ -380,7 +381,8 @@ def test_same_seed_same_result():
 def test_config_errors_name_the_key():
     for key, value in (("time_headway", -1.0), ("a_min", 1.0), ("a_max", "x"), ("max_passes", 0),
                        ("prediction_model", "constant-velocity"), ("hard_gap", float("nan")), ("seed", 1.5),
-                       ("max_passes", 11), ("time_headway", 10.5), ("standstill_distance", True)):
+                       ("max_passes", 11), ("time_headway", 10.5), ("standstill_distance", True),
+                       ("standstill_distance", 50.5), ("hard_gap", 50.5), ("a_min", -50.5), ("a_max", 50.5)):
         with pytest.raises(ValueError, match=f"^{key}: "):
             make_shield("qp", **{key: value})
     with pytest.raises(ValueError, match="a_min: must be below a_max"):
@@ -554,12 +556,16 @@ def test_the_constraint_rows_of_a_hand_made_instance():
     others[1, :, 0] = x[-1] + 25.0  # standing: bumper gap 20 m at sample N
     others[2, :, 0], others[2, :, 3] = x - 15.0, 20.0
     others[2, 0, 1] = 4.0  # beside at sample 0, behind on the CAV's lane after
-    inst = qp.build_instance(scene, 0, lin, np.zeros(N), others, np.full((3, 2), [5.0, 2.0]), DT)
+    close = np.zeros((1, N + 1, 4))  # o3: like o2, 1 m behind and slower (it opens the gap: no extra room)
+    close[0, :, 0], close[0, :, 3], close[0, 0, 1] = x - 6.0, 15.0, 4.0
+    others = np.concatenate([others, close])
+    inst = qp.build_instance(scene, 0, lin, np.zeros(N), others, np.full((4, 2), [5.0, 2.0]), DT)
     gap1 = x[-1] + 20.0 - x[1:]  # o1's bumper gap at samples 1 .. N
     np.testing.assert_allclose(inst.lead_room, np.minimum(45.0 - qp.HARD_GAP, gap1 - qp.HARD_GAP - 20.0 * DT),
                                rtol=0, atol=1e-9)
     np.testing.assert_allclose(inst.lead_headway_room, 45.0 - 2.0 + max(2.0 + 20.0 - 45.0, 0.0), rtol=0, atol=1e-9)
-    np.testing.assert_allclose(inst.follow_room, 0.0, rtol=0, atol=1e-9)  # max(0.5 - 10, min(2 + 20 - 10, 0))
+    # o2: max(0.5 - 10, min(2 + 20 - 10, 0)) = 0; o3: max(0.5 + 0 - 1, min(2 + 15 - 1, 0)) = 0
+    np.testing.assert_allclose(inst.follow_room, 0.0, rtol=0, atol=1e-9)
     t_s = 30.0 / (2 * 9.0)
     assert inst.stop_headway == pytest.approx(t_s)
     assert inst.stop_room == pytest.approx(20.0 - 2.0 + max(2.0 + t_s * 20.0 - 20.0, 0.0))
@@ -589,7 +595,7 @@ def test_a_solver_refuses_an_instance_of_another_size():
     inf = np.full(N, np.inf)
     inst = qp.QPInstance(np.zeros(N), np.full(N + 1, 20.0), inf, inf, -inf, np.inf, DT, 1.0, 1.0,
                          (qp.A_MIN, qp.A_MAX), (0.0, 40.0))
-    with pytest.raises(ValueError, match=re.escape("instance: its (N, dt, T_h, T_s) differ from the solver's")):
+    with pytest.raises(ValueError, match="^" + re.escape("instance: its (N, dt, T_h, T_s) differ from the solver's")):
         qp.OSQPSolver(N, DT, 2.0, 1.0).solve(inst)
 
 
@@ -615,3 +621,16 @@ def test_a_vehicle_crashed_in_the_rollout_continues_at_constant_velocity_for_the
     np.testing.assert_array_equal(out[0, 3:, 3], 10.0)
     np.testing.assert_array_equal(out[0, :3], states[0, :3])
     np.testing.assert_array_equal(out[1], states[1])
+
+
+def test_a_cavs_own_states_under_a_profile_are_its_joint_rollout():
+    """``QPShield._cav_states`` (the exact trajectory handed to the CAVs after it) applies the profile, as
+    the joint roll-out does for a CAV that meets nobody; the result's trajectories carry the lanes too."""
+    scene = _scene([_cav(100.0, 0.0, 20.0, ["a", "b", 0], target_speed=20.0)], {"cav0": 1})
+    shield = make_shield("qp")
+    profile = np.linspace(-3.0, 2.0, N)
+    own = shield._cav_states(scene, 0, 1, profile)
+    joint = joint_rollout(scene, {"cav0": 1}, accelerations={"cav0": profile.tolist()})
+    np.testing.assert_array_equal(own, joint.states[0])
+    result = shield.correct(scene, accelerations={"cav0": profile.tolist()})
+    np.testing.assert_array_equal(result.trajectories.lane, joint.lane)

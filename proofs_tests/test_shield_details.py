@@ -105,6 +105,7 @@ def test_intents_of_ragged_candidate_sets_equal_the_joint_rollouts():
     out = intents(scene, {"cav0": [0, 3, 4], "cav1": [1]})
     assert out.candidates.tolist() == [[0, 3, 4], [1, -1, -1]]
     assert np.isnan(out.states[1, 1:]).all()
+    assert (out.target_lane[1, 1:] == -1).all() and np.isnan(out.target_speed[1, 1:]).all()
     for c, cid in enumerate(scene.cav_ids):
         for k, code in enumerate(out.candidates[c]):
             if code >= 0:
@@ -242,7 +243,8 @@ def test_the_batched_sem_equals_the_sem_on_dense_and_random_scenes(batch, data):
     from shieldpis.shields.batch import correct_batch
 
     proposals_ = [data.draw(proposals(scene)) for scene in batch]
-    batched = correct_batch(make_shield("sem"), batch, proposals_)
+    batched_shield = make_shield("sem")
+    batched = correct_batch(batched_shield, batch, proposals_)
     shield = make_shield("sem")
     for scene, proposal, got in zip(batch, proposals_, batched):
         want = shield.correct(scene, proposal)
@@ -251,6 +253,9 @@ def test_the_batched_sem_equals_the_sem_on_dense_and_random_scenes(batch, data):
         np.testing.assert_array_equal(got.trajectories.states, want.trajectories.states)
         for key in ("priority_order", "rollouts", "trace", "repaired"):  # the same procedure, step by step
             assert got.extra[key] == want.extra[key], key
+        np.testing.assert_array_equal(got.trajectories.lane, want.trajectories.lane)
+        assert got.trajectories.lane.dtype == np.int64
+    assert batched_shield.last_repaired == shield.last_repaired
 
 
 @pytest.mark.parametrize("config", [{}, {"safety_distance": 1.5}, {"safety_distance": 0.4, "fallback": "max-margin"},
@@ -678,3 +683,40 @@ def test_distance_bounds_on_rotated_boxes():
     clear = sep > 0
     assert clear.sum() > 50
     assert np.all(lower[clear] <= exact[clear] + 1e-9) and np.all(lower[clear] >= sep[clear] - 1e-12)
+
+
+def test_an_interval_left_unproved_after_every_halving_is_a_conflict():
+    """Side by side 0.6 m apart, asked for 0.59 m: no instant is within 0.59 m (no witness), and six halvings
+    cannot prove the interval either, so it is reported not proved (conservative), never proved."""
+    a = np.array([[0.0, 0.0, 0.0, 5.0, 2.0]])
+    b0, b1 = np.array([[8.0, 2.6, 0.0, 5.0, 2.0]]), np.array([[-8.0, 2.6, 0.0, 5.0, 2.0]])
+    proved, witness = gfcl.interval_clearance(a, a, b0, b1, 0.59)
+    assert proved.tolist() == [False] and witness.tolist() == [False]
+    proved, witness = gfcl.interval_clearance(a, a, b0, b1, 0.59, max_splits=12)  # enough halvings: proved
+    assert proved.tolist() == [True] and witness.tolist() == [False]
+    states = np.concatenate([np.stack([a[0], a[0]])[None], np.stack([b0[0], b1[0]])[None]])  # (2, 2, 5)
+    assert gfcl.continuous_conflicts(states[0], states[1], 0.59).tolist() == [True]
+
+
+def test_the_batched_set_points_are_the_sems():
+    """``batch._set_points`` against ``sem.set_points`` for every candidate, at the ends of the grid and with
+    a set-point far from the speed (where FASTER is the lowest set-point)."""
+    from shieldpis.models.state import TrafficState
+    from shieldpis.shields.batch import _set_points
+    from shieldpis.shields.sem import set_points
+
+    d = copy.deepcopy(EXAMPLE)
+    for speed, target in ((10.0, 30.0), (25.0, 25.0), (30.0, 10.0), (17.0, 20.0)):
+        d["vehicles"] = [{"id": "cav0", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0, "speed": speed,
+                          "lane": ["a", "b", 0], "target_speed": target}]
+        d["actions"] = {}
+        scene = Scene.from_dict(d)
+        cands = np.array([0, 1, 2, 3, 4])
+        got = _set_points(TrafficState.from_scene(scene), 0, 0, cands, np.asarray(scene.cav_target_speeds))
+        np.testing.assert_array_equal(got, set_points(scene, 0, cands))
+
+
+def test_action_tuples_follow_the_given_order():
+    result = make_shield("none").correct(Scene.from_dict(EXAMPLE))
+    ids = list(result.actions)
+    assert result.action_tuple(ids[::-1]) == tuple(result.actions[c] for c in ids[::-1])

@@ -296,3 +296,22 @@ def test_closed_loop_no_certified_cav_crashes():
             if terminated or truncated:
                 break
     assert steps > scale(300, 1500, 10) and certified_crashes == 0
+
+
+@pytest.mark.parametrize("model", ["idm-mobil", "constant-velocity"])
+@pytest.mark.parametrize("name", ["sem", "fcl"])
+def test_a_cav_driving_into_the_merge_lane_end_is_never_certified(name, model):
+    """A CAV on the merge lane 12 m before its end at 20 m/s, every available action: whatever the shield
+    decides, a certificate is sound (python-fcl, the obstacle included), and only LANE_LEFT, which leaves
+    the lane before its end, is ever certified. Under constant velocity nothing crashes in the prediction,
+    so only the geometric check against the obstacle stands between the CAV and a false certificate."""
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"] = [{"id": "cav0", "kind": "cav", "x": 403.0, "y": 4.0, "heading": 0.0, "speed": 20.0,
+                      "lane": ["b", "c", 1], "target_speed": 20.0}]
+    d["actions"] = {}
+    scene = Scene.from_dict(d)
+    shield = make_shield(name, prediction_model=model)
+    for code in range(5):
+        result = assert_sound(shield, scene, {"cav0": code})
+        assert not result.certified or result.actions == {"cav0": 0}  # only LANE_LEFT clears the obstacle
+    assert shield.correct(scene, {"cav0": 0}).certified

@@ -4,8 +4,8 @@
 
 Each plant is a one-place edit of the source (an exact text replacement, checked to apply) made in a copy
 of the tracked tree in a temporary directory; the copy's suite (the ``ci`` Hypothesis profile, the test
-files the plant's module is tested by) then runs with ``-x``. A plant is *caught* when a test fails; the
-report names the first failing test and its assertion line. Exit status 1 when some plant is not caught,
+files the plant's module is tested by) then runs. A plant is *caught* when a test fails; the report counts
+the failing tests and names the first few with their first error line. Exit status 1 when some plant is not caught,
 2 when a plant no longer applies (the code it edits changed). Nothing outside the temporary copy changes.
 """
 
@@ -123,22 +123,31 @@ def plant(tree: Path, p: Plant) -> None:
     path.write_text(text.replace(p.old, p.new))
 
 
-def run(tree: Path, p: Plant, workers: int) -> tuple[bool, str, str, float]:
-    """(caught, first failing test, its assertion line, seconds)."""
+def run(tree: Path, p: Plant, workers: int) -> tuple[list[tuple[str, str]], float]:
+    """The failing tests of the plant's suite, each with its first assertion line, and the seconds taken."""
     env = {**os.environ, "PYTHONPATH": str(tree), "HYPOTHESIS_PROFILE": "ci", "PYTHONDONTWRITEBYTECODE": "1"}
-    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "--tb=short", "-rf",
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--tb=short", "-rfE",
            *(["-n", str(workers)] if workers > 1 else []), *p.tests]
     start = time.perf_counter()
     proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
     seconds = time.perf_counter() - start
     out = proc.stdout + proc.stderr
-    failed = re.findall(r"^FAILED (\S+)", out, flags=re.M)
-    errors = re.findall(r"^ERROR (\S+)", out, flags=re.M)
-    if proc.returncode == 0:
-        return False, "", "", seconds
-    first = (failed or errors or ["(collection)"])[0]
-    lines = [ln.strip() for ln in out.splitlines() if ln.startswith("E ")]
-    return True, first, (lines[0][1:].strip() if lines else out.strip().splitlines()[-1])[:160], seconds
+    # the first "E " line of each failure's section ("____ test_name[params] ____"), by test name
+    first_error: dict[str, str] = {}
+    name = None
+    for line in out.splitlines():
+        head = re.match(r"^_+ (\S+) _+$", line)
+        if head:
+            name = head.group(1).strip()
+        elif name and line.startswith("E ") and name not in first_error:
+            first_error[name] = line[1:].strip()
+    failing = []
+    for m in re.finditer(r"^(FAILED|ERROR) (\S+)", out, flags=re.M):
+        test = m.group(2)
+        failing.append((test, first_error.get(test.split("::")[-1], "")[:150]))
+    if proc.returncode != 0 and not failing:
+        failing = [("(the suite did not run)", out.strip().splitlines()[-1][:150] if out.strip() else "")]
+    return failing, seconds
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -163,14 +172,16 @@ def main(argv: list[str] | None = None) -> int:
         try:
             tracked_copy(tree)
             plant(tree, p)
-            caught, test, line, seconds = run(tree, p, args.workers)
+            failing, seconds = run(tree, p, args.workers)
         finally:
             if not args.keep:
                 shutil.rmtree(tree, ignore_errors=True)
-        missed += not caught
+        missed += not failing
         print(f"{p.name}: {p.what} ({p.path})")
-        if caught:
-            print(f"  caught in {seconds:.0f} s by {test}\n    {line}")
+        if failing:
+            print(f"  caught by {len(failing)} failing test(s) ({seconds:.0f} s), among them:")
+            for test, line in failing[:4]:
+                print(f"    {test}\n      {line}")
         else:
             print(f"  NOT caught ({seconds:.0f} s, {' '.join(p.tests)})")
         sys.stdout.flush()
