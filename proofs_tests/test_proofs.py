@@ -44,6 +44,16 @@ def test_certified_means_no_overlap_by_an_independent_kernel(name, scene, data):
     assert_sound(make_shield(name), scene, data.draw(proposals(scene)))
 
 
+@pytest.mark.parametrize("name", ["sem", "fcl"])
+@settings(max_examples=at_least(40), deadline=None)
+@given(scene=st.one_of(any_scenes(), dense_scenes(max_cavs=4, max_hvs=6)), data=st.data())
+def test_certified_means_no_overlap_under_constant_velocity_too(name, scene, data):
+    """The same property with HVs predicted at constant velocity: that model has no crash rule, so the
+    geometric check alone (every sample, every other vehicle and obstacle, any lane) stands behind a
+    certificate; under idm-mobil the simulator's anticipating crash rule would mask a gap in it."""
+    assert_sound(make_shield(name, prediction_model="constant-velocity"), scene, data.draw(proposals(scene)))
+
+
 @pytest.mark.parametrize("name", SHIELDS)
 @settings(max_examples=at_least(30), deadline=None)
 @given(scene=any_scenes(max_cavs=3, max_hvs=4), data=st.data())

@@ -329,6 +329,7 @@ def test_an_infeasible_qp_falls_back_to_the_sem_and_says_so():
         {**result.extra["qp"]["cav0"]["solves"][0], "action": "IDLE", "status": "primal infeasible"}]
     assert result.certified == sem.certified
     assert result.extra["rollouts"] == 1 and result.extra["passes"] == 1  # the QP's own count, before the SEM
+    assert result.extra["sem"]["priority_order"] == ["cav0"] and result.extra["sem"]["rollouts"] >= 1
     assert_sound(make_shield("qp"), scene, {"cav0": 1})
 
 
@@ -570,6 +571,10 @@ def test_the_constraint_rows_of_a_hand_made_instance():
     assert inst.stop_headway == pytest.approx(t_s)
     assert inst.stop_room == pytest.approx(20.0 - 2.0 + max(2.0 + t_s * 20.0 - 20.0, 0.0))
     assert inst.v_bounds == (0.0, 30.0) and inst.a_bounds == (qp.A_MIN, qp.A_MAX)
+    far = others[2:3].copy()  # o2 alone, 30 m behind: its headway allows ds down to 2 + 20 - 30 = -8 m
+    far[0, :, 0] = x - 35.0
+    alone = qp.build_instance(scene, 0, lin, np.zeros(N), far, np.full((1, 2), [5.0, 2.0]), DT)
+    np.testing.assert_allclose(alone.follow_room, -8.0, rtol=0, atol=1e-9)
 
 
 def test_crossing_bounds_are_reported_infeasible_without_osqp():
@@ -634,3 +639,18 @@ def test_a_cavs_own_states_under_a_profile_are_its_joint_rollout():
     np.testing.assert_array_equal(own, joint.states[0])
     result = shield.correct(scene, accelerations={"cav0": profile.tolist()})
     np.testing.assert_array_equal(result.trajectories.lane, joint.lane)
+
+
+def test_osqp_and_cvxpy_agree_where_the_speed_bound_binds_at_the_first_sample():
+    """At 39.9 m/s, a reference that accelerates at 6 m/s2 for one interval and then brakes: v <= 40 binds at
+    sample 1 only, and both formulations hold it there (the bounds cover v_1 .. v_N)."""
+    v_lin = np.full(N + 1, 39.9)
+    inf = np.full(N, np.inf)
+    a_ref = np.full(N, -9.0)
+    a_ref[0] = 6.0
+    inst = qp.QPInstance(a_ref, v_lin, inf, inf, -inf, np.inf, DT, 1.0, 1.0, (qp.A_MIN, qp.A_MAX), (0.0, 40.0))
+    status, a, _ = qp.OSQPSolver(N, DT, 1.0, 1.0).solve(inst)
+    c_status, c_a = qp.solve_cvxpy(inst)
+    assert status == "solved" and c_status == "optimal"
+    np.testing.assert_allclose(a, c_a, atol=AGREE_ATOL)
+    assert a[0] == pytest.approx(0.1 / DT, abs=1e-4) and np.allclose(a[1:], -9.0, atol=1e-4)

@@ -720,3 +720,56 @@ def test_action_tuples_follow_the_given_order():
     result = make_shield("none").correct(Scene.from_dict(EXAMPLE))
     ids = list(result.actions)
     assert result.action_tuple(ids[::-1]) == tuple(result.actions[c] for c in ids[::-1])
+
+
+def test_certificate_dicts_name_the_first_conflict():
+    assert Certificate(False, -0.5, (3, "hv0"), "brake: SLOWER", "why").to_dict() == {
+        "certified": False, "min_margin": -0.5, "first_conflict": {"sample": 3, "other": "hv0"},
+        "fallback": "brake: SLOWER", "reason": "why"}
+    assert Certificate(True, float("inf")).to_dict() == {"certified": True, "min_margin": None,
+                                                         "first_conflict": None, "fallback": None}
+
+
+@pytest.mark.parametrize("name", ["sem", "fcl", "qp"])
+@pytest.mark.parametrize("key, value", [("horizon", True), ("horizon", 0), ("horizon", 101), ("noise_std", True),
+                                        ("headway_time", True), ("safety_distance", True)])
+def test_booleans_and_out_of_range_numbers_are_refused_by_name(name, key, value):
+    if name == "qp" and key in ("noise_std", "headway_time"):
+        pytest.skip("not a qp key")
+    with pytest.raises(ValueError, match=f"^{key}: "):
+        make_shield(name, **{key: value})
+
+
+def test_fcl_defaults_and_result_names():
+    shield = make_shield("fcl")
+    sem = make_shield("sem")
+    assert (shield.headway_time, shield.noise_std, shield.alpha) == (sem.headway_time, sem.noise_std, sem.alpha)
+    result = shield.correct(Scene.from_dict(EXAMPLE))
+    assert result.shield == "fcl" and result.certified
+    assert result.to_dict()["continuous_time"] is True and result.to_dict()["shield"] == "fcl"
+
+
+def test_the_fcl_shield_reports_its_repairs():
+    scene = Scene.from_json(DATA / "repair_scene.json")
+    result = make_shield("fcl").correct(scene, scene.actions)
+    shield = make_shield("fcl")
+    shield.correct(scene, scene.actions)
+    assert result.extra["repaired"] == shield.last_repaired
+
+
+def test_an_action_that_is_not_a_candidate_is_named():
+    scene = Scene.from_dict(EXAMPLE)
+    cid = scene.cav_ids[0]
+    out = intents(scene, {cid: [1]})
+    with pytest.raises(KeyError, match=f"action 3 is not a candidate of {cid}"):
+        out.of(cid, 3)
+
+
+def test_correct_state_without_the_next_state_leaves_it_none():
+    from shieldpis.models.state import TrafficState
+    from shieldpis.shields.batch import correct_state
+
+    scene = Scene.from_dict(EXAMPLE)
+    out = correct_state(make_shield("sem"), scene.road, TrafficState.from_scenes([scene]),
+                        np.array([scene.n_cavs]), np.ones((1, scene.n_cavs), dtype=np.int64), keep_next=False)
+    assert out.next_state is None

@@ -315,3 +315,31 @@ def test_a_cav_driving_into_the_merge_lane_end_is_never_certified(name, model):
         result = assert_sound(shield, scene, {"cav0": code})
         assert not result.certified or result.actions == {"cav0": 0}  # only LANE_LEFT clears the obstacle
     assert shield.correct(scene, {"cav0": 0}).certified
+
+
+@pytest.mark.parametrize("name", ["sem", "fcl"])
+def test_a_contact_that_starts_at_the_last_sample_is_a_conflict(name):
+    """A CAV at 25 m/s closing on an HV at a constant 15 m/s, 15.5 m bumper to bumper: the boxes are 0.17 m
+    apart at sample 23 and overlap at sample 24, the last of the horizon. Under constant velocity (no crash
+    rule), that last sample alone makes IDLE a conflict: the certificate of IDLE's roll-out says so, and the
+    shield does not keep IDLE certified."""
+    from shieldpis.predict import Trajectories, rollout_action_sets
+    from shieldpis.shields.base import certify_trajectories
+
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"] = [
+        {"id": "cav0", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0, "speed": 25.0, "lane": ["a", "b", 0],
+         "target_speed": 25.0},
+        {"id": "hv0", "kind": "hv", "x": 120.5, "y": 0.0, "heading": 0.0, "speed": 15.0, "lane": ["a", "b", 0],
+         "target_speed": 15.0}]
+    d["actions"] = {}
+    scene = Scene.from_dict(d)
+    states, crashed, targets = rollout_action_sets(scene, np.array([[1]]), "constant-velocity", 8, "repeat", 3,
+                                                   1 / 15, None)
+    gaps = states[0, 1, :, 0] - states[0, 0, :, 0] - 5.0
+    assert gaps[23] > 0 > gaps[24] and not crashed.any()
+    traj = Trajectories(scene.ids, states[0], crashed[0], crashed[0].astype(int), targets[0], 1 / 15, "cv")
+    cert = certify_trajectories(scene, traj, 0.0)["cav0"]
+    assert not cert.certified and cert.first_conflict == (24, "hv0")
+    result = assert_sound(make_shield(name, prediction_model="constant-velocity"), scene, {"cav0": 1})
+    assert not (result.certified and result.actions == {"cav0": 1})

@@ -41,12 +41,12 @@ PLANTS = [
           "shieldpis/shields/base.py",
           "        m = margin[c]\n        bad = (m <= TOUCH_TOL).any(axis=0) | traj.crashed[i]",
           "        m = margin[c][:, :-1]\n        bad = (m <= TOUCH_TOL).any(axis=0) | traj.crashed[i][:-1]"),
-    Plant("same-lane-only", "a CAV is checked only against vehicles on its own lane at sample 0",
+    Plant("same-lane-only", "a CAV is checked only against vehicles on its own lane at sample 0 (and obstacles)",
           "shieldpis/shields/base.py",
           "    sep[np.arange(len(cav)), cav] = np.inf\n",
           "    sep[np.arange(len(cav)), cav] = np.inf\n"
           "    lanes = np.concatenate([scene.lane, np.full(len(scene.road.obstacle_boxes), -1)])\n"
-          "    sep[scene.lane[cav][:, None] != lanes[None, :]] = np.inf\n"),
+          "    sep[(scene.lane[cav][:, None] != lanes[None, :]) & (lanes[None, :] >= 0)] = np.inf\n"),
     Plant("no-obstacles", "the merge-lane end's obstacle is left out of the check",
           "shieldpis/shields/base.py",
           "    sep[np.arange(len(cav)), cav] = np.inf\n",
