@@ -773,3 +773,59 @@ def test_correct_state_without_the_next_state_leaves_it_none():
     out = correct_state(make_shield("sem"), scene.road, TrafficState.from_scenes([scene]),
                         np.array([scene.n_cavs]), np.ones((1, scene.n_cavs), dtype=np.int64), keep_next=False)
     assert out.next_state is None
+
+
+def test_nan_config_values_are_refused_by_name():
+    for key in ("noise_std", "headway_time", "safety_distance"):
+        with pytest.raises(ValueError, match=f"^{key}: "):
+            make_shield("sem", **{key: float("nan")})
+
+
+def _road_at(angle: float):
+    from highway_env.road.lane import StraightLane
+    from highway_env.road.road import Road as HERoad
+    from highway_env.road.road import RoadNetwork
+
+    from shieldpis.road import Road
+
+    u, n = np.array([np.cos(angle), np.sin(angle)]), np.array([-np.sin(angle), np.cos(angle)])
+    net = RoadNetwork()
+    for k in range(2):
+        net.add_lane("a", "b", StraightLane(k * 4.0 * n, k * 4.0 * n + 400.0 * u, width=4.0))
+    return Road.from_highway_env(HERoad(network=net))
+
+
+def test_one_shield_on_scenes_of_two_roads_predicts_each_on_its_own():
+    """A shield keeps its simulator while scenes come on the same road; a scene on another road (the same
+    two lanes turned by 0.3 rad) gets a simulator of that road."""
+    scenes_ = []
+    for angle in (0.0, 0.3):
+        road = _road_at(angle)
+        x, y = (float(c) for c in road.position(0, 50.0, 0.5))
+        scenes_.append(Scene.from_dict({"schema": "shieldpis.scene/1", "road": road.to_dict(), "actions": {},
+                                        "vehicles": [{"id": "cav0", "kind": "cav", "x": x, "y": y,
+                                                      "heading": angle, "speed": 20.0, "lane": ["a", "b", 0]}]}))
+    for name in ("sem", "fcl"):
+        shield = make_shield(name)
+        shield.correct(scenes_[0], {"cav0": 2})
+        got = shield.correct(scenes_[1], {"cav0": 2})
+        want = make_shield(name).correct(scenes_[1], {"cav0": 2})
+        np.testing.assert_array_equal(got.trajectories.states, want.trajectories.states)
+        assert got.certificates == want.certificates
+    assert make_shield("fcl").correct(scenes_[0]).extra["rollouts"] >= 1
+
+
+def test_a_standing_cav_has_no_headway_priority_in_either_path():
+    from shieldpis.models.state import TrafficState
+    from shieldpis.shields.batch import _priorities
+
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"] = [{"id": "cav0", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0, "speed": 0.0,
+                      "lane": ["a", "b", 0], "target_speed": 10.0}]
+    d["actions"] = {}
+    scene = Scene.from_dict(d)
+    sem = make_shield("sem", noise_std=0.0)
+    batched = _priorities(make_shield("sem", noise_std=0.0), scene.road, TrafficState.from_scene(scene),
+                          np.zeros((1, 1), np.int64), np.ones((1, 1), bool))[0]
+    np.testing.assert_array_equal(batched, sem.priorities(scene))
+    assert sem.priorities(scene)[0] == 0.0  # not on a merge lane, standing: p_h = 0
