@@ -322,7 +322,7 @@ def test_a_contact_that_starts_at_the_last_sample_is_a_conflict(name):
     """A CAV at 25 m/s closing on an HV at a constant 15 m/s, 15.5 m bumper to bumper: the boxes are 0.17 m
     apart at sample 23 and overlap at sample 24, the last of the horizon. Under constant velocity (no crash
     rule), that last sample alone makes IDLE a conflict: the certificate of IDLE's roll-out says so, and the
-    shield does not keep IDLE certified."""
+    shield replaces IDLE by a certified action (it judges candidates over the whole horizon)."""
     from shieldpis.predict import Trajectories, rollout_action_sets
     from shieldpis.shields.base import certify_trajectories
 
@@ -342,4 +342,4 @@ def test_a_contact_that_starts_at_the_last_sample_is_a_conflict(name):
     cert = certify_trajectories(scene, traj, 0.0)["cav0"]
     assert not cert.certified and cert.first_conflict == (24, "hv0")
     result = assert_sound(make_shield(name, prediction_model="constant-velocity"), scene, {"cav0": 1})
-    assert not (result.certified and result.actions == {"cav0": 1})
+    assert result.certified and result.actions != {"cav0": 1}  # replaced (a slower set-point is safe)
