@@ -33,9 +33,14 @@ mutation: $(STAMP)
 	HYPOTHESIS_PROFILE=mutation $(BIN)/mutmut run --max-children $(PYTEST_WORKERS)
 	$(BIN)/python scripts/mutation_report.py
 
-# the same on a seeded random sample of 200 mutants: a quick score with its 95% band
+# the same on a seeded random sample of mutants (about 9 minutes for 400): a score with its 95% band;
+# pick a new SEED for a fresh estimate after tests were written against a sample's survivors
+MUTANTS ?= 400
+SEED    ?= 5
 mutation-sample: $(STAMP)
-	$(BIN)/python scripts/mutation_sample.py --n 200 --max-children $(PYTEST_WORKERS)
+	rm -rf mutants
+	$(BIN)/python scripts/mutation_sample.py --n $(MUTANTS) --seed $(SEED) \
+		--max-children $(PYTEST_WORKERS)
 
 # plant known bugs in the shields one at a time (in a temporary copy) and show the suite catches each
 plants: $(STAMP)
