@@ -730,12 +730,12 @@ def test_certificate_dicts_name_the_first_conflict():
                                                          "first_conflict": None, "fallback": None}
 
 
-@pytest.mark.parametrize("name", ["sem", "fcl", "qp"])
-@pytest.mark.parametrize("key, value", [("horizon", True), ("horizon", 0), ("horizon", 101), ("noise_std", True),
-                                        ("headway_time", True), ("safety_distance", True)])
+@pytest.mark.parametrize("name, key, value", [
+    (name, key, value) for name in ("sem", "fcl", "qp")
+    for key, value in (("horizon", True), ("horizon", 0), ("horizon", 101), ("noise_std", True),
+                       ("headway_time", True), ("safety_distance", True))
+    if not (name == "qp" and key in ("noise_std", "headway_time"))])  # the SEM's keys, not the qp shield's
 def test_booleans_and_out_of_range_numbers_are_refused_by_name(name, key, value):
-    if name == "qp" and key in ("noise_std", "headway_time"):
-        pytest.skip("not a qp key")
     with pytest.raises(ValueError, match=f"^{key}: "):
         make_shield(name, **{key: value})
 
