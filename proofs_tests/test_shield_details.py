@@ -454,24 +454,15 @@ def test_the_lane_change_margin_is_the_distance_to_the_nearest_neighbour_either_
     lanes over the horizon, a follower behind counting by its distance (never negative)."""
     from shieldpis.shields.sem import MARGIN_CAP, safety_margins
 
-    d = copy.deepcopy(EXAMPLE)
-    d["vehicles"] = [  # on the merge lane, a follower behind it; a leader ahead on the main lane
-        {"id": "cav0", "kind": "cav", "x": 340.0, "y": 4.0, "heading": 0.0, "speed": 25.0, "lane": ["b", "c", 1],
-         "target_speed": 25.0},
-        {"id": "hv0", "kind": "hv", "x": 328.0, "y": 4.0, "heading": 0.0, "speed": 25.0, "lane": ["b", "c", 1],
-         "target_speed": 25.0},
-        {"id": "hv1", "kind": "hv", "x": 375.0, "y": 0.0, "heading": 0.0, "speed": 25.0, "lane": ["b", "c", 0],
-         "target_speed": 25.0}]
-    d["actions"] = {}
-    scene = Scene.from_dict(d)
+    scene = _two_lane_scene()
     cands = np.array([0, 1])  # LANE_LEFT, IDLE
     trajs = [joint_rollout(scene, {"cav0": int(a)}) for a in cands]
     states = np.stack([t.states for t in trajs])
     targets = np.stack([t.target_lane for t in trajs])
     got = safety_margins(scene, 0, cands, states, targets)
     s = states[:, :, :, 0]  # a straight lane along x
-    follower = np.abs(s[0, 1] - s[0, 0]).min()
-    assert got[0] == pytest.approx(min(follower, np.abs(s[0, 2] - s[0, 0]).min())) and 0 < got[0] < 14
+    neighbours = [np.abs(s[0, j] - s[0, 0]).min() for j in (1, 2, 3)]  # followers on both lanes, the leader
+    assert got[0] == pytest.approx(min(neighbours)) and 0 < got[0] < 14
     obstacle = scene.road.obstacle_boxes[0, 0]  # IDLE: the leader on its own lane is the merge-lane end
     assert got[1] == pytest.approx((obstacle - s[1, 0]).min()) and got[1] < MARGIN_CAP
 

@@ -75,6 +75,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from shieldpis.envs.overrides import check_override_values
 from shieldpis.geometry.sat import TOUCH_TOL
 from shieldpis.intent import (
     DEFAULT_HORIZON,
@@ -432,15 +433,7 @@ class QPShield:
         for cid, values in accelerations.items():
             if cid not in ids:
                 raise ValueError(f"accelerations.{cid}: no CAV has this id")
-            where = f"accelerations.{cid}"
-            try:
-                arr = np.asarray(values, dtype=float)
-            except (TypeError, ValueError):
-                raise ValueError(f"{where}: must be {n} numbers (m/s2, one per sample interval)") from None
-            if arr.shape != (n,) or not np.all(np.isfinite(arr)):
-                raise ValueError(f"{where}: must be {n} finite numbers (m/s2, one per sample interval of the "
-                                 f"horizon), got shape {arr.shape}")
-            acc[:, scene.cav_indices[ids.index(cid)]] = arr
+            acc[:, scene.cav_indices[ids.index(cid)]] = check_override_values(values, n, f"accelerations.{cid}")
         return acc
 
     def _keeping(self, scene: Scene, proposed: np.ndarray, acc0: np.ndarray) -> ShieldResult | None:
