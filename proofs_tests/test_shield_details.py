@@ -20,6 +20,7 @@ from shieldpis.predict import joint_rollout
 from shieldpis.shields.base import Certificate, certify_trajectories
 from shieldpis.testing import dense_scenes, proposals, scenes
 
+from .test_qp import _cav, _hv, _scene
 from .test_scene import EXAMPLE
 
 DATA = Path(__file__).parent / "data"
@@ -440,12 +441,9 @@ def test_set_points_step_the_speed_index():
     set-point; at the ends of the grid (10, ..., 30 m/s) they stay."""
     from shieldpis.shields.sem import set_points
 
-    d = copy.deepcopy(EXAMPLE)
     for speed, up, down in ((25.0, 30.0, 20.0), (10.0, 15.0, 10.0), (30.0, 30.0, 25.0)):
-        d["vehicles"] = [{"id": "cav0", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0, "speed": speed,
-                          "lane": ["a", "b", 0], "target_speed": 25.0}]
-        d["actions"] = {}
-        got = set_points(Scene.from_dict(d), 0, np.array([3, 4, 1, 0, 2]))
+        scene = _scene([_cav(100.0, 0.0, speed, ["a", "b", 0], target_speed=25.0)], {})
+        got = set_points(scene, 0, np.array([3, 4, 1, 0, 2]))
         np.testing.assert_array_equal(got, [up, down, 25.0, 25.0, 25.0])
 
 
@@ -479,13 +477,8 @@ def test_sat_overlap_is_strict_penetration():
 def test_a_crashed_cav_overlapping_another_is_reported_by_the_overlap():
     """Crashed and overlapping at the same sample: the reason names the box conflict (the more specific
     fact), not the simulator's crash rule."""
-    d = copy.deepcopy(EXAMPLE)
-    d["vehicles"] = [{"id": "cav0", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0, "speed": 10.0,
-                      "lane": ["a", "b", 0], "crashed": True},
-                     {"id": "hv0", "kind": "hv", "x": 103.0, "y": 0.0, "heading": 0.0, "speed": 10.0,
-                      "lane": ["a", "b", 0]}]
-    d["actions"] = {}
-    scene = Scene.from_dict(d)
+    scene = _scene([_cav(100.0, 0.0, 10.0, ["a", "b", 0], crashed=True),
+                    _hv("hv0", 103.0, 0.0, 10.0, ["a", "b", 0])], {})
     cert = certify_trajectories(scene, joint_rollout(scene, {"cav0": 1}), 0.0)["cav0"]
     assert not cert.certified and cert.first_conflict == (0, "hv0") and cert.reason == "box within 0.0 m of hv0"
 
@@ -529,18 +522,10 @@ def test_intents_arguments():
 
 
 def _two_lane_scene():
-    d = copy.deepcopy(EXAMPLE)
-    d["vehicles"] = [  # on the merge lane with a follower; a leader and a follower on the main lane
-        {"id": "cav0", "kind": "cav", "x": 340.0, "y": 4.0, "heading": 0.0, "speed": 25.0, "lane": ["b", "c", 1],
-         "target_speed": 25.0},
-        {"id": "hv0", "kind": "hv", "x": 328.0, "y": 4.0, "heading": 0.0, "speed": 25.0, "lane": ["b", "c", 1],
-         "target_speed": 25.0},
-        {"id": "hv1", "kind": "hv", "x": 375.0, "y": 0.0, "heading": 0.0, "speed": 25.0, "lane": ["b", "c", 0],
-         "target_speed": 25.0},
-        {"id": "hv2", "kind": "hv", "x": 331.0, "y": 0.0, "heading": 0.0, "speed": 24.0, "lane": ["b", "c", 0],
-         "target_speed": 24.0}]
-    d["actions"] = {}
-    return Scene.from_dict(d)
+    """On the merge lane with a follower; a leader and a follower on the main lane."""
+    return _scene([_cav(340.0, 4.0, 25.0, ["b", "c", 1], target_speed=25.0),
+                   _hv("hv0", 328.0, 4.0, 25.0, ["b", "c", 1]), _hv("hv1", 375.0, 0.0, 25.0, ["b", "c", 0]),
+                   _hv("hv2", 331.0, 0.0, 24.0, ["b", "c", 0])], {})
 
 
 def test_the_batched_margins_and_priorities_are_the_sems():
@@ -575,16 +560,9 @@ def test_correct_state_without_a_simulator_and_with_the_qp_profiles():
     from shieldpis.models.state import TrafficState
     from shieldpis.shields.batch import correct_state
 
-    d = copy.deepcopy(EXAMPLE)
-    d["vehicles"] = [
-        {"id": "cav0", "kind": "cav", "x": 200.0, "y": 0.0, "heading": 0.0, "speed": 25.0, "lane": ["a", "b", 0],
-         "target_speed": 25.0},
-        {"id": "cav1", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0, "speed": 20.0, "lane": ["a", "b", 0],
-         "target_speed": 20.0},
-        {"id": "hv0", "kind": "hv", "x": 222.0, "y": 0.0, "heading": 0.0, "speed": 12.0, "lane": ["a", "b", 0],
-         "target_speed": 12.0}]
-    d["actions"] = {}
-    scene = Scene.from_dict(d)
+    scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
+                    _cav(100.0, 0.0, 20.0, ["a", "b", 0], id="cav1", target_speed=20.0),
+                    _hv("hv0", 222.0, 0.0, 12.0, ["a", "b", 0])], {})
     state = TrafficState.from_scenes([scene])
     codes = np.array([[3, 1]])
     out = correct_state(make_shield("sem"), scene.road, state, np.array([2]), codes)
@@ -696,12 +674,8 @@ def test_the_batched_set_points_are_the_sems():
     from shieldpis.shields.batch import _set_points
     from shieldpis.shields.sem import set_points
 
-    d = copy.deepcopy(EXAMPLE)
     for speed, target in ((10.0, 30.0), (25.0, 25.0), (30.0, 10.0), (17.0, 20.0)):
-        d["vehicles"] = [{"id": "cav0", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0, "speed": speed,
-                          "lane": ["a", "b", 0], "target_speed": target}]
-        d["actions"] = {}
-        scene = Scene.from_dict(d)
+        scene = _scene([_cav(100.0, 0.0, speed, ["a", "b", 0], target_speed=target)], {})
         cands = np.array([0, 1, 2, 3, 4])
         got = _set_points(TrafficState.from_scene(scene), 0, 0, cands, np.asarray(scene.cav_target_speeds))
         np.testing.assert_array_equal(got, set_points(scene, 0, cands))
@@ -810,11 +784,7 @@ def test_a_standing_cav_has_no_headway_priority_in_either_path():
     from shieldpis.models.state import TrafficState
     from shieldpis.shields.batch import _priorities
 
-    d = copy.deepcopy(EXAMPLE)
-    d["vehicles"] = [{"id": "cav0", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0, "speed": 0.0,
-                      "lane": ["a", "b", 0], "target_speed": 10.0}]
-    d["actions"] = {}
-    scene = Scene.from_dict(d)
+    scene = _scene([_cav(100.0, 0.0, 0.0, ["a", "b", 0], target_speed=10.0)], {})
     sem = make_shield("sem", noise_std=0.0)
     batched = _priorities(make_shield("sem", noise_std=0.0), scene.road, TrafficState.from_scene(scene),
                           np.zeros((1, 1), np.int64), np.ones((1, 1), bool))[0]

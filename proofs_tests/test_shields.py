@@ -27,6 +27,7 @@ from shieldpis.testing import (
 )
 from shieldpis.wrappers import ShieldWrapper
 
+from .test_qp import _cav, _hv, _scene
 from .test_scene import EXAMPLE
 
 
@@ -326,14 +327,8 @@ def test_a_contact_that_starts_at_the_last_sample_is_a_conflict(name):
     from shieldpis.predict import Trajectories, rollout_action_sets
     from shieldpis.shields.base import certify_trajectories
 
-    d = copy.deepcopy(EXAMPLE)
-    d["vehicles"] = [
-        {"id": "cav0", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0, "speed": 25.0, "lane": ["a", "b", 0],
-         "target_speed": 25.0},
-        {"id": "hv0", "kind": "hv", "x": 120.5, "y": 0.0, "heading": 0.0, "speed": 15.0, "lane": ["a", "b", 0],
-         "target_speed": 15.0}]
-    d["actions"] = {}
-    scene = Scene.from_dict(d)
+    scene = _scene([_cav(100.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
+                    _hv("hv0", 120.5, 0.0, 15.0, ["a", "b", 0])], {})
     states, crashed, targets = rollout_action_sets(scene, np.array([[1]]), "constant-velocity", 8, "repeat", 3,
                                                    1 / 15, None)
     gaps = states[0, 1, :, 0] - states[0, 0, :, 0] - 5.0
