@@ -28,8 +28,15 @@ test: $(STAMP)
 proofs: $(STAMP)
 	HYPOTHESIS_PROFILE=thorough $(BIN)/python -m pytest -n $(PYTEST_WORKERS) proofs_tests
 
-# mutation testing of shields/, geometry/ and intent.py (config in setup.cfg); resumes where it stopped
+# mutation testing of shields/, geometry/ and intent.py (config in setup.cfg). It resumes where it stopped
+# only while the sources are those mutants/ was made from (their hash in .mutation-tree); otherwise afresh,
+# since mutmut does not refresh the unmutated copies (models, tests) in mutants/
+TREE_HASH = find shieldpis proofs_tests -type f \( -name '*.py' -o -name '*.c' \) | LC_ALL=C sort \
+	| xargs cat setup.cfg | sha1sum | cut -d' ' -f1
 mutation: $(STAMP)
+	@h=$$($(TREE_HASH)); if [ -d mutants ] && [ "$$(cat .mutation-tree 2>/dev/null)" != "$$h" ]; then \
+		echo "make mutation: the sources changed since mutants/ was made; starting afresh"; rm -rf mutants; fi; \
+		echo $$h > .mutation-tree
 	HYPOTHESIS_PROFILE=mutation $(BIN)/mutmut run --max-children $(PYTEST_WORKERS)
 	$(BIN)/python scripts/mutation_report.py
 
@@ -39,6 +46,7 @@ MUTANTS ?= 400
 SEED    ?= 5
 mutation-sample: $(STAMP)
 	rm -rf mutants
+	$(TREE_HASH) > .mutation-tree
 	$(BIN)/python scripts/mutation_sample.py --n $(MUTANTS) --seed $(SEED) \
 		--max-children $(PYTEST_WORKERS)
 
@@ -50,4 +58,4 @@ lint: $(STAMP)
 	$(BIN)/ruff check shieldpis trainers proofs_tests examples
 
 clean:
-	rm -rf $(VENV) .pytest_cache .hypothesis .ruff_cache *.egg-info mutants build shieldpis/models/_kernel*.so
+	rm -rf $(VENV) .pytest_cache .hypothesis .ruff_cache *.egg-info mutants .mutation-tree build shieldpis/models/_kernel*.so
