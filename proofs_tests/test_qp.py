@@ -1,7 +1,6 @@
 """The QP shield: OSQP against cvxpy, soundness by independent kernels, the SEM fallback, and acceleration
 overrides in both envs."""
 
-import copy
 import re
 from dataclasses import replace
 
@@ -22,6 +21,7 @@ from shieldpis.shields.base import base_result, pairwise_separation
 from shieldpis.testing import assert_idempotent, assert_safe_input_unchanged, assert_sound, env_scenes, scenes
 from shieldpis.wrappers import ShieldWrapper
 
+from .handmade import _cav, _hv, _scene
 from .test_scene import EXAMPLE
 
 N, DT = 24, 1 / 15
@@ -32,21 +32,6 @@ N, DT = 24, 1 / 15
 OBJ_ATOL = 5e-7  # [(m/s2)^2]
 AGREE_ATOL = 1e-3  # [m/s2]
 BORDER = 1e-4  # [m] instances whose feasibility flips within this much room are borderline
-
-
-def _scene(vehicles, actions):
-    d = copy.deepcopy(EXAMPLE)
-    d["vehicles"], d["actions"] = vehicles, actions
-    return Scene.from_dict(d)
-
-
-def _cav(x, y, speed, lane, **kw):
-    return {"id": "cav0", "kind": "cav", "x": x, "y": y, "heading": 0.0, "speed": speed, "lane": lane, **kw}
-
-
-def _hv(vid, x, y, speed, lane, **kw):
-    return {"id": vid, "kind": "hv", "x": x, "y": y, "heading": 0.0, "speed": speed, "lane": lane,
-            "target_speed": speed, **kw}
 
 
 # ------------------------------------------------------------------------------------ OSQP vs cvxpy

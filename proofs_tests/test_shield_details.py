@@ -20,7 +20,7 @@ from shieldpis.predict import joint_rollout
 from shieldpis.shields.base import Certificate, certify_trajectories
 from shieldpis.testing import dense_scenes, proposals, scenes
 
-from .test_qp import _cav, _hv, _scene
+from .handmade import _cav, _hv, _scene
 from .test_scene import EXAMPLE
 
 DATA = Path(__file__).parent / "data"

@@ -27,7 +27,7 @@ from shieldpis.testing import (
 )
 from shieldpis.wrappers import ShieldWrapper
 
-from .test_qp import _cav, _hv, _scene
+from .handmade import _cav, _hv, _scene
 from .test_scene import EXAMPLE
 
 
