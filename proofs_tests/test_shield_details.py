@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from proofs_tests.conftest import at_least
 from shieldpis import Scene, make_shield
 from shieldpis.geometry import fcl as gfcl
-from shieldpis.intent import intents
+from shieldpis.intent import available_actions, intents
 from shieldpis.predict import joint_rollout
 from shieldpis.shields.base import Certificate, certify_trajectories
 from shieldpis.testing import dense_scenes, proposals, scenes
@@ -48,6 +48,54 @@ def test_the_repair_pass_certifies_a_cav_judged_against_stale_proposals():
 
     batched = correct_batch(make_shield("sem"), [scene], [scene.actions])[0]
     assert batched.actions == result.actions and batched.extra["repaired"] == ["cav3"]
+
+
+def _rear_ended():
+    """A standing CAV with an HV 2 m behind it at 30 m/s: every action of the CAV is in conflict."""
+    return _scene([_cav(100.0, 0.0, 0.0, ["a", "b", 0]), _hv("hv0", 92.0, 0.0, 30.0, ["a", "b", 0])],
+                  {"cav0": 1})
+
+
+def test_the_batched_repair_pass_goes_on_past_a_scene_it_cannot_repair():
+    """Two scenes repairing at the same rank: the first (a CAV about to be rear-ended) has candidates and
+    none acceptable, the second is the repair scene. The batched SEM still repairs the second."""
+    from shieldpis.shields.batch import correct_batch
+
+    stuck, repair = _rear_ended(), Scene.from_json(DATA / "repair_scene.json")
+    alone = make_shield("sem").correct(stuck, stuck.actions)
+    assert not alone.certificates["cav0"].certified and alone.extra["repaired"] == []
+    n = int(available_actions(stuck)[0].sum())
+    assert n >= 2 and alone.extra["rollouts"] == 1 + n + (n - 1)  # the repair pass tried the others
+    for batch in ([stuck, repair], [stuck, stuck, repair], [repair, stuck]):
+        got = correct_batch(make_shield("sem"), batch, [scene.actions for scene in batch])
+        for scene, result in zip(batch, got):
+            want = make_shield("sem").correct(scene, scene.actions)
+            assert result.actions == want.actions and result.certificates == want.certificates
+            assert result.extra["repaired"] == want.extra["repaired"]
+            assert result.extra["rollouts"] == want.extra["rollouts"]
+        assert got[batch.index(repair)].extra["repaired"] == ["cav3"]
+
+
+def test_a_candidate_that_puts_a_decided_conflict_free_cav_into_conflict_is_refused():
+    """In this scene cav1, last in priority, can clear its own conflict only by LANE_LEFT, and that would put
+    cav2, decided before it and conflict-free, into conflict: the SEM refuses it and cav1 takes its
+    fallback, and cav2 keeps its certificate. The batched SEM decides the same."""
+    from shieldpis.shields.batch import correct_batch
+
+    scene = Scene.from_json(DATA / "keep_rule_scene.json")
+    result = make_shield("sem").correct(scene, scene.actions)
+    assert result.extra["priority_order"] == ["cav2", "cav3", "cav0", "cav1"]
+    ids = list(scene.cav_ids)
+    before = dict(zip(ids, result.extra["trace"][2]))  # the actions when cav1's turn came
+    left = certify_trajectories(scene, joint_rollout(scene, {**before, "cav1": 0}), 0.0)
+    kept = certify_trajectories(scene, joint_rollout(scene, before), 0.0)
+    assert left["cav1"].certified and not left["cav2"].certified  # the refused candidate
+    assert kept["cav2"].certified and not kept["cav1"].certified
+    assert result.actions["cav1"] != 0 and result.certificates["cav1"].fallback == "brake: IDLE"
+    assert result.certificates["cav2"].certified
+    batched = correct_batch(make_shield("sem"), [scene], [scene.actions])[0]
+    assert batched.actions == result.actions and batched.certificates == result.certificates
+    assert batched.extra["trace"] == result.extra["trace"]
 
 
 def test_sem_config_boundaries():
@@ -778,6 +826,31 @@ def test_one_shield_on_scenes_of_two_roads_predicts_each_on_its_own():
         np.testing.assert_array_equal(got.trajectories.states, want.trajectories.states)
         assert got.certificates == want.certificates
     assert make_shield("fcl").correct(scenes_[0]).extra["rollouts"] >= 1
+
+
+def test_one_shield_on_scenes_of_two_cav_speed_grids_predicts_each_on_its_own():
+    """A CAV at the top target speed of the default grid proposes FASTER: with a grid that goes on to 40 m/s
+    it speeds up. A shield that saw the default grid first predicts the second scene as a fresh one does,
+    one scene at a time and batched."""
+    from shieldpis.shields.batch import correct_batch
+
+    def at(grid):
+        d = _scene([_cav(330.0, 4.0, 30.0, ["b", "c", 1], target_speed=30.0)], {"cav0": 3}).to_dict()
+        return Scene.from_dict({**d, "cav_target_speeds": list(grid)})
+
+    default, wider = at((10.0, 15.0, 20.0, 25.0, 30.0)), at((10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0))
+    want = make_shield("sem").correct(wider, {"cav0": 3})
+    assert want.trajectories.states[0, -1, 3] > make_shield("sem").correct(default, {"cav0": 3}).trajectories.states[
+        0, -1, 3] + 1.0  # the grids predict differently
+    shield = make_shield("sem")
+    shield.correct(default, {"cav0": 3})
+    got = shield.correct(wider, {"cav0": 3})
+    np.testing.assert_array_equal(got.trajectories.states, want.trajectories.states)
+    batched_shield = make_shield("sem")
+    correct_batch(batched_shield, [default, default], [{"cav0": 3}] * 2)
+    got = correct_batch(batched_shield, [wider, wider], [{"cav0": 3}] * 2)[0]
+    np.testing.assert_array_equal(got.trajectories.states, want.trajectories.states)
+    assert got.certificates == want.certificates
 
 
 def test_a_standing_cav_has_no_headway_priority_in_either_path():
