@@ -562,6 +562,43 @@ def test_the_constraint_rows_of_a_hand_made_instance():
     np.testing.assert_allclose(alone.follow_room, -8.0, rtol=0, atol=1e-9)
 
 
+def test_only_a_standing_leader_makes_a_stopping_row():
+    """A leader 45 m ahead moving at 20 m/s has contact and headway rows but no stopping row; the same leader
+    standing still at the end of the horizon has one."""
+    scene = _scene([_cav(100.0, 0.0, 20.0, ["a", "b", 0])], {"cav0": 1})
+    x = 100.0 + 20.0 * DT * np.arange(N + 1)
+    lin = np.stack([x, np.zeros(N + 1), np.zeros(N + 1), np.full(N + 1, 20.0)], -1)
+    leader = np.zeros((1, N + 1, 4))
+    leader[0, :, 0], leader[0, :, 3] = x + 50.0, 20.0
+    moving = qp.build_instance(scene, 0, lin, np.zeros(N), leader, np.full((1, 2), [5.0, 2.0]), DT)
+    assert np.all(np.isfinite(moving.lead_room)) and np.all(np.isfinite(moving.lead_headway_room))
+    assert moving.stop_room == np.inf
+    leader[0, -1, 3] = 0.0  # standing at sample N
+    standing = qp.build_instance(scene, 0, lin, np.zeros(N), leader, np.full((1, 2), [5.0, 2.0]), DT)
+    assert standing.stop_room == pytest.approx(45.0 - 2.0 + max(2.0 + standing.stop_headway * 20.0 - 45.0, 0.0))
+
+
+def test_the_exact_cav_states_handed_on_are_the_joint_roll_outs_with_a_pending_impact():
+    """The states of a decided CAV that the QP hands to the CAVs after it are its joint roll-out, with and
+    without an acceleration profile, also for a CAV with a pending collision displacement in x and y."""
+    scene = _scene([_cav(100.0, 0.0, 20.0, ["a", "b", 0], impact=[0.4, 0.3])], {"cav0": 1})
+    shield = make_shield("qp")
+    profile = np.full(N, -2.0)
+    for action, acc in ((1, None), (3, profile), (0, None)):
+        want = joint_rollout(scene, {"cav0": action}, accelerations=None if acc is None else {"cav0": acc})
+        np.testing.assert_array_equal(shield._cav_states(scene, 0, action, acc), want.states[0])
+    assert want.states[0, 1, 1] == pytest.approx(0.3)  # the displacement's y, applied at the first frame
+
+
+@settings(max_examples=at_least(20), deadline=None)
+@given(scenes(min_cavs=2, max_cavs=4, max_hvs=3))
+def test_the_qp_decides_cavs_in_the_sems_priority_order(scene):
+    """The QP shield takes the CAVs in the SEM's priority order, highest first (the same seed draws the same
+    tie noise)."""
+    order = make_shield("sem", seed=7).correct(scene, scene.actions).extra["priority_order"]
+    assert make_shield("qp", seed=7).correct(scene, scene.actions).extra["priority_order"] == order
+
+
 def test_crossing_bounds_are_reported_infeasible_without_osqp():
     """A leader and a follower that leave no room between them (ds_k <= -1 m ahead, ds_k >= 0 behind): the
     rows cross, and the solver says ``primal infeasible`` after 0 iterations."""
