@@ -3,6 +3,7 @@ overrides in both envs."""
 
 import re
 from dataclasses import replace
+from pathlib import Path
 
 import gymnasium as gym
 import highway_env  # noqa: F401
@@ -597,6 +598,22 @@ def test_the_qp_decides_cavs_in_the_sems_priority_order(scene):
     tie noise)."""
     order = make_shield("sem", seed=7).correct(scene, scene.actions).extra["priority_order"]
     assert make_shield("qp", seed=7).correct(scene, scene.actions).extra["priority_order"] == order
+
+
+def test_a_standing_queue_of_cavs_moves_off_together_in_one_pass():
+    """Three standing CAVs queue in one lane (cav0 at the front), cav3 and an HV beside them; all propose
+    LANE_LEFT. The lane changes are infeasible, and each CAV's QP is built on the exact, profiled
+    trajectory of the CAV ahead of it (decided first): the three move off together, and the QP certifies
+    every CAV in one pass. Linearised on the CAV ahead's unprofiled roll-out instead, the QPs leave the queue in
+    conflict and the SEM fallback certifies nobody."""
+    scene = Scene.from_json(Path(__file__).parent / "data" / "qp_queue_scene.json")
+    result = make_shield("qp").correct(scene, scene.actions)
+    assert result.extra["priority_order"] == ["cav0", "cav1", "cav2", "cav3"]
+    assert all(cert.certified and cert.fallback is None for cert in result.certificates.values())
+    assert result.extra["passes"] == 1
+    profiles = result.to_dict()["accelerations"]
+    assert all(profiles[cid][0] > 1.0 for cid in ("cav0", "cav1", "cav2"))  # all three move off at once
+    assert_sound(make_shield("qp"), scene, scene.actions, result)
 
 
 def test_crossing_bounds_are_reported_infeasible_without_osqp():
