@@ -82,6 +82,22 @@ def test_osqp_and_cvxpy_agree_on_random_instances(inst):
     _assert_agree(qp.OSQPSolver(N, DT, qp.TIME_HEADWAY, qp.stop_headway(30.0, qp.A_MIN)), inst)
 
 
+def test_an_instance_the_reference_solver_gives_up_on_is_judged_as_borderline():
+    """A CAV standing still with a follower row 4.9e-11 m above ds_1 = 0: infeasible by a hair, which OSQP
+    solves within its tolerance and CLARABEL gives up on (``solver_error``, found by the ``thorough`` run).
+    The comparison then checks that the instance is borderline: feasible loosened by 1e-4 m, infeasible
+    tightened by as much."""
+    a_ref = np.zeros(N)
+    a_ref[8:11] = -1.0
+    inst = qp.QPInstance(a_ref, np.zeros(N + 1), np.full(N, np.inf), np.full(N, np.inf),
+                         np.full(N, float.fromhex("0x1.b25e160a5eb5fp-35")), np.inf, DT, qp.TIME_HEADWAY,
+                         qp.stop_headway(30.0, qp.A_MIN), (qp.A_MIN, qp.A_MAX), (0.0, 30.0))
+    status, a = qp.solve_cvxpy(inst)  # here: ("solver_error", None), where it raised before
+    assert status != "optimal" or a is not None
+    solver = qp.OSQPSolver(N, DT, qp.TIME_HEADWAY, qp.stop_headway(30.0, qp.A_MIN))
+    assert _assert_agree(solver, inst) in ("solved", "primal infeasible")
+
+
 def test_one_warm_started_solver_agrees_with_cvxpy_across_a_stream_of_instances():
     """One OSQP set-up, updated and warm-started from instance to instance (as in the shield), and both
     outcomes represented."""

@@ -50,6 +50,29 @@ def test_the_repair_pass_certifies_a_cav_judged_against_stale_proposals():
     assert batched.actions == result.actions and batched.extra["repaired"] == ["cav3"]
 
 
+def test_a_repair_that_frees_a_cav_earlier_in_the_order_is_followed_by_another_pass():
+    """Found by the ``thorough`` fallback-honesty property: cav0's fallback puts cav3 into conflict; in the
+    first repair pass cav3 (second in priority) has no acceptable action yet, then cav2 is repaired, which
+    frees FASTER for cav3. A second pass repairs cav3; the passes stop when one repairs nobody. The batched
+    SEM and the fcl shield do the same."""
+    from shieldpis.shields.batch import correct_batch
+
+    scene = Scene.from_json(DATA / "second_repair_scene.json")
+    result = make_shield("sem").correct(scene, scene.actions)
+    assert result.extra["priority_order"] == ["cav1", "cav3", "cav2", "cav0"]
+    assert result.extra["repaired"] == ["cav2", "cav3"]
+    assert result.actions["cav3"] == 3 and result.certificates["cav3"].certified
+    assert result.certificates["cav2"].certified
+    # one pass alone would have left cav3 in conflict: its FASTER was not acceptable before cav2's repair
+    one_pass = {**result.actions, "cav3": result.extra["trace"][-1][1]}
+    assert not certify_trajectories(scene, joint_rollout(scene, one_pass), 0.0)["cav3"].certified
+    batched = correct_batch(make_shield("sem"), [scene, scene], [scene.actions] * 2)
+    for got in batched:
+        assert got.actions == result.actions and got.extra["repaired"] == result.extra["repaired"]
+        assert got.extra["rollouts"] == result.extra["rollouts"]
+    assert make_shield("fcl").correct(scene, scene.actions).extra["repaired"] == ["cav2", "cav3"]
+
+
 def _rear_ended():
     """A standing CAV with an HV 2 m behind it at 30 m/s: every action of the CAV is in conflict."""
     return _scene([_cav(100.0, 0.0, 0.0, ["a", "b", 0]), _hv("hv0", 92.0, 0.0, 30.0, ["a", "b", 0])],

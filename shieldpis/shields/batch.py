@@ -8,7 +8,7 @@ for each, in one call.
   roll-outs of all scenes are one batched simulation; then, rank by rank along each scene's priority
   order, the candidate roll-outs of every scene whose CAV of that rank is in conflict are one batched
   simulation, and the choice (acceptable candidates, margins, fallback) is made for all of them in array
-  operations; the repair pass goes the same way. The results equal the per-scene ones (tested), the
+  operations; the repair passes go the same way. The results equal the per-scene ones (tested), the
   shield's generator ends in the same state, and ``last_trace`` / ``last_repaired`` are the last scene's.
 
 :func:`correct_state` is the same on a :class:`~shieldpis.models.TrafficState` batch without building
@@ -492,10 +492,13 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
         for k in at_rank:
             traces[k].append(b.current[k].copy())
 
-    # the repair pass, rank by rank in priority order, on the final joint roll-outs
-    if conflict.any():
+    # the repair passes, rank by rank in priority order, on the final joint roll-outs; a scene passes again
+    # while its last pass repaired a CAV and some CAV is still in conflict (SEMShield._correct)
+    sweeping = conflict.any(axis=1)
+    while sweeping.any():
+        repaired_now = np.zeros(e, dtype=bool)
         for r in range(c):
-            at_rank = np.flatnonzero(counts > r)
+            at_rank = np.flatnonzero((counts > r) & sweeping)
             slot = order[at_rank, r]
             need = conflict[at_rank, slot]
             scenes, slots = at_rank[need], slot[need]
@@ -533,10 +536,12 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
                 b.current[k, i] = pairs_cand[mine][pick]
                 fallbacks[k].pop(int(i), None)
                 repaired[k].append(int(i))
+                repaired_now[k] = True
                 picks_scene.append(k)
                 picks_row.append(mine[pick])
             if picks_scene:
                 adopt(np.array(picks_scene), np.array(picks_row), rb)
+        sweeping = sweeping & repaired_now & conflict.any(axis=1)
 
     next_state = None
     if keep_next:

@@ -203,7 +203,8 @@ class OSQPSolver:
 
 def solve_cvxpy(inst: QPInstance, solver: str = "CLARABEL") -> tuple[str, np.ndarray | None]:
     """The same QP stated in cvxpy, the state trajectories as variables and the dynamics as equalities
-    (the reference the OSQP path is tested against). Returns (cvxpy status, a or None)."""
+    (the reference the OSQP path is tested against). Returns (cvxpy status, a or None); ``"solver_error"``
+    where the solver gives up (CLARABEL does on some instances infeasible by a hair, ~1e-10 m)."""
     import cvxpy as cp
 
     n, dt, th = inst.n, inst.dt, inst.time_headway
@@ -224,7 +225,10 @@ def solve_cvxpy(inst: QPInstance, solver: str = "CLARABEL") -> tuple[str, np.nda
         cons.append(ds[n] + inst.stop_headway * v[n] <= inst.stop_room)
     prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(a - inst.a_ref)), cons)
     options = ({"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9} if solver == "CLARABEL" else {})
-    prob.solve(solver=solver, **options)  # CLARABEL's default 1e-8 gaps leave ~1e-4 m/s2 errors at bounds
+    try:
+        prob.solve(solver=solver, **options)  # CLARABEL's default 1e-8 gaps leave ~1e-4 m/s2 errors at bounds
+    except cp.error.SolverError:
+        return "solver_error", None
     return prob.status, (np.array(a.value) if prob.status == cp.OPTIMAL else None)
 
 

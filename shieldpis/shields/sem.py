@@ -25,7 +25,9 @@ For every decision:
 4. **Repair**: a CAV still in conflict after the pass (it was judged against lower-priority proposals that
    were corrected after it) tries its other available actions once more, in priority order, on the joint
    prediction of the final actions; it takes the one of largest margin that leaves it conflict-free and
-   keeps every conflict-free CAV so (``extra["repaired"]`` lists them). So an uncertified CAV had no available
+   keeps every conflict-free CAV so (``extra["repaired"]`` lists them). Such passes repeat until one repairs
+   nobody (a repair can free a CAV earlier in the order; each repair adds a conflict-free CAV, so there are
+   at most as many repairing passes as CAVs). So an uncertified CAV had no available
    action that would certify it with the other CAVs' final actions fixed, without costing another CAV its
    certificate.
 5. **Certificate**: computed on the joint prediction of the final actions, which is the roll-out the last
@@ -223,8 +225,13 @@ class SEMShield:
             decided.append(c)
             self.last_trace.append(current.copy())
         self.last_repaired = []
-        if conflict.any():  # a repair pass on the final joint roll-out, in priority order
+        # repair passes on the final joint roll-out, in priority order, until one repairs nobody: a repair
+        # makes its CAV conflict-free and keeps every conflict-free CAV so, so there are at most C of them,
+        # and after the last pass every CAV still in conflict has tried each other action on the final actions
+        repairing = conflict.any()
+        while repairing:
             available = available_actions(scene) if available is None else available
+            repairing = False
             for c in order:
                 if not conflict[c]:
                     continue
@@ -242,6 +249,7 @@ class SEMShield:
                     conflict, separation = b_conflict[pick], b_seps[pick]
                     fallbacks.pop(scene.cav_ids[c], None)
                     self.last_repaired.append(scene.cav_ids[c])
+                    repairing = bool(conflict.any())
         return current, state, crash, target, fallbacks, order, n_rollouts, separation
 
 
