@@ -116,7 +116,26 @@ BAD = {
     "unknown road": (("road",), "ring-road", False, "road"),
     "vehicles not a list": (("vehicles",), {"cav0": {}}, False, "vehicles"),
     "negative timer": (("vehicles", 1, "lane_change_timer"), -0.5, False, "vehicles[1].lane_change_timer"),
+    "one-speed grid": (("cav_target_speeds",), [25.0], False, "cav_target_speeds"),
+    "empty speed grid": (("cav_target_speeds",), [], False, "cav_target_speeds"),
+    "decreasing speed grid": (("cav_target_speeds",), [30.0, 25.0], False, "cav_target_speeds"),
+    "speed grid element": (("cav_target_speeds",), [20.0, "25"], False, "cav_target_speeds[1]"),
 }
+
+
+def test_a_cav_without_a_target_speed_snaps_to_a_grid_of_two_speeds():
+    d = _mutated(("cav_target_speeds",), [20.0, 30.0])
+    del d["vehicles"][0]["target_speed"]  # speed 25: between the two, the first on ties
+    assert Scene.from_dict(d).target_speed[0] == 20.0
+
+
+def test_the_simulator_refuses_a_speed_grid_it_cannot_index():
+    from shieldpis.models import Simulator
+    from shieldpis.road import paper_merge
+
+    for grid in ([25.0], [], [30.0, 20.0], [20.0, float("nan")]):
+        with pytest.raises(ValueError, match="^cav_target_speeds: must be a strictly increasing list"):
+            Simulator(paper_merge(), grid)
 
 
 @pytest.mark.parametrize("case", sorted(BAD))

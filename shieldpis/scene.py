@@ -115,6 +115,7 @@ class Scene:
         self._check()
 
     def _check(self) -> None:
+        _check_speed_grid(self.cav_target_speeds)
         seen = set()
         for i, vid in enumerate(self.ids):
             f = f"vehicles[{i}]"
@@ -144,9 +145,6 @@ class Scene:
                                      f"got {float(self.target_speed[i])}")
             elif not 0 <= self.style[i] < len(STYLES):
                 raise SceneError(f"{f}.style", f"must be one of {list(STYLES)}")
-        speeds = self.cav_target_speeds
-        if not speeds or any(not math.isfinite(s) for s in speeds) or any(b <= a for a, b in zip(speeds, speeds[1:])):
-            raise SceneError("cav_target_speeds", "must be a non-empty strictly increasing list of finite speeds")
         for key, code in self.actions.items():
             if key not in seen:
                 raise SceneError(f"actions.{key}", "no vehicle has this id")
@@ -290,6 +288,7 @@ class Scene:
             raw = v.sequence(data["cav_target_speeds"], "cav_target_speeds")
             cav_speeds = tuple(v.number(s, f"cav_target_speeds[{j}]", lo=-SPEED_LIMIT, hi=SPEED_LIMIT)
                                for j, s in enumerate(raw))
+            _check_speed_grid(cav_speeds)  # before the vehicles: a CAV without a target speed snaps to it
         columns = {name: [] for name in ("ids", "is_cav", *_FLOAT_FIELDS, "lane", "target_lane", "style",
                                          "crashed")}
         for i, raw in enumerate(v.sequence(v.required(data, "vehicles", ""), "vehicles")):
@@ -379,6 +378,14 @@ _RANGES = {
     "impact_x": {"lo": -100.0, "hi": 100.0},
     "impact_y": {"lo": -100.0, "hi": 100.0},
 }
+
+
+def _check_speed_grid(speeds: tuple[float, ...]) -> None:
+    """The CAVs' target-speed grid: strictly increasing, finite, at least two speeds (highway-env's
+    ``MDPVehicle.speed_to_index`` divides by the grid's span, which one speed does not have)."""
+    if len(speeds) < 2 or any(not math.isfinite(s) for s in speeds) or any(b <= a for a, b in zip(speeds, speeds[1:])):
+        raise SceneError("cav_target_speeds", "must be a strictly increasing list of at least two finite speeds, "
+                                              f"got {list(speeds)}")
 
 
 def _parse_vehicle(raw: Mapping, f: str, road: Road, cav_speeds: tuple[float, ...]) -> dict:

@@ -164,13 +164,14 @@ _NUMERIC = ("x", "y", "heading", "speed", "length", "width", "target_speed")
 def invalid_scene_dicts(draw) -> tuple[dict, str]:
     """A scene dict made invalid in one place, and the field path the error must name: a required field
     missing, a number replaced by junk (NaN, infinities, huge values, strings, bools, None, containers), a
-    wrong schema, an unknown lane or road, an action out of range. Feed ``d`` to ``Scene.from_dict`` (or
-    write it to a file for the CLI) and expect a ``SceneError`` whose ``field`` is the returned path or an
-    element of it (``vehicles[0].lane[0]`` for a lane of wrong items)."""
+    wrong schema, an unknown lane or road, an action out of range, a CAV speed grid that is not one. Feed
+    ``d`` to ``Scene.from_dict`` (or write it to a file for the CLI) and expect a ``SceneError`` whose
+    ``field`` is the returned path or an element of it (``vehicles[0].lane[0]`` for a lane of wrong items)."""
     d = draw(scene_dicts(min_cavs=1, max_cavs=2, max_hvs=2))
     i = draw(st.integers(0, len(d["vehicles"]) - 1))
     veh, f = d["vehicles"][i], f"vehicles[{i}]"
-    case = draw(st.sampled_from(["missing", "junk number", "schema", "lane", "road", "action", "vehicles", "top"]))
+    case = draw(st.sampled_from(["missing", "junk number", "schema", "lane", "road", "action", "vehicles", "speeds",
+                                 "top"]))
     if case == "missing":
         key = draw(st.sampled_from(["id", "kind", "x", "y", "heading", "speed", "lane"]))
         del veh[key]
@@ -195,6 +196,13 @@ def invalid_scene_dicts(draw) -> tuple[dict, str]:
         d["actions"] = {cav: draw(st.one_of(st.integers(5, 10**6), st.integers(-10**6, -1), st.floats(),
                                             st.text(max_size=3), st.booleans()))}
         return d, f"actions.{cav}"
+    if case == "speeds":  # the CAVs' target-speed grid: too short, not increasing, or junk
+        speed = st.floats(0.0, 40.0)
+        d["cav_target_speeds"] = draw(st.one_of(
+            st.lists(speed, max_size=1), st.lists(speed, min_size=2, max_size=4).filter(
+                lambda g: any(b <= a for a, b in zip(g, g[1:]))),
+            st.lists(_JUNK, min_size=1, max_size=2), _JUNK.filter(lambda j: not isinstance(j, (list, tuple)))))
+        return d, "cav_target_speeds"
     if case == "vehicles":
         d["vehicles"] = draw(st.one_of(st.none(), st.integers(), st.text(max_size=3),
                                        st.dictionaries(st.text(max_size=3), st.integers(), max_size=2)))

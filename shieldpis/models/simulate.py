@@ -35,6 +35,10 @@ class Simulator:
                  kernel: str | None = None):
         self.road = road
         self.grid = np.asarray(cav_target_speeds, dtype=float)
+        if self.grid.ndim != 1 or self.grid.size < 2 or not np.all(np.isfinite(self.grid)) or np.any(
+                np.diff(self.grid) <= 0):
+            raise ValueError("cav_target_speeds: must be a strictly increasing list of at least two finite speeds "
+                             f"(highway-env's speed_to_index divides by the grid's span), got {self.grid.tolist()}")
         self.dt = float(dt)
         self.obstacle_lane = obstacle_lanes(road)
         self.kernel = _ckernel.resolve(kernel)
