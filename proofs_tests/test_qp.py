@@ -30,7 +30,11 @@ N, DT = 24, 1 / 15
 # so a feasible profile whose objective is eps above the optimum lies within sqrt(2 eps) of it: objectives
 # that agree to OBJ_ATOL bound the profiles' distance by about 1e-3 m/s2 (interior-point answers at
 # degenerate bounds such as v = 0 sit 1e-4 away from the exact vertex)
-OBJ_ATOL = 5e-7  # [(m/s2)^2]
+# Objectives agree to OBJ_ATOL rather than 5e-7: OSQP's point may sit up to ~1e-7 m outside a zero-room row
+# (its tolerances are on the scaled problem), and with multipliers of order 10 that is ~1e-6 of objective below
+# the optimum (a `thorough` instance: 6.5e-8 m outside, 5.7e-7 below, profiles 3e-5 m/s2 apart). The profile
+# check at AGREE_ATOL stays the tighter statement.
+OBJ_ATOL = 2e-6  # [(m/s2)^2]
 AGREE_ATOL = 1e-3  # [m/s2]
 BORDER = 1e-4  # [m] instances whose feasibility flips within this much room are borderline
 
@@ -96,6 +100,19 @@ def test_an_instance_the_reference_solver_gives_up_on_is_judged_as_borderline():
     assert status != "optimal" or a is not None
     solver = qp.OSQPSolver(N, DT, qp.TIME_HEADWAY, qp.stop_headway(30.0, qp.A_MIN))
     assert _assert_agree(solver, inst) in ("solved", "primal infeasible")
+
+
+@pytest.mark.xfail(strict=True, reason="open: OSQP reaches max_iter on this instance; the shield then falls back "
+                                       "to the SEM (sound), but the QP's answer is lost")
+def test_osqp_solves_a_leader_closing_in_that_needs_full_braking():
+    """Found by the ``thorough`` run: a CAV at 11 m/s whose leader row closes by 0.7 m per sample (room 5.8 m
+    down to -10.3 m), so the optimum brakes at a_min over most of the horizon. CLARABEL solves it; OSQP at
+    eps 1e-8 runs out of its 20,000 iterations (polishing does not help: it runs only after convergence)."""
+    inst = qp.QPInstance(np.zeros(N), np.full(N + 1, 11.0), np.round(5.8 - 0.7 * np.arange(N), 10),
+                         np.full(N, np.inf), np.full(N, -np.inf), np.inf, DT, qp.TIME_HEADWAY,
+                         qp.stop_headway(30.0, qp.A_MIN), (qp.A_MIN, qp.A_MAX), (0.0, 30.0))
+    assert qp.solve_cvxpy(inst)[0] == "optimal"
+    assert _assert_agree(qp.OSQPSolver(N, DT, qp.TIME_HEADWAY, qp.stop_headway(30.0, qp.A_MIN)), inst) == "solved"
 
 
 def test_one_warm_started_solver_agrees_with_cvxpy_across_a_stream_of_instances():
@@ -610,10 +627,16 @@ def test_the_exact_cav_states_handed_on_are_the_joint_roll_outs_with_a_pending_i
 @settings(max_examples=at_least(20), deadline=None)
 @given(scenes(min_cavs=2, max_cavs=4, max_hvs=3))
 def test_the_qp_decides_cavs_in_the_sems_priority_order(scene):
-    """The QP shield takes the CAVs in the SEM's priority order, highest first (the same seed draws the same
-    tie noise)."""
-    order = make_shield("sem", seed=7).correct(scene, scene.actions).extra["priority_order"]
-    assert make_shield("qp", seed=7).correct(scene, scene.actions).extra["priority_order"] == order
+    """The QP shield takes the CAVs in the SEM's priority order, highest first: along its order the SEM's
+    noise-free priorities never rise by more than the tie noise could make up (6 noise standard deviations;
+    the noise itself is drawn whenever priorities are, so its draws differ between the two shields)."""
+    prio = make_shield("sem", noise_std=0.0).priorities(scene)
+    order = [scene.cav_ids.index(cid) for cid in
+             make_shield("qp", seed=7).correct(scene, scene.actions).extra["priority_order"]]
+    assert sorted(order) == list(range(scene.n_cavs))
+    tie = 6 * make_shield("sem").noise_std
+    for first, then in zip(order, order[1:]):
+        assert prio[first] >= prio[then] - tie, (order, prio)
 
 
 def test_a_standing_queue_of_cavs_moves_off_together_in_one_pass():
