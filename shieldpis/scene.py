@@ -380,12 +380,19 @@ _RANGES = {
 }
 
 
+def speed_grid_problem(grid) -> str | None:
+    """What is wrong with a CAV target-speed grid, or None: it must be a strictly increasing list of at least
+    two finite speeds, since ``models.control.speed_to_index`` (highway-env's) divides by the grid's span."""
+    g = np.asarray(grid, dtype=float)
+    if g.ndim != 1 or g.size < 2 or not np.all(np.isfinite(g)) or np.any(np.diff(g) <= 0):
+        return f"must be a strictly increasing list of at least two finite speeds, got {g.tolist()}"
+    return None
+
+
 def _check_speed_grid(speeds: tuple[float, ...]) -> None:
-    """The CAVs' target-speed grid: strictly increasing, finite, at least two speeds (highway-env's
-    ``MDPVehicle.speed_to_index`` divides by the grid's span, which one speed does not have)."""
-    if len(speeds) < 2 or any(not math.isfinite(s) for s in speeds) or any(b <= a for a, b in zip(speeds, speeds[1:])):
-        raise SceneError("cav_target_speeds", "must be a strictly increasing list of at least two finite speeds, "
-                                              f"got {list(speeds)}")
+    problem = speed_grid_problem(speeds)
+    if problem:
+        raise SceneError("cav_target_speeds", problem)
 
 
 def _parse_vehicle(raw: Mapping, f: str, road: Road, cav_speeds: tuple[float, ...]) -> dict:

@@ -22,6 +22,7 @@ from shieldpis.models.idm import acceleration
 from shieldpis.models.neighbours import Objects, neighbours_of
 from shieldpis.models.state import ACC_MAX, Behaviour, TrafficState, obstacle_lanes
 from shieldpis.road import Road
+from shieldpis.scene import speed_grid_problem
 
 
 class Simulator:
@@ -35,10 +36,9 @@ class Simulator:
                  kernel: str | None = None):
         self.road = road
         self.grid = np.asarray(cav_target_speeds, dtype=float)
-        if self.grid.ndim != 1 or self.grid.size < 2 or not np.all(np.isfinite(self.grid)) or np.any(
-                np.diff(self.grid) <= 0):
-            raise ValueError("cav_target_speeds: must be a strictly increasing list of at least two finite speeds "
-                             f"(highway-env's speed_to_index divides by the grid's span), got {self.grid.tolist()}")
+        problem = speed_grid_problem(self.grid)
+        if problem:
+            raise ValueError(f"cav_target_speeds: {problem}")
         self.dt = float(dt)
         self.obstacle_lane = obstacle_lanes(road)
         self.kernel = _ckernel.resolve(kernel)
