@@ -102,17 +102,79 @@ def test_an_instance_the_reference_solver_gives_up_on_is_judged_as_borderline():
     assert _assert_agree(solver, inst) in ("solved", "primal infeasible")
 
 
-@pytest.mark.xfail(strict=True, reason="open: OSQP reaches max_iter on this instance; the shield then falls back "
-                                       "to the SEM (sound), but the QP's answer is lost")
+def _full_braking_instance():
+    return qp.QPInstance(np.zeros(N), np.full(N + 1, 11.0), np.round(5.8 - 0.7 * np.arange(N), 10),
+                         np.full(N, np.inf), np.full(N, -np.inf), np.inf, DT, qp.TIME_HEADWAY,
+                         qp.stop_headway(30.0, qp.A_MIN), (qp.A_MIN, qp.A_MAX), (0.0, 30.0))
+
+
 def test_osqp_solves_a_leader_closing_in_that_needs_full_braking():
     """Found by the ``thorough`` run: a CAV at 11 m/s whose leader row closes by 0.7 m per sample (room 5.8 m
     down to -10.3 m), so the optimum brakes at a_min over most of the horizon. CLARABEL solves it; OSQP at
-    eps 1e-8 runs out of its 20,000 iterations (polishing does not help: it runs only after convergence)."""
-    inst = qp.QPInstance(np.zeros(N), np.full(N + 1, 11.0), np.round(5.8 - 0.7 * np.arange(N), 10),
-                         np.full(N, np.inf), np.full(N, -np.inf), np.inf, DT, qp.TIME_HEADWAY,
-                         qp.stop_headway(30.0, qp.A_MIN), (qp.A_MIN, qp.A_MAX), (0.0, 30.0))
+    eps 1e-8 runs out of its 20,000 iterations (polishing does not help: it runs only after convergence).
+    The active-set refinement from OSQP's last dual iterate finds the exact optimum."""
+    inst = _full_braking_instance()
     assert qp.solve_cvxpy(inst)[0] == "optimal"
-    assert _assert_agree(qp.OSQPSolver(N, DT, qp.TIME_HEADWAY, qp.stop_headway(30.0, qp.A_MIN)), inst) == "solved"
+    solver = qp.OSQPSolver(N, DT, qp.TIME_HEADWAY, qp.stop_headway(30.0, qp.A_MIN))
+    assert _assert_agree(solver, inst) == "solved"
+    assert solver.refined, "OSQP converged by itself: this test no longer covers the refinement"
+    a = solver.solve(inst)[1]
+    np.testing.assert_allclose(a[:15], qp.A_MIN, atol=1e-9)  # brakes fully for 1 s, then eases off
+
+
+def test_without_the_refinement_osqp_gives_up_on_the_full_braking_instance(monkeypatch):
+    """The refinement is what solves it: without it the solver reports OSQP's own status and no profile."""
+    monkeypatch.setattr(qp, "active_set_refinement", lambda *args, **kw: None)
+    status, a, iters = qp.OSQPSolver(N, DT, qp.TIME_HEADWAY, qp.stop_headway(30.0, qp.A_MIN)).solve(
+        _full_braking_instance())
+    assert (status, a, iters) == ("maximum iterations reached", None, qp.OSQP_SETTINGS["max_iter"])
+
+
+def _kkt_optimal(solver, inst, x):
+    """x is feasible for inst's rows to 1e-7 and within AGREE_ATOL of cvxpy's optimum."""
+    lo, hi = solver.bounds(inst)
+    ax = solver.a @ x
+    assert np.all(ax <= hi + 1e-7 * np.maximum(1, np.abs(hi))) and np.all(ax >= lo - 1e-7 * np.maximum(1, np.abs(lo)))
+    status, a_cvx = qp.solve_cvxpy(inst)
+    if a_cvx is None:  # only a borderline instance
+        assert qp.solve_cvxpy(_loosened(inst, BORDER))[1] is not None, status
+        return
+    objective = [0.5 * float(np.sum((z - inst.a_ref) ** 2)) for z in (x, a_cvx)]
+    assert abs(objective[0] - objective[1]) <= OBJ_ATOL * max(1.0, objective[1]), objective
+    np.testing.assert_allclose(x, a_cvx, atol=AGREE_ATOL)
+
+
+@settings(max_examples=at_least(60), deadline=None)
+@given(instances())
+def test_the_active_set_refinement_returns_the_optimum_or_nothing(inst):
+    """Started from no dual information at all (the hardest start), whatever the refinement returns is the
+    QP's optimum as cvxpy finds it, and it returns nothing for an instance cvxpy finds infeasible (unless
+    borderline)."""
+    solver = qp.OSQPSolver(N, DT, qp.TIME_HEADWAY, qp.stop_headway(30.0, qp.A_MIN))
+    lo, hi = solver.bounds(inst)
+    if np.any(lo > hi):
+        return
+    x = qp.active_set_refinement(solver.a, lo, hi, inst.a_ref, np.zeros(4 * N + 1))
+    if x is not None:
+        _kkt_optimal(solver, inst, x)
+
+
+def test_the_active_set_refinement_finds_the_optimum_from_a_zero_dual_on_most_feasible_instances():
+    """The refinement is not a no-op that always gives up: from y = 0 it finds the optimum of at least 95% of
+    the feasible random instances."""
+    solver = qp.OSQPSolver(N, DT, qp.TIME_HEADWAY, qp.stop_headway(30.0, qp.A_MIN))
+    found = feasible = 0
+    for seed in range(120):
+        inst = _random_instance(seed)
+        if solver.solve(inst)[1] is None:
+            continue
+        feasible += 1
+        lo, hi = solver.bounds(inst)
+        x = qp.active_set_refinement(solver.a, lo, hi, inst.a_ref, np.zeros(4 * N + 1))
+        if x is not None:
+            found += 1
+            _kkt_optimal(solver, inst, x)
+    assert feasible >= 40 and found >= 0.95 * feasible, (found, feasible)
 
 
 def test_one_warm_started_solver_agrees_with_cvxpy_across_a_stream_of_instances():
@@ -385,7 +447,7 @@ def test_a_lane_change_without_a_feasible_profile_is_dropped_and_solved_again():
     assert [(s["action"], s["status"]) for s in solves] == [("LANE_LEFT", "primal infeasible"), ("IDLE", "solved")]
     assert result.extra["qp"]["cav0"]["dropped_lane_change"]
     assert result.actions == {"cav0": 1} and result.certified and "fallback" not in result.extra
-    assert all(set(s) == {"action", "status", "iterations", "solve_ms", "pass"} for s in solves)
+    assert all(set(s) == {"action", "status", "iterations", "refined", "solve_ms", "pass"} for s in solves)
     assert all(isinstance(s["iterations"], int) and s["iterations"] > 0 for s in solves)  # OSQP ran both
     assert result.extra["passes"] == 1 and result.extra["rollouts"] == 2
     _recheck(scene, result)

@@ -168,12 +168,14 @@ class OSQPSolver:
         self.key = (n, float(dt), float(time_headway), float(stop_headway))
         blocks = _matrices(n, dt, time_headway, stop_headway)
         self.shift = blocks[2]
-        a = sparse.csc_matrix(np.vstack(blocks))
+        self.a = np.vstack(blocks)  # (4 N + 1, N), dense for the active-set refinement
+        a = sparse.csc_matrix(self.a)
         self.prob = osqp.OSQP()
         # setup gets a copy: osqp 1.1.3's update(Ax=) writes into the matrix it was set up with
         self.prob.setup(sparse.triu(sparse.eye(n), format="csc"), np.zeros(n), a.copy(),
                         np.full(4 * n + 1, -np.inf), np.full(4 * n + 1, np.inf), **(settings or OSQP_SETTINGS))
         self.n = n
+        self.refined = False  # whether the last solve's answer came from the active-set refinement
 
     def bounds(self, inst: QPInstance) -> tuple[np.ndarray, np.ndarray]:
         """(l, u) of the 4 N + 1 rows of :func:`_matrices` for ``inst``."""
@@ -188,9 +190,14 @@ class OSQPSolver:
 
     def solve(self, inst: QPInstance) -> tuple[str, np.ndarray | None, int]:
         """(OSQP status, solution or None, iterations). Crossing bounds (some l > u) are reported as
-        ``primal infeasible`` without calling OSQP, which refuses them."""
+        ``primal infeasible`` without calling OSQP, which refuses them. Where OSQP stops short of its
+        tolerance (``maximum iterations reached``, ``solved inaccurate``: it happens on instances that brake
+        at A_MIN for most of the horizon), :func:`active_set_refinement` is tried from OSQP's last dual
+        iterate; a KKT-verified answer is reported as ``solved`` with ``self.refined`` set, otherwise OSQP's
+        status stands."""
         if (inst.n, inst.dt, inst.time_headway, inst.stop_headway) != self.key:
             raise ValueError("instance: its (N, dt, T_h, T_s) differ from the solver's")
+        self.refined = False
         lo, hi = self.bounds(inst)
         if np.any(lo > hi):
             return "primal infeasible", None, 0
@@ -198,7 +205,55 @@ class OSQPSolver:
         self.prob.warm_start(x=np.clip(inst.a_ref, *inst.a_bounds))
         res = self.prob.solve(raise_error=False)
         status = res.info.status
+        if status not in ("solved", "primal infeasible", "dual infeasible"):  # stopped short: max_iter, inaccurate
+            x = active_set_refinement(self.a, lo, hi, inst.a_ref, np.array(res.y))
+            if x is not None:
+                self.refined = True
+                return "solved", x, int(res.info.iter)
         return status, (np.array(res.x) if status == "solved" else None), int(res.info.iter)
+
+
+def active_set_refinement(a: np.ndarray, lo: np.ndarray, hi: np.ndarray, a_ref: np.ndarray, y: np.ndarray,
+                          tol: float = 1e-9, max_steps: int = 50) -> np.ndarray | None:
+    """The exact minimiser of 1/2 |x - a_ref|^2 subject to lo <= a x <= hi, found from OSQP's dual iterate
+    ``y`` (where OSQP stops short of its tolerance on a badly conditioned instance), or None.
+
+    Primal-dual active-set steps: the rows with y_i > 0 (at hi) and y_i < 0 (at lo) are held as equalities
+    and the KKT system x = a_ref - a_act^T y, a_act x = b solved (least squares, for dependent rows); the
+    most violated row is added, or the row whose multiplier has the wrong sign dropped, until neither is
+    left. The answer is returned only when it satisfies the KKT conditions, which for this strictly convex
+    QP make it the optimum: a_act x = b to ``tol``, every row within its bounds to ``tol`` (scaled by the
+    bound's size) and every multiplier of the right sign. Anything else (cycling, ``max_steps`` reached,
+    an inconsistent system) is None, and the caller keeps OSQP's status."""
+    scale = np.max(np.abs(y)) if y.size else 0.0
+    side = np.where(y > 1e-6 * max(scale, 1.0), 1, np.where(y < -1e-6 * max(scale, 1.0), -1, 0))
+    side[(side == 1) & ~np.isfinite(hi)] = 0
+    side[(side == -1) & ~np.isfinite(lo)] = 0
+    slack = tol * np.maximum(1.0, np.maximum(np.abs(np.where(np.isfinite(lo), lo, 0.0)),
+                                             np.abs(np.where(np.isfinite(hi), hi, 0.0))))
+    for _ in range(max_steps):
+        act = np.flatnonzero(side)
+        x, mult = a_ref.copy(), np.zeros(0)
+        if act.size:
+            rows, b = a[act], np.where(side[act] == 1, hi[act], lo[act])
+            mult = np.linalg.lstsq(rows @ rows.T, rows @ a_ref - b, rcond=None)[0]
+            x = a_ref - rows.T @ mult
+            if np.any(np.abs(rows @ x - b) > slack[act]):
+                return None  # the held rows cannot all be equalities
+        ax = a @ x
+        over, under = ax - hi - slack, lo - ax - slack
+        worst = int(np.argmax(np.maximum(over, under)))
+        wrong = np.flatnonzero(side[act] * mult < -tol * max(1.0, np.max(np.abs(mult), initial=0.0)))
+        if max(over[worst], under[worst]) > 0:
+            if side[worst] != 0:
+                return None  # a held row violated on its other side
+            side[worst] = 1 if over[worst] > 0 else -1
+        elif wrong.size:
+            drop = act[wrong[np.argmin(side[act][wrong] * mult[wrong])]]
+            side[drop] = 0
+        else:
+            return x
+    return None
 
 
 def solve_cvxpy(inst: QPInstance, solver: str = "CLARABEL") -> tuple[str, np.ndarray | None]:
@@ -560,7 +615,7 @@ class QPShield:
                     with Timer() as qp_timer:
                         status, a_sol, iters = solver.solve(inst)
                     report["solves"].append({"action": ACTIONS[action], "status": status, "iterations": iters,
-                                             "solve_ms": qp_timer.ms, "pass": passes})
+                                             "refined": solver.refined, "solve_ms": qp_timer.ms, "pass": passes})
                     if a_sol is not None:
                         a_star = a_sol
                         current[c] = action
