@@ -15,9 +15,15 @@ class SceneError(ValueError):
     """Bad scene or road input. ``field`` is the path of the offending field, e.g. ``vehicles[2].lane``."""
 
     def __init__(self, field: str, problem: str) -> None:
-        self.field = field
-        self.problem = problem
-        super().__init__(f"{field}: {problem}")
+        self.field = one_line(field)
+        self.problem = one_line(problem)
+        super().__init__(f"{self.field}: {self.problem}")
+
+
+def one_line(text: str) -> str:
+    """``text`` with every character that is not printable (newlines, tabs, escape codes, line separators,
+    all of which a scene's keys and ids may hold) written as its Python escape, so that an error is one line."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
 
 
 def _show(value: Any) -> str:
