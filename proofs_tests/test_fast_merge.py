@@ -204,6 +204,27 @@ def test_correct_state_decides_and_certifies_as_the_per_scene_sem():
     assert changed > 0 and uncertified > 0
 
 
+def test_correct_state_asks_a_shield_that_is_not_batched_scene_by_scene_and_keeps_its_answers():
+    """For the fcl shield correct_state goes scene by scene: its actions, certificates and overrides are those
+    of ``correct`` on each scene."""
+    fast = FastMergeEnv(10, config={"mode": "hard", "traffic": "heterogeneous"})
+    fast.reset(seed=21)
+    shield = make_shield("fcl", seed=1)
+    certified = uncertified = 0
+    for a in _random_actions(fast, 21, 15):
+        out = correct_state(shield, fast.road, fast.state, fast.n_cavs, a, fast.sim)
+        for k in range(fast.num_envs):
+            scene = fast.scene(k)
+            n = scene.n_cavs
+            result = shield.correct(scene, {f"cav{i}": int(a[k, i]) for i in range(n)})
+            assert [result.actions[f"cav{i}"] for i in range(n)] == out.actions[k, :n].tolist()
+            assert [result.certificates[f"cav{i}"].certified for i in range(n)] == out.certified[k, :n].tolist()
+        certified += int((out.certified & out.valid).sum())
+        uncertified += int((~out.certified & out.valid).sum())
+        fast.step(a)
+    assert certified > 0 and uncertified > 0
+
+
 def test_correct_state_next_state_is_the_env_step():
     fast = FastMergeEnv(6, config={"mode": "hard"})
     fast.reset(seed=9)

@@ -213,6 +213,7 @@ def test_certified_fcl_results_are_sound_and_pass_verify(scene, codes, which):
         assert result.extra["continuous_time"] == result.certified
         assert set(result.extra["continuous_time_certified"]) == {c for c, v in result.certificates.items()
                                                                    if v.certified}
+        assert result.to_dict()["continuous_time_certified"] == list(result.extra["continuous_time_certified"])
     else:
         assert result.extra["continuous_time"] is False and result.to_dict()["continuous_time"] is False
 

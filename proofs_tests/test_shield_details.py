@@ -783,6 +783,7 @@ def test_fcl_defaults_and_result_names():
     result = shield.correct(Scene.from_dict(EXAMPLE))
     assert result.shield == "fcl" and result.certified
     assert result.to_dict()["continuous_time"] is True and result.to_dict()["shield"] == "fcl"
+    assert result.to_dict()["continuous_time_certified"] == sorted(result.certificates)  # every CAV, in the file
 
 
 def test_the_fcl_shield_reports_its_repairs():
