@@ -887,3 +887,19 @@ def test_a_standing_cav_has_no_headway_priority_in_either_path():
                           np.zeros((1, 1), np.int64), np.ones((1, 1), bool))[0]
     np.testing.assert_array_equal(batched, sem.priorities(scene))
     assert sem.priorities(scene)[0] == 0.0  # not on a merge lane, standing: p_h = 0
+
+
+def test_lane_changes_are_available_towards_every_lane_of_a_user_road_lane_zero_included():
+    """On the paper road no lane change ever targets lane index 0, so a two-lane user road checks that the
+    road's first lane is a valid target (and that there is no lane beyond either edge)."""
+    base = {"schema": "shieldpis.scene/1",
+            "road": {"lanes": [{"from": "x", "to": "y", "id": 0, "start": [0, 0], "end": [300, 0]},
+                               {"from": "x", "to": "y", "id": 1, "start": [0, 4], "end": [300, 4]}]},
+            "actions": {"cav0": 1}}
+    masks = []
+    for lane, y in ((0, 0.0), (1, 4.0)):
+        d = dict(base, vehicles=[{"id": "cav0", "kind": "cav", "x": 100.0, "y": y, "heading": 0.0,
+                                  "speed": 25.0, "lane": ["x", "y", lane]}])
+        masks.append(available_actions(Scene.from_dict(d))[0].tolist())
+    # codes: LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER
+    assert masks[0][:3] == [False, True, True] and masks[1][:3] == [True, True, False], masks
