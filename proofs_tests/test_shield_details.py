@@ -866,10 +866,11 @@ def test_one_shield_on_scenes_of_two_cav_speed_grids_predicts_each_on_its_own():
     want = make_shield("sem").correct(wider, {"cav0": 3})
     assert want.trajectories.states[0, -1, 3] > make_shield("sem").correct(default, {"cav0": 3}).trajectories.states[
         0, -1, 3] + 1.0  # the grids predict differently
-    shield = make_shield("sem")
-    shield.correct(default, {"cav0": 3})
-    got = shield.correct(wider, {"cav0": 3})
-    np.testing.assert_array_equal(got.trajectories.states, want.trajectories.states)
+    for name in ("sem", "fcl", "qp"):  # each shield keeps its own simulator cache
+        shield = make_shield(name)
+        shield.correct(default, {"cav0": 3})
+        got = shield.correct(wider, {"cav0": 3})
+        np.testing.assert_array_equal(got.trajectories.states, want.trajectories.states, err_msg=name)
     batched_shield = make_shield("sem")
     correct_batch(batched_shield, [default, default], [{"cav0": 3}] * 2)
     got = correct_batch(batched_shield, [wider, wider], [{"cav0": 3}] * 2)[0]
