@@ -752,7 +752,7 @@ def test_a_vehicle_crashed_in_the_rollout_continues_at_constant_velocity_for_the
     states = np.zeros((2, 5, 4))
     states[0, :, 0] = [0.0, 1.0, 2.0, 2.2, 2.3]
     states[0, :, 1] = [0.0, 0.5, 1.0, 1.0, 1.0]
-    states[0, :, 2], states[0, :, 3] = 0.3, [10.0, 10.0, 10.0, 3.0, 0.0]
+    states[0, :, 2], states[0, :, 3] = [0.3, 0.25, 0.3, 1.0, 1.2], [10.0, 10.0, 10.0, 3.0, 0.0]  # spun by the hit
     states[1, :, 0] = 50.0
     crashed = np.zeros((2, 5), dtype=bool)
     crashed[0, 3:] = True  # becomes crashed at sample 3
