@@ -68,8 +68,9 @@ def test_intents_of_chosen_candidates():
         intents(scene, candidates={"cav0": [7]})
     with pytest.raises(ValueError, match="candidates.hv0"):
         intents(scene, candidates={"hv0": [1]})
-    with pytest.raises(ValueError, match="horizon"):
-        intents(scene, horizon=0)
+    for bad in (0, 2.5, True, "8"):  # not a positive integer (a float or a bool is refused, not truncated)
+        with pytest.raises(ValueError, match="horizon"):
+            intents(scene, horizon=bad)
     with pytest.raises(ValueError, match="intent_model"):
         intents(scene, model="sometimes")
 

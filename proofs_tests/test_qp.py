@@ -794,3 +794,18 @@ def test_osqp_and_cvxpy_agree_where_the_speed_bound_binds_at_the_first_sample():
     assert status == "solved" and c_status == "optimal"
     np.testing.assert_allclose(a, c_a, atol=AGREE_ATOL)
     assert a[0] == pytest.approx(0.1 / DT, abs=1e-4) and np.allclose(a[1:], -9.0, atol=1e-4)
+
+
+def test_the_active_set_refinement_never_holds_a_row_at_an_infinite_bound():
+    """A dual iterate with the wrong sign everywhere (negative at rows with no lower bound, positive at rows
+    with no upper bound) holds no row at an infinite bound: the answer is the one found from y = 0."""
+    inst = _full_braking_instance()
+    solver = qp.OSQPSolver(N, DT, qp.TIME_HEADWAY, qp.stop_headway(30.0, qp.A_MIN))
+    lo, hi = solver.bounds(inst)
+    want = qp.active_set_refinement(solver.a, lo, hi, inst.a_ref, np.zeros(4 * N + 1))
+    assert want is not None
+    for y in (np.where(np.isfinite(lo), 0.0, -1.0), np.where(np.isfinite(hi), 0.0, 1.0)):
+        assert y.any()
+        got = qp.active_set_refinement(solver.a, lo, hi, inst.a_ref, y)
+        assert got is not None and np.all(np.isfinite(got))
+        np.testing.assert_allclose(got, want, atol=1e-9)

@@ -842,7 +842,7 @@ def test_one_shield_on_scenes_of_two_roads_predicts_each_on_its_own():
         scenes_.append(Scene.from_dict({"schema": "shieldpis.scene/1", "road": road.to_dict(), "actions": {},
                                         "vehicles": [{"id": "cav0", "kind": "cav", "x": x, "y": y,
                                                       "heading": angle, "speed": 20.0, "lane": ["a", "b", 0]}]}))
-    for name in ("sem", "fcl"):
+    for name in ("sem", "fcl", "qp"):
         shield = make_shield(name)
         shield.correct(scenes_[0], {"cav0": 2})
         got = shield.correct(scenes_[1], {"cav0": 2})

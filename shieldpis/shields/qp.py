@@ -252,7 +252,7 @@ def active_set_refinement(a: np.ndarray, lo: np.ndarray, hi: np.ndarray, a_ref: 
             drop = act[wrong[np.argmin(side[act][wrong] * mult[wrong])]]
             side[drop] = 0
         else:
-            return x
+            return x if np.all(np.isfinite(x)) else None
     return None
 
 
