@@ -904,3 +904,14 @@ def test_lane_changes_are_available_towards_every_lane_of_a_user_road_lane_zero_
         masks.append(available_actions(Scene.from_dict(d))[0].tolist())
     # codes: LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER
     assert masks[0][:3] == [False, True, True] and masks[1][:3] == [True, True, False], masks
+
+
+@pytest.mark.parametrize("name", ["none", "sem", "fcl", "qp"])
+def test_the_shortest_horizon_is_accepted_and_recorded(name):
+    """A horizon of one decision (the bottom of the documented 1-100) works for every shield, and the result
+    and its file record it."""
+    scene = Scene.from_dict(EXAMPLE)
+    result = make_shield(name, horizon=1).correct(scene)
+    assert result.horizon == 1 and result.to_dict()["horizon"] == 1
+    assert result.trajectories.states.shape[1] == 1 * 3 + 1
+    assert make_shield(name, horizon=8).correct(scene).horizon == 8
