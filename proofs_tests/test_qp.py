@@ -809,3 +809,20 @@ def test_the_active_set_refinement_never_holds_a_row_at_an_infinite_bound():
         got = qp.active_set_refinement(solver.a, lo, hi, inst.a_ref, y)
         assert got is not None and np.all(np.isfinite(got))
         np.testing.assert_allclose(got, want, atol=1e-9)
+
+
+def test_a_row_no_profile_moves_is_judged_exactly():
+    """Found by a ``thorough`` run: a standing CAV whose follower row asks ds_1 >= 1.2e-7 m. ds_1 is 0 for
+    every profile (it depends on v_0 only), so the instance is infeasible; OSQP ran to max_iter on it. Such a
+    row is now judged before OSQP, like crossing bounds; within bounds that contain 0 it changes nothing."""
+    a_ref = np.zeros(N)
+    a_ref[[7, 10]], a_ref[[9, 16]] = 7.0, 1.0
+    inst = qp.QPInstance(a_ref, np.zeros(N + 1), np.full(N, np.inf), np.full(N, np.inf),
+                         np.full(N, 1.1920929e-07), np.inf, DT, qp.TIME_HEADWAY,
+                         qp.stop_headway(30.0, qp.A_MIN), (qp.A_MIN, qp.A_MAX), (0.0, 30.0))
+    solver = qp.OSQPSolver(N, DT, qp.TIME_HEADWAY, qp.stop_headway(30.0, qp.A_MIN))
+    assert solver.zero_row.sum() == 1  # the ds_1 row
+    assert solver.solve(inst) == ("primal infeasible", None, 0)
+    assert _assert_agree(solver, inst) == "primal infeasible"
+    fine = replace(inst, follow_room=np.full(N, -1.0))  # the same row, 0 within its bounds
+    assert _assert_agree(solver, fine) == "solved"

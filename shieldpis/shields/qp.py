@@ -169,6 +169,7 @@ class OSQPSolver:
         blocks = _matrices(n, dt, time_headway, stop_headway)
         self.shift = blocks[2]
         self.a = np.vstack(blocks)  # (4 N + 1, N), dense for the active-set refinement
+        self.zero_row = ~self.a.any(axis=1)  # rows no profile moves (ds_1 = 0): their bounds must contain 0
         a = sparse.csc_matrix(self.a)
         self.prob = osqp.OSQP()
         # setup gets a copy: osqp 1.1.3's update(Ax=) writes into the matrix it was set up with
@@ -189,8 +190,9 @@ class OSQPSolver:
         return lo, hi
 
     def solve(self, inst: QPInstance) -> tuple[str, np.ndarray | None, int]:
-        """(OSQP status, solution or None, iterations). Crossing bounds (some l > u) are reported as
-        ``primal infeasible`` without calling OSQP, which refuses them. Where OSQP stops short of its
+        """(OSQP status, solution or None, iterations). Crossing bounds (some l > u), and bounds of a row
+        that is 0 for every profile (ds_1, fixed by v_0) that exclude 0, are reported as ``primal infeasible``
+        without calling OSQP, which refuses the first and cannot settle the second when it is off by ~1e-7 m. Where OSQP stops short of its
         tolerance (``maximum iterations reached``, ``solved inaccurate``: it happens on instances that brake
         at A_MIN for most of the horizon), :func:`active_set_refinement` is tried from OSQP's last dual
         iterate; a KKT-verified answer is reported as ``solved`` with ``self.refined`` set, otherwise OSQP's
@@ -199,8 +201,8 @@ class OSQPSolver:
             raise ValueError("instance: its (N, dt, T_h, T_s) differ from the solver's")
         self.refined = False
         lo, hi = self.bounds(inst)
-        if np.any(lo > hi):
-            return "primal infeasible", None, 0
+        if np.any(lo > hi) or np.any(self.zero_row & ((lo > 0) | (hi < 0))):
+            return "primal infeasible", None, 0  # crossing bounds, or a row that is 0 for every profile (ds_1)
         self.prob.update(q=-inst.a_ref, l=lo, u=hi)
         self.prob.warm_start(x=np.clip(inst.a_ref, *inst.a_bounds))
         res = self.prob.solve(raise_error=False)
