@@ -275,10 +275,9 @@ def test_corrupted_scenes_give_a_scene_or_a_scene_error(data):
 def test_a_key_with_a_newline_gives_a_one_line_error_that_shows_the_key():
     """Found by the ``thorough`` run: an unknown road key "\\n" made a two-line SceneError. Unprintable
     characters in field paths and problems are now written as escapes."""
-    for data, field in (({"schema": "shieldpis.scene/1", "road": {"\n": None}, "vehicles": [], "actions": {}},
-                         "road.\\n"),
-                        ({"schema": "shieldpis.scene/1", "road": "paper-merge", "vehicles": [], "actions": {"a\u2028b": 0}},
-                         "actions.a\\u2028b")):
+    base = {"schema": "shieldpis.scene/1", "road": "paper-merge", "vehicles": [], "actions": {}}
+    for data, field in ((dict(base, road={"\n": None}), "road.\\n"),
+                        (dict(base, actions={"a\u2028b": 0}), "actions.a\\u2028b")):
         with pytest.raises(SceneError) as err:
             Scene.from_dict(data)
         assert err.value.field == field and str(err.value).isprintable(), str(err.value)

@@ -190,13 +190,15 @@ class OSQPSolver:
         return lo, hi
 
     def solve(self, inst: QPInstance) -> tuple[str, np.ndarray | None, int]:
-        """(OSQP status, solution or None, iterations). Crossing bounds (some l > u), and bounds of a row
-        that is 0 for every profile (ds_1, fixed by v_0) that exclude 0, are reported as ``primal infeasible``
-        without calling OSQP, which refuses the first and cannot settle the second when it is off by ~1e-7 m. Where OSQP stops short of its
-        tolerance (``maximum iterations reached``, ``solved inaccurate``: it happens on instances that brake
-        at A_MIN for most of the horizon), :func:`active_set_refinement` is tried from OSQP's last dual
-        iterate; a KKT-verified answer is reported as ``solved`` with ``self.refined`` set, otherwise OSQP's
-        status stands."""
+        """(OSQP status, solution or None, iterations).
+
+        Crossing bounds (some l > u), and bounds that exclude 0 on a row that is 0 for every profile (ds_1,
+        fixed by v_0), are reported as ``primal infeasible`` without calling OSQP, which refuses the first
+        and cannot settle the second when it is off by ~1e-7 m. Where OSQP stops short of its tolerance
+        (``maximum iterations reached``, ``solved inaccurate``: it happens on instances that brake at A_MIN
+        for most of the horizon), :func:`active_set_refinement` is tried from OSQP's last dual iterate; a
+        KKT-verified answer is reported as ``solved`` with ``self.refined`` set, otherwise OSQP's status
+        stands."""
         if (inst.n, inst.dt, inst.time_headway, inst.stop_headway) != self.key:
             raise ValueError("instance: its (N, dt, T_h, T_s) differ from the solver's")
         self.refined = False
