@@ -826,3 +826,18 @@ def test_a_row_no_profile_moves_is_judged_exactly():
     assert _assert_agree(solver, inst) == "primal infeasible"
     fine = replace(inst, follow_room=np.full(N, -1.0))  # the same row, 0 within its bounds
     assert _assert_agree(solver, fine) == "solved"
+
+
+def test_the_qp_keeps_its_configured_hard_gap_to_the_leader():
+    """hard_gap is the bumper gap the QP keeps to its leader at every sample: with 4 m instead of the default
+    0.5 m the CAV closing on a slow leader brakes harder, and its roll-out never comes within 4 m."""
+    scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
+                    _hv("hv0", 222.0, 0.0, 12.0, ["a", "b", 0])], {"cav0": 3})
+    default, wide = make_shield("qp").correct(scene), make_shield("qp", hard_gap=4.0).correct(scene)
+    for result, gap in ((default, 0.5), (wide, 4.0)):
+        assert result.certified and result.extra.get("fallback") is None and result.accelerations
+        states = result.trajectories.states
+        assert (states[1, :, 0] - states[0, :, 0] - 5.0).min() >= gap - 1e-6
+        _recheck(scene, result)
+    assert (states[1, :, 0] - states[0, :, 0] - 5.0).min() < 4.0 + 2.0  # the wide gap binds
+    assert min(wide.accelerations["cav0"]) < min(default.accelerations["cav0"]) - 1.0

@@ -915,3 +915,83 @@ def test_the_shortest_horizon_is_accepted_and_recorded(name):
     assert result.horizon == 1 and result.to_dict()["horizon"] == 1
     assert result.trajectories.states.shape[1] == 1 * 3 + 1
     assert make_shield(name, horizon=8).correct(scene).horizon == 8
+
+
+@pytest.mark.parametrize("layout", ["diagonal", "above"])
+def test_far_pair_pruning_is_exact_where_its_bound_is_nearly_tight(layout):
+    """The far-pair bound ``|c| / sqrt(2) - R_a - R_b`` is loose by about the boxes' size, so on vehicles of
+    metres nothing is near it. On boxes of 1e-7 m it is within 5e-8 m of the SAT separation: a pair exactly
+    at the threshold is still computed, so the slack PRUNE_MARGIN adds (not subtracts) and the x / y range
+    test's floor at 0 m (overlapping ranges: no gap) both decide. Diagonal: the centres 1 m apart on both
+    axes; above: straight across, the x ranges overlap."""
+    from types import SimpleNamespace
+
+    from shieldpis.road import paper_merge
+    from shieldpis.shields.batch import _separation
+
+    size = 1e-7
+    states = np.zeros((1, 2, 1, 4))
+    states[0, 0, 0, :2] = (100.0, 0.0)
+    states[0, 1, 0, :2] = (101.0, 1.0) if layout == "diagonal" else (100.0, 0.5)
+    state = SimpleNamespace(length=np.full((1, 2), size), width=np.full((1, 2), size),
+                            active=np.ones((1, 2), bool))
+    args = (paper_merge(), state, np.arange(1), np.zeros((1, 1), np.int64), np.ones((1, 1), bool), states)
+    full = _separation(*args)
+    gap = full[0, 0, 1, 0]
+    np.testing.assert_allclose(gap, (1.0 if layout == "diagonal" else 0.5) - size, rtol=0, atol=1e-12)
+    pruned = _separation(*args, gap)  # the pair exactly at the threshold
+    assert pruned[0, 0, 1, 0] == gap
+    assert np.isinf(_separation(*args, gap - 1e-3)[0, 0, 1, 0]) == (layout == "diagonal")  # beyond: pruned
+
+
+def test_an_fcl_certificate_names_the_earliest_failure_when_one_sample_fails_after_an_unproved_interval():
+    """A CAV whose only conflicting sample is the last, with an interval before it that the continuous check
+    could not prove clear: the witness is that interval, the earlier of the two (intervals are checked only
+    before the first conflicting sample, so this is the only order in which both occur)."""
+    scene = _scene([_cav(100.0, 0.0, 20.0, ["a", "b", 0]), _hv("hv0", 150.0, 0.0, 20.0, ["a", "b", 0])],
+                   {"cav0": 1})
+    shield = make_shield("fcl", continuous=True)
+    traj = joint_rollout(scene, scene.actions, shield.horizon)
+    check = shield.check(scene, traj.states[None], traj.crashed[None])[0]
+    assert not check.sample_conflict.any() and not check.interval_conflict.any()  # 30 m apart: clear
+    last = check.sample_conflict.shape[-1] - 1
+    check.sample_conflict[0, 1, last] = True  # hv0 (row 1) at the last sample only
+    check.interval_conflict[0, 1, 2] = True  # and between samples 2 and 3
+    cert = shield.certificates(scene, check, {})["cav0"]
+    assert not cert.certified and cert.first_conflict == (2, "hv0")
+    assert cert.reason.startswith("between samples 2 and 3 not proved farther")
+    check.interval_conflict[0, 1, 2] = False  # the sample alone
+    cert = shield.certificates(scene, check, {})["cav0"]
+    assert cert.first_conflict == (last, "hv0") and "(FCL)" in cert.reason
+
+
+def test_the_batched_sem_draws_the_tie_noise_of_one_cav_scenes_as_the_sem_does():
+    """A batch of one-CAV scenes has one priority order per scene whatever the noise, but the noise is still
+    drawn (one per CAV), so the shield's generator is where E single calls leave it and the decisions after
+    the batch are the same."""
+    from shieldpis.shields.batch import correct_batch
+
+    singles = [_scene([_cav(100.0 + 40 * k, 0.0, 20.0, ["a", "b", 0])], {"cav0": 3}) for k in range(3)]
+    batched, one_by_one = make_shield("sem", seed=3), make_shield("sem", seed=3)
+    correct_batch(batched, singles, [s.actions for s in singles])
+    for s in singles:
+        one_by_one.correct(s, s.actions)
+    assert batched.rng.bit_generator.state == one_by_one.rng.bit_generator.state
+    assert batched.rng.bit_generator.state != make_shield("sem", seed=3).rng.bit_generator.state
+
+
+def test_correct_state_with_a_simulator_of_another_step_keeps_that_simulators_speed_grid():
+    """The env hands its simulator to ``correct_state``; when its frame length is not the shield's, the shield
+    builds its own, on the same CAV speed grid (here one up to 40 m/s, where FASTER at 30 m/s speeds up)."""
+    from shieldpis.models import Simulator
+    from shieldpis.models.state import TrafficState
+    from shieldpis.shields.batch import correct_state
+
+    grid = (10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0)
+    d = _scene([_cav(330.0, 4.0, 30.0, ["b", "c", 1], target_speed=30.0)], {"cav0": 3}).to_dict()
+    scene = Scene.from_dict({**d, "cav_target_speeds": list(grid)})
+    want = make_shield("sem").correct(scene, {"cav0": 3})
+    out = correct_state(make_shield("sem"), scene.road, TrafficState.from_scenes([scene]), np.array([1]),
+                        np.array([[3]]), Simulator(scene.road, grid, dt=0.1))
+    np.testing.assert_array_equal(out.states[0, :1], want.trajectories.states)
+    assert out.actions.tolist() == [[want.actions["cav0"]]]
