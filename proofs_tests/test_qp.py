@@ -841,3 +841,17 @@ def test_the_qp_keeps_its_configured_hard_gap_to_the_leader():
         _recheck(scene, result)
     assert (states[1, :, 0] - states[0, :, 0] - 5.0).min() < 4.0 + 2.0  # the wide gap binds
     assert min(wide.accelerations["cav0"]) < min(default.accelerations["cav0"]) - 1.0
+
+
+def test_a_qp_whose_final_roll_out_certifies_nobody_falls_back_and_says_why():
+    """A CAV with a pending impact is crashed from sample 1 on, whatever it is told: every CAV's QP solves,
+    but the final joint roll-out certifies nobody, so the result is the SEM's, with the reason naming the CAV
+    (found by a search over the testing strategies)."""
+    scene = _scene([_cav(0.0, 0.0, 0.0, ["a", "b", 0], target_speed=10.0, impact=[0.0, 0.0])], {"cav0": 0})
+    result = make_shield("qp").correct(scene)
+    assert [s["status"] for s in result.extra["qp"]["cav0"]["solves"]][:1] == ["solved"]
+    assert result.extra["fallback"] == "sem" and not result.certified
+    assert result.extra["fallback_reason"] == "the final joint roll-out does not certify cav0"
+    cert = result.certificates["cav0"]
+    assert cert.first_conflict[0] == 1 and cert.reason == "crashed under the simulator's collision rule"
+    assert cert.fallback.startswith("sem")

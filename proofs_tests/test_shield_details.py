@@ -995,3 +995,38 @@ def test_correct_state_with_a_simulator_of_another_step_keeps_that_simulators_sp
                         np.array([[3]]), Simulator(scene.road, grid, dt=0.1))
     np.testing.assert_array_equal(out.states[0, :1], want.trajectories.states)
     assert out.actions.tolist() == [[want.actions["cav0"]]]
+
+
+def test_intents_padded_to_ragged_candidate_lists_report_their_interval_and_model():
+    """Candidate lists of different lengths (padded with -1) and a scene without CAVs take the general path
+    of ``intents``; it reports the sample interval and intent model as the full-grid path does."""
+    two = _scene([_cav(100.0, 0.0, 20.0, ["a", "b", 0]), _cav(140.0, 0.0, 20.0, ["a", "b", 0], id="cav1")], {})
+    out = intents(two, {"cav0": [1], "cav1": [1, 3]}, model="once", dt=0.1)
+    assert out.candidates.tolist() == [[1, -1], [1, 3]]
+    assert out.dt == 0.1 and out.model == "once"
+    np.testing.assert_array_equal(out.of("cav1", 3), intents(two, {"cav0": [3], "cav1": [3]}, model="once",
+                                                                dt=0.1).of("cav1", 3))
+    empty = intents(_scene([_hv("hv0", 100.0, 0.0, 20.0, ["a", "b", 0])], {}), dt=0.1)
+    assert empty.dt == 0.1 and empty.cav_ids == () and empty.states.shape[0] == 0
+
+
+def test_a_lone_cav_on_a_road_without_obstacles_is_certified_with_no_margin_to_anything():
+    """Nothing else on the road and no obstacle: the certifying shields certify the CAV with an infinite
+    margin (written as null in the result file), one scene at a time and batched; the none shield certifies
+    nothing."""
+    from shieldpis.shields.batch import correct_batch
+
+    scene = Scene.from_dict({
+        "schema": "shieldpis.scene/1",
+        "road": {"lanes": [{"from": "x", "to": "y", "id": 0, "start": [0, 0], "end": [300, 0]},
+                           {"from": "x", "to": "y", "id": 1, "start": [0, 4], "end": [300, 4]}]},
+        "vehicles": [{"id": "cav0", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0, "speed": 25.0,
+                      "lane": ["x", "y", 0]}],
+        "actions": {"cav0": 3}})
+    for name in ("sem", "fcl", "qp"):
+        for result in (make_shield(name).correct(scene), correct_batch(make_shield(name), [scene], [scene.actions])[0]):
+            cert = result.certificates["cav0"]
+            assert result.certified and cert.min_margin == float("inf") and cert.first_conflict is None, name
+            assert result.to_dict()["agents"]["cav0"]["min_margin"] is None
+    none = make_shield("none").correct(scene)
+    assert not none.certified and none.certificates["cav0"].min_margin == float("inf")
