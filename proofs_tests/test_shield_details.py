@@ -1030,3 +1030,82 @@ def test_a_lone_cav_on_a_road_without_obstacles_is_certified_with_no_margin_to_a
             assert result.to_dict()["agents"]["cav0"]["min_margin"] is None
     none = make_shield("none").correct(scene)
     assert not none.certified and none.certificates["cav0"].min_margin == float("inf")
+
+
+def test_the_continuous_fcl_check_runs_on_a_roll_out_of_a_single_frame():
+    """One decision of one 1-s frame: a CAV at 30 m/s jumps from 13 m behind a slow HV to 6 m past it, so
+    both samples are clear but the interval passes through it. The sampled shields certify that; the
+    continuous fcl shield must check the one interval (a roll-out of two samples) and refuse."""
+    scene = _scene([_cav(100.0, 0.0, 30.0, ["a", "b", 0], target_speed=30.0),
+                    _hv("hv0", 118.0, 0.0, 1.0, ["a", "b", 0])], {"cav0": 1})
+    timing = {"horizon": 1, "frames_per_decision": 1, "dt": 1.0}
+    sampled = make_shield("fcl", continuous=False, **timing).correct(scene)
+    assert sampled.trajectories.states[:, :, 0].tolist() == [[100.0, 130.0], [118.0, 119.0]]
+    assert sampled.certified and make_shield("sem", **timing).correct(scene).certified
+    continuous = make_shield("fcl", continuous=True, **timing).correct(scene)
+    cert = continuous.certificates["cav0"]
+    assert not continuous.certified and cert.first_conflict == (0, "hv0")
+    assert cert.reason.startswith("between samples 0 and 1")
+    assert continuous.extra["continuous_time_certified"] == [] and not continuous.to_dict()["continuous_time"]
+
+
+def test_fcl_distance_queries_on_overlap_one_pair_and_the_default_broadphase_reach():
+    """``distance`` of overlapping boxes is minus the penetration (SAT's); ``min_distance`` of a single pair
+    is that pair's distance; ``near_pairs`` without ``within`` reports touching or overlapping pairs only."""
+    from shieldpis.geometry.sat import separation
+
+    a, b = np.array([0.0, 0.0, 0.0, 5.0, 2.0]), np.array([2.0, 0.5, 0.0, 5.0, 2.0])
+    assert gfcl.distance(a, b) == pytest.approx(-1.5) == pytest.approx(float(separation(a[None], b[None])[0]))
+    far = np.array([[10.0, 6.0, 0.4, 5.0, 2.0]])
+    best, arg = gfcl.min_distance(a[None], far)
+    assert arg == 0 and best == pytest.approx(gfcl.distance(a, far[0])) and best > 0
+    boxes = np.array([[0.0, 0.0, 0.0, 5.0, 2.0], [5.0, 0.0, 0.0, 5.0, 2.0], [5.5, 3.0, 0.0, 5.0, 2.0]])
+    assert [(i, j) for i, j, _ in gfcl.near_pairs(boxes)] == [(0, 1)]  # touching; (1, 2) is 1 m apart
+    assert [(i, j) for i, j, _ in gfcl.near_pairs(boxes, within=1.0)] == [(0, 1), (1, 2)]
+
+
+def test_interval_clearance_queries_the_exact_distance_of_rotated_boxes():
+    """Two boxes at headings 0.3 and -0.3 rad, standing still: the distance bound (2.59 m) is below the
+    threshold and the exact distance (2.73 m) above it. Only the exact FCL distance proves the interval, and
+    nothing inside it is within the threshold (no witness). For these headings sin(a + b) is 0 while
+    sin(a - b) is not: the boxes are not parallel."""
+    a = np.array([[0.0, 0.0, 0.3, 5.0, 2.0]])
+    b = np.array([[7.0, 3.5, -0.3, 5.0, 2.0]])
+    _, lower = gfcl.distance_bounds(a, b)
+    exact = gfcl.distances(a, b)
+    threshold = float(lower[0] + exact[0]) / 2
+    assert lower[0] < threshold - 0.05 and exact[0] > threshold + 0.05
+    proved, witness = gfcl.interval_clearance(a, a, b, b, threshold)
+    assert proved.tolist() == [True] and witness.tolist() == [False]
+    proved, witness = gfcl.interval_clearance(a, a, b, b, float(exact[0]) + 0.01)
+    assert proved.tolist() == [False] and witness.tolist() == [True]
+
+
+def test_batched_results_share_the_batchs_time_among_its_scenes():
+    """Each batched result's ``timing_ms`` is its share of the batch's wall time, so they sum to at most it."""
+    import time
+
+    from shieldpis.shields.batch import correct_batch
+
+    scenes_ = [Scene.from_dict(EXAMPLE)] * 8
+    start = time.perf_counter()
+    results = correct_batch(make_shield("sem"), scenes_, [s.actions for s in scenes_])
+    wall_ms = 1000 * (time.perf_counter() - start)
+    assert sum(r.timing_ms for r in results) <= wall_ms
+    assert len({r.timing_ms for r in results}) == 1 and results[0].timing_ms > 0
+
+
+def test_a_lane_changes_margin_counts_the_follower_on_the_lane_it_leaves():
+    """A CAV on the merge lane changes left with an HV 7 m behind it on the merge lane, closing at 5 m/s and
+    nothing on the target lane: the paper's lane-change margin is the smallest gap to that follower over the
+    roll-out (the obstacle ahead on the merge lane is farther)."""
+    from shieldpis.shields.sem import safety_margins
+
+    scene = _scene([_cav(350.0, 4.0, 20.0, ["b", "c", 1], target_speed=20.0),
+                    _hv("hv0", 343.0, 4.0, 25.0, ["b", "c", 1])], {"cav0": 0})
+    traj = joint_rollout(scene, {"cav0": 0})
+    assert traj.target_lane[0, -1] != traj.lane[0, 0]  # a lane change
+    margin = safety_margins(scene, 0, np.array([0]), traj.states[None], traj.target_lane[None])
+    follower_gap = np.abs(traj.states[1, :, 0] - traj.states[0, :, 0]).min()
+    assert 3.0 < follower_gap < 5.0
+    np.testing.assert_allclose(margin, [follower_gap], rtol=0, atol=1e-9)
