@@ -254,3 +254,47 @@ def test_intents_above_the_speed_limit_on_the_kernel_equal_numpy(crashed, speeds
     if not crashed:  # past the limit, highway-env caps the acceleration at MAX_SPEED - v: back towards 40
         v = ref[0][:, :, 3]
         assert v.max() > kinematics.MAX_SPEED and np.all(v[:, -1] < v.max(axis=1))
+
+
+@pytest.mark.parametrize("where", ["turned road", "lane ends"])
+def test_intents_on_a_turned_road_and_across_lane_ends_on_the_kernel_equal_numpy(where):
+    """Two cases the random scenes seldom reach: lanes not along x (the lateral coordinate is a dot product
+    with the lane normal) with lane changes, and CAVs driving past the end of their lane during the
+    roll-out (the target lane moves on to the next lane mid-horizon)."""
+    from shieldpis import Scene
+    from shieldpis.intent import rollout_cavs
+
+    from .test_shield_details import _road_at
+
+    if where == "turned road":
+        road = _road_at(0.3)
+        vehicles = []
+        for k, lane in enumerate((0, 1)):
+            x, y = (float(c) for c in road.position(lane, 60.0 + 40 * k, 0.3))
+            vehicles.append({"id": f"cav{k}", "kind": "cav", "x": x, "y": y, "heading": 0.3, "speed": 22.0,
+                             "lane": ["a", "b", lane]})
+        scene = Scene.from_dict({"schema": "shieldpis.scene/1", "road": road.to_dict(), "actions": {},
+                                 "vehicles": vehicles})
+    else:
+        from .test_scene import EXAMPLE
+
+        scene = Scene.from_dict({**EXAMPLE, "actions": {}, "vehicles": [
+            {"id": "cav0", "kind": "cav", "x": 300.0, "y": 0.0, "heading": 0.0, "speed": 30.0, "lane": ["a", "b", 0]},
+            {"id": "cav1", "kind": "cav", "x": 395.0, "y": 0.0, "heading": 0.0, "speed": 30.0, "lane": ["b", "c", 0]},
+            {"id": "cav2", "kind": "cav", "x": 200.0, "y": 10.5, "heading": 0.0, "speed": 30.0,
+             "lane": ["j", "k", 0]}]})
+    codes = np.arange(5)
+    idx = np.repeat(scene.cav_indices, 5)
+    schedule = np.repeat(np.tile(codes, scene.n_cavs)[:, None], HORIZON, axis=1)
+    args = (scene.road, scene.x[idx], scene.y[idx], scene.heading[idx], scene.speed[idx], scene.length[idx],
+            scene.target_lane[idx], scene.target_speed[idx], scene.crashed[idx], np.asarray(scene.cav_target_speeds),
+            schedule, FRAMES, 1 / 15)
+    ours, ref = with_kernel("c", rollout_cavs, *args), with_kernel("numpy", rollout_cavs, *args)
+    for a, b_ in zip(ours, ref):
+        np.testing.assert_allclose(a, b_, rtol=0, atol=TOL)
+    states, targets = ref[0], ref[1]
+    if where == "turned road":  # LANE_RIGHT of cav0 (row 2) and LANE_LEFT of cav1 (row 5) move them across
+        r = -np.sin(0.3) * states[..., 0] + np.cos(0.3) * states[..., 1]
+        assert r[2, -1] - r[2, 0] > 1.0 and r[5, -1] - r[5, 0] < -1.0
+    else:  # every CAV's target lane moved on during the roll-out
+        assert all((targets[5 * c + 1] != targets[5 * c + 1, 0]).any() for c in range(scene.n_cavs))
