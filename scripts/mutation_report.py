@@ -2,8 +2,10 @@
 
     python scripts/mutation_report.py [--diffs]
 
-Score = killed (including timeouts) / all mutants that were tested, where a mutant no selected test runs
-("no tests") counts as a survivor: it is a line the suite does not reach. ``--diffs`` prints every
+Score = killed / all mutants that were tested. Killed: a test failed, timed out, or the test process crashed
+(mutmut's "segfault": a mutant that hands python-fcl no object dies in C; ``make test`` fails on it exactly as
+on a failed assertion, so the suite detects it); the crashes are also counted in their own column. A mutant
+no selected test runs ("no tests") counts as a survivor: it is a line the suite does not reach. ``--diffs`` prints every
 survivor's diff (``mutmut show``).
 """
 
@@ -16,7 +18,7 @@ import re
 import subprocess
 import sys
 
-KILLED = {"killed", "timeout"}
+KILLED = {"killed", "timeout", "segfault"}  # segfault: the suite's process dies, so the suite fails
 NOT_TESTED = {"skipped", "not checked"}
 
 
@@ -44,20 +46,20 @@ def main(argv: list[str] | None = None) -> int:
         match = re.match(r"^(.*?)\.x[_\u01c1]", name)  # module.x_function__mutmut_N, module.xǁClassǁmethod...
         by_module[match.group(1) if match else name.rsplit(".", 1)[0]][status] += 1
     survivors = [(n, s) for n, s in rows if s not in KILLED | NOT_TESTED]
-    print(f"{'module':<32} {'mutants':>8} {'killed':>7} {'survived':>9} {'no tests':>9} {'score':>7}")
+    print(f"{'module':<32} {'mutants':>8} {'killed':>7} {'crashed':>8} {'survived':>9} {'no tests':>9} {'score':>7}")
     total = collections.Counter()
     for module in sorted(by_module):
         c = by_module[module]
         total.update(c)
         tested = sum(c.values()) - sum(c[s] for s in NOT_TESTED)
         killed = sum(c[s] for s in KILLED)
-        print(f"{module:<32} {tested:>8} {killed:>7} {c['survived']:>9} {c['no tests']:>9} "
+        print(f"{module:<32} {tested:>8} {killed:>7} {c['segfault']:>8} {c['survived']:>9} {c['no tests']:>9} "
               f"{100 * killed / max(tested, 1):>6.1f}%")
     tested = sum(total.values()) - sum(total[s] for s in NOT_TESTED)
     killed = sum(total[s] for s in KILLED)
     p = killed / max(tested, 1)
     band = f" +- {200 * (p * (1 - p) / max(tested, 1)) ** 0.5:.1f} (95%, a sample)" if only is not None else ""
-    print(f"{'all':<32} {tested:>8} {killed:>7} {total['survived']:>9} {total['no tests']:>9} "
+    print(f"{'all':<32} {tested:>8} {killed:>7} {total['segfault']:>8} {total['survived']:>9} {total['no tests']:>9} "
           f"{100 * p:>6.1f}%{band}")
     other = {s: n for s, n in total.items() if s not in KILLED | NOT_TESTED | {"survived", "no tests"}}
     if other:
