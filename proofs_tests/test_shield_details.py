@@ -1109,3 +1109,21 @@ def test_a_lane_changes_margin_counts_the_follower_on_the_lane_it_leaves():
     follower_gap = np.abs(traj.states[1, :, 0] - traj.states[0, :, 0]).min()
     assert 3.0 < follower_gap < 5.0
     np.testing.assert_allclose(margin, [follower_gap], rtol=0, atol=1e-9)
+
+
+def test_continuous_conflicts_uses_the_exact_kernel_it_is_given():
+    """The verifier hands ``continuous_conflicts`` / ``interval_clearance`` its own exact distance: with a
+    kernel that only returns the distance bound, the rotated pair whose exact distance alone proves the
+    interval stays unproved; with FCL's (the default) it is proved."""
+    a = np.array([[[0.0, 0.0, 0.3, 5.0, 2.0]] * 2])  # (1, T + 1 = 2, 5): standing still
+    b = np.array([[[7.0, 3.5, -0.3, 5.0, 2.0]] * 2])
+    _, lower = gfcl.distance_bounds(a[0, :1], b[0, :1])
+    threshold = float(lower[0] + gfcl.distances(a[0, :1], b[0, :1])[0]) / 2
+    calls = []
+
+    def bound_only(x, y):
+        calls.append(len(x))
+        return gfcl.distance_bounds(x, y)[1]
+
+    assert gfcl.continuous_conflicts(a, b, threshold).tolist() == [[False]]
+    assert gfcl.continuous_conflicts(a, b, threshold, exact=bound_only).tolist() == [[True]] and calls
