@@ -855,3 +855,24 @@ def test_a_qp_whose_final_roll_out_certifies_nobody_falls_back_and_says_why():
     cert = result.certificates["cav0"]
     assert cert.first_conflict[0] == 1 and cert.reason == "crashed under the simulator's collision rule"
     assert cert.fallback.startswith("sem")
+
+
+def test_the_qp_shields_defaults_are_the_documented_ones():
+    shield = make_shield("qp")
+    assert (shield.time_headway, shield.standstill_distance, shield.hard_gap, shield.a_bounds, shield.max_passes) == (
+        1.0, 2.0, 0.5, (-9.0, 6.0), 2)
+
+
+def test_sem_fallback_certificates_name_the_sems_own_fallback_after_sem():
+    """After a fallback to the SEM every certificate's ``fallback`` is ``"sem"``, followed by the SEM's own
+    fallback label where it had one (here its brake fallback)."""
+    infeasible = make_shield("qp").correct(_scene([_cav(395.0, 4.0, 25.0, ["b", "c", 1])], {"cav0": 1}))
+    sem = make_shield("sem").correct(_scene([_cav(395.0, 4.0, 25.0, ["b", "c", 1])], {"cav0": 1}))
+    own = sem.certificates["cav0"].fallback
+    assert infeasible.certificates["cav0"].fallback == ("sem" if own is None else f"sem, {own}")
+    impact = _scene([_cav(0.0, 0.0, 0.0, ["a", "b", 0], target_speed=10.0, impact=[0.0, 0.0])], {"cav0": 0})
+    assert make_shield("qp").correct(impact).certificates["cav0"].fallback == "sem, brake: IDLE"
+    two = _scene([_cav(100.0, 0.0, 20.0, ["a", "b", 0], impact=[0.0, 0.0]),
+                  _cav(300.0, 0.0, 20.0, ["a", "b", 0], id="cav1")], {"cav0": 0, "cav1": 1})
+    result = make_shield("qp").correct(two)
+    assert result.extra["fallback"] == "sem" and result.certificates["cav1"].fallback == "sem"

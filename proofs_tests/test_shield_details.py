@@ -1127,3 +1127,62 @@ def test_continuous_conflicts_uses_the_exact_kernel_it_is_given():
 
     assert gfcl.continuous_conflicts(a, b, threshold).tolist() == [[False]]
     assert gfcl.continuous_conflicts(a, b, threshold, exact=bound_only).tolist() == [[True]] and calls
+
+
+def test_ragged_intents_apply_a_pending_impact_as_the_full_grid_does():
+    """A CAV with a pending collision impact (moved by (dx, dy) and crashed at the first step): the padded
+    path of ``intents`` applies both components, as the full-grid path does."""
+    two = _scene([_cav(100.0, 0.0, 20.0, ["a", "b", 0], impact=[0.4, -0.3]),
+                  _cav(140.0, 0.0, 20.0, ["a", "b", 0], id="cav1")], {})
+    ragged = intents(two, {"cav0": [1, 3], "cav1": [1]})
+    full = intents(two)
+    for code in (1, 3):
+        np.testing.assert_array_equal(ragged.of("cav0", code), full.of("cav0", code))
+    assert ragged.of("cav0", 1)[1, 1] < -0.2  # the y component moved it off the lane centre
+
+
+@pytest.mark.parametrize("name", ["none", "sem", "fcl", "qp"])
+def test_result_lanes_are_the_prediction_models_integer_lane_indices(name):
+    """``result.trajectories.lane`` is the joint roll-out's lane index of every vehicle at every sample,
+    integers (indices into ``road.lanes``)."""
+    for scene in (Scene.from_dict(EXAMPLE), Scene.from_json(DATA / "repair_scene.json")):
+        result = make_shield(name).correct(scene, scene.actions)
+        own = joint_rollout(scene, result.actions, result.horizon, accelerations=result.accelerations)
+        assert result.trajectories.lane.dtype.kind == "i"
+        np.testing.assert_array_equal(result.trajectories.lane, own.lane)
+
+
+def test_the_batched_margins_count_the_follower_on_the_lane_a_cav_leaves():
+    """The batched SEM's margins (``batch._margins``) equal ``sem.safety_margins`` on the lane change whose
+    binding gap is the follower on the lane the CAV leaves."""
+    from shieldpis.models.neighbours import Objects
+    from shieldpis.models.state import TrafficState, obstacle_lanes
+    from shieldpis.shields.batch import _margins
+    from shieldpis.shields.sem import safety_margins
+
+    scene = _scene([_cav(350.0, 4.0, 20.0, ["b", "c", 1], target_speed=20.0),
+                    _hv("hv0", 343.0, 4.0, 25.0, ["b", "c", 1])], {"cav0": 0})
+    cands = np.array([0, 1])
+    trajs = [joint_rollout(scene, {"cav0": int(a)}) for a in cands]
+    states = np.stack([t.states for t in trajs])
+    targets = np.stack([t.target_lane for t in trajs])
+    want = safety_margins(scene, 0, cands, states, targets)
+    state = TrafficState.from_scenes([scene])
+    objects = Objects.gather(scene.road, state, obstacle_lanes(scene.road))
+    got = _margins(scene.road, objects, state, np.zeros(2, np.int64), np.zeros(2, np.int64), cands, states, targets)
+    np.testing.assert_array_equal(got, want)
+    assert want[0] < 5.0 < want[1]  # the lane change is bound by the follower, keeping the lane is not
+
+
+def test_the_fcl_shields_geometry_time_is_a_part_of_its_decision_time():
+    scene = Scene.from_json(DATA / "repair_scene.json")
+    for continuous in (False, True):
+        result = make_shield("fcl", continuous=continuous).correct(scene, scene.actions)
+        assert 0.0 < result.extra["geometry_ms"] <= result.timing_ms
+
+
+def test_fcl_collide_counts_touching_and_overlapping_boxes():
+    a = np.array([0.0, 0.0, 0.0, 5.0, 2.0])
+    assert gfcl.collide(a, np.array([2.0, 0.5, 0.3, 5.0, 2.0]))  # overlapping
+    assert gfcl.collide(a, np.array([5.0, 0.0, 0.0, 5.0, 2.0]))  # touching end to end
+    assert not gfcl.collide(a, np.array([5.5, 0.0, 0.0, 5.0, 2.0]))
