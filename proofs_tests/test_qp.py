@@ -876,3 +876,18 @@ def test_sem_fallback_certificates_name_the_sems_own_fallback_after_sem():
                   _cav(300.0, 0.0, 20.0, ["a", "b", 0], id="cav1")], {"cav0": 0, "cav1": 1})
     result = make_shield("qp").correct(two)
     assert result.extra["fallback"] == "sem" and result.certificates["cav1"].fallback == "sem"
+
+
+def test_an_alternative_changes_one_cav_and_keeps_the_sems_other_actions():
+    """All five CAVs propose LANE_LEFT; the SEM leaves cav3 and cav4 on the ramp uncertified, cav4 at SLOWER.
+    The QP's alternative changes cav3 alone (to IDLE) with every other CAV at the SEM's action, cav4's SLOWER
+    included, and certifies all (found by searching the strategies for scenes where the starting point of
+    the single changes matters)."""
+    scene = Scene.from_json(Path(__file__).parent / "data" / "alternative_scene.json")
+    sem = make_shield("sem").correct(scene)
+    assert sem.actions["cav4"] == 4 and not sem.certificates["cav3"].certified
+    result = assert_sound(make_shield("qp"), scene, scene.actions)
+    assert result.certified and result.extra["fallback"] == "alternative"
+    assert result.extra["alternative"] == {"cav3": "IDLE"}
+    assert result.actions == {**sem.actions, "cav3": 1}
+    _recheck(scene, result)
