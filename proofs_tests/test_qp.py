@@ -891,3 +891,54 @@ def test_an_alternative_changes_one_cav_and_keeps_the_sems_other_actions():
     assert result.extra["alternative"] == {"cav3": "IDLE"}
     assert result.actions == {**sem.actions, "cav3": 1}
     _recheck(scene, result)
+
+
+def test_a_faster_follower_close_behind_widens_the_follower_row_by_its_opening_speed():
+    """A follower 0.2 m behind at 25 m/s, the CAV at 20 m/s: highway-env flags contact one frame ahead, so the
+    row asks the hard gap plus the follower's 5 m/s times dt: ds_k >= 0.5 + 5 dt - 0.2 m."""
+    scene = _scene([_cav(100.0, 0.0, 20.0, ["a", "b", 0])], {"cav0": 1})
+    x = 100.0 + 20.0 * DT * np.arange(N + 1)
+    lin = np.stack([x, np.zeros(N + 1), np.zeros(N + 1), np.full(N + 1, 20.0)], -1)
+    follower = np.zeros((1, N + 1, 4))
+    follower[0, :, 0], follower[0, :, 3], follower[0, 0, 1] = x - 5.2, 25.0, 4.0  # beside at sample 0
+    inst = qp.build_instance(scene, 0, lin, np.zeros(N), follower, np.full((1, 2), [5.0, 2.0]), DT)
+    np.testing.assert_allclose(inst.follow_room, qp.HARD_GAP + 5.0 * DT - 0.2, rtol=0, atol=1e-9)
+
+
+def test_the_qp_keeps_its_configured_acceleration_bounds():
+    """The CAV closing on a slow leader brakes at up to 5.3 m/s2 under the default bounds; with a_min = -4 the
+    profile stays within -4 m/s2 (or the QP is infeasible and the SEM decides)."""
+    scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
+                    _hv("hv0", 222.0, 0.0, 12.0, ["a", "b", 0])], {"cav0": 3})
+    assert min(make_shield("qp").correct(scene).accelerations["cav0"]) < -5.0
+    result = make_shield("qp", a_min=-4.0, a_max=3.0).correct(scene)
+    if result.accelerations:
+        acc = np.array(result.accelerations["cav0"])
+        assert acc.min() >= -4.0 - 1e-6 and acc.max() <= 3.0 + 1e-6
+    else:
+        assert result.extra["fallback"] == "sem" and "infeasible" in result.extra["fallback_reason"]
+
+
+def test_the_qps_sem_fallback_predicts_with_the_qps_timing():
+    """A QP shield built with dt = 0.1 s and 2 frames per decision that falls back to the SEM returns the SEM's
+    decision at that timing (its internal SEM is built with it)."""
+    scene = _scene([_cav(395.0, 4.0, 25.0, ["b", "c", 1])], {"cav0": 1})  # infeasible: falls back
+    timing = {"dt": 0.1, "frames_per_decision": 2}
+    result = make_shield("qp", **timing).correct(scene)
+    assert result.extra["fallback"] == "sem"
+    assert result.trajectories.dt == 0.1 and result.trajectories.states.shape[1] == 8 * 2 + 1
+    np.testing.assert_array_equal(result.trajectories.states,
+                                  make_shield("sem", **timing).correct(scene, result.actions).trajectories.states)
+
+
+def test_a_conflict_free_cav_first_in_the_order_does_not_stop_the_qp_of_the_cavs_after_it():
+    """cav1 on the merge lane comes first in the priority order and is in no conflict; cav0 after it closes on
+    a slow leader and gets its QP profile in the same pass (no fallback)."""
+    scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
+                    _hv("hv0", 222.0, 0.0, 12.0, ["a", "b", 0]),
+                    _cav(380.0, 4.0, 10.0, ["b", "c", 1], id="cav1", target_speed=10.0)], {"cav0": 3, "cav1": 4})
+    result = make_shield("qp").correct(scene)
+    assert result.extra["priority_order"] == ["cav1", "cav0"]
+    assert result.certified and result.extra.get("fallback") is None
+    assert list(result.accelerations) == ["cav0"] and result.extra["passes"] == 1
+    _recheck(scene, result)

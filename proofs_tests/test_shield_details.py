@@ -904,6 +904,16 @@ def test_lane_changes_are_available_towards_every_lane_of_a_user_road_lane_zero_
         masks.append(available_actions(Scene.from_dict(d))[0].tolist())
     # codes: LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER
     assert masks[0][:3] == [False, True, True] and masks[1][:3] == [True, True, False], masks
+    # the batched SEM's own availability (batch._available) on both scenes at once
+    from shieldpis.models.state import TrafficState
+    from shieldpis.shields.batch import _available
+
+    both = [Scene.from_dict(dict(base, vehicles=[{"id": "cav0", "kind": "cav", "x": 100.0, "y": y, "heading": 0.0,
+                                                  "speed": 25.0, "lane": ["x", "y", lane]}]))
+            for lane, y in ((0, 0.0), (1, 4.0))]
+    batched = _available(both[0].road, TrafficState.from_scenes(both), np.zeros((2, 1), np.int64),
+                         np.asarray(both[0].cav_target_speeds))
+    assert batched[:, 0].tolist() == [available_actions(s)[0].tolist() for s in both]
 
 
 @pytest.mark.parametrize("name", ["none", "sem", "fcl", "qp"])
@@ -1186,3 +1196,27 @@ def test_fcl_collide_counts_touching_and_overlapping_boxes():
     assert gfcl.collide(a, np.array([2.0, 0.5, 0.3, 5.0, 2.0]))  # overlapping
     assert gfcl.collide(a, np.array([5.0, 0.0, 0.0, 5.0, 2.0]))  # touching end to end
     assert not gfcl.collide(a, np.array([5.5, 0.0, 0.0, 5.0, 2.0]))
+
+
+@pytest.mark.parametrize("continuous", [False, True])
+def test_an_fcl_witness_is_the_first_sample_within_the_safety_distance_beside_a_cav_in_conflict_from_the_start(
+        continuous):
+    """cav0 overlaps hv0 at sample 0; cav1 closes on hv1 to within the 4.5 m safety distance from sample 2 on
+    without touching it. FCL settles the band pairs of each CAV up to that CAV's own first certain conflict:
+    cav1's witness is sample 2, the first sample whose independently computed gap is within the distance."""
+    scene = _scene([_cav(100.0, 0.0, 10.0, ["a", "b", 0]), _hv("hv0", 103.0, 0.0, 10.0, ["a", "b", 0]),
+                    _cav(200.0, 0.0, 20.0, ["a", "b", 0], id="cav1"), _hv("hv1", 210.0, 0.0, 15.0, ["a", "b", 0])],
+                   {"cav0": 1, "cav1": 4})
+    result = make_shield("fcl", safety_distance=4.5, continuous=continuous).correct(scene)
+    states = result.trajectories.states
+    gap = states[3, :, 0] - states[2, :, 0] - 5.0  # cav1 behind hv1, same lane and heading: the SAT gap
+    assert gap.min() > 0.5 and np.flatnonzero(gap <= 4.5)[0] == 2
+    assert result.certificates["cav0"].first_conflict == (0, "hv0")
+    assert result.certificates["cav1"].first_conflict == (2, "hv1")
+
+
+def test_an_action_schedule_of_an_unknown_intent_model_is_refused_by_name():
+    from shieldpis.intent import action_schedule
+
+    with pytest.raises(ValueError, match=r"^intent_model: must be one of \['repeat', 'once'\], got 'always'"):
+        action_schedule(np.array([1, 3]), 8, "always")
