@@ -1154,8 +1154,22 @@ def test_ragged_intents_apply_a_pending_impact_as_the_full_grid_does():
 @pytest.mark.parametrize("name", ["none", "sem", "fcl", "qp"])
 def test_result_lanes_are_the_prediction_models_integer_lane_indices(name):
     """``result.trajectories.lane`` is the joint roll-out's lane index of every vehicle at every sample,
-    integers (indices into ``road.lanes``)."""
-    for scene in (Scene.from_dict(EXAMPLE), Scene.from_json(DATA / "repair_scene.json")):
+    integers (indices into ``road.lanes``). On a user road whose two lanes cross at right angles, an HV 1 m
+    off its lane's centre passes the crossing nearer the other lane's centre line: highway-env's closest
+    lane weighs the heading, so it stays on its own lane."""
+    crossing = Scene.from_dict({
+        "schema": "shieldpis.scene/1",
+        "road": {"lanes": [{"from": "x", "to": "y", "id": 0, "start": [0, 0], "end": [300, 0]},
+                           {"from": "p", "to": "q", "id": 0, "start": [150, -100], "end": [150, 100]}]},
+        "vehicles": [{"id": "cav0", "kind": "cav", "x": 20.0, "y": 0.0, "heading": 0.0, "speed": 10.0,
+                      "lane": ["x", "y", 0]},
+                     {"id": "hv0", "kind": "hv", "x": 147.7, "y": 1.0, "heading": 0.0, "speed": 10.0,
+                      "lane": ["x", "y", 0], "target_speed": 10.0}],
+        "actions": {"cav0": 1}})
+    own = joint_rollout(crossing, crossing.actions)
+    assert (own.lane[1] == 0).all()
+    assert (crossing.road.closest_lane(own.states[1, 1:, :2]) == 1).any()  # without the heading: the other lane
+    for scene in (Scene.from_dict(EXAMPLE), Scene.from_json(DATA / "repair_scene.json"), crossing):
         result = make_shield(name).correct(scene, scene.actions)
         own = joint_rollout(scene, result.actions, result.horizon, accelerations=result.accelerations)
         assert result.trajectories.lane.dtype.kind == "i"
@@ -1220,3 +1234,36 @@ def test_an_action_schedule_of_an_unknown_intent_model_is_refused_by_name():
 
     with pytest.raises(ValueError, match=r"^intent_model: must be one of \['repeat', 'once'\], got 'always'"):
         action_schedule(np.array([1, 3]), 8, "always")
+
+
+def test_a_lane_change_margin_counts_the_leader_on_the_lane_the_intent_ends_on():
+    """A user road of two two-lane edges: cav0 changes left 15 m before the first edge ends, so its target
+    lane moves on from a-b-0 to b-c-0 during the roll-out; the HV ahead on b-c-0 bounds the margin (on a-b-0
+    nothing does), in the SEM and in the batched SEM. (The paper road cannot show this: its only such case,
+    crossing x = 420 from the merge lane, is bound by the merge-end obstacle.)"""
+    from shieldpis.models.neighbours import Objects
+    from shieldpis.models.state import TrafficState, obstacle_lanes
+    from shieldpis.shields.batch import _margins
+    from shieldpis.shields.sem import safety_margins
+
+    lanes = [{"from": f, "to": t, "id": k, "start": [x0, 4.0 * k], "end": [x1, 4.0 * k]}
+             for f, t, x0, x1 in (("a", "b", 0, 100), ("b", "c", 100, 400)) for k in (0, 1)]
+    scene = Scene.from_dict({
+        "schema": "shieldpis.scene/1", "road": {"lanes": lanes}, "actions": {"cav0": 0},
+        "vehicles": [{"id": "cav0", "kind": "cav", "x": 85.0, "y": 4.0, "heading": 0.0, "speed": 20.0,
+                      "lane": ["a", "b", 1]},
+                     {"id": "hv0", "kind": "hv", "x": 125.0, "y": 0.0, "heading": 0.0, "speed": 12.0,
+                      "lane": ["b", "c", 0], "target_speed": 12.0}]})
+    traj = joint_rollout(scene, {"cav0": 0})
+    keys = [scene.road.lanes[int(k)].key for k in traj.target_lane[0, [1, -1]]]
+    assert keys == [("a", "b", 0), ("b", "c", 0)]
+    leader_gap = np.abs(traj.states[1, :, 0] - traj.states[0, :, 0]).min()
+    states, targets = traj.states[None], traj.target_lane[None]
+    np.testing.assert_allclose(safety_margins(scene, 0, np.array([0]), states, targets), [leader_gap], rtol=0,
+                               atol=1e-9)
+    state = TrafficState.from_scenes([scene])
+    objects = Objects.gather(scene.road, state, obstacle_lanes(scene.road))
+    got = _margins(scene.road, objects, state, np.zeros(1, np.int64), np.zeros(1, np.int64), np.array([0]),
+                   states, targets)
+    np.testing.assert_allclose(got, [leader_gap], rtol=0, atol=1e-9)
+    assert leader_gap < 30.0
