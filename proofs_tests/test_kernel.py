@@ -256,7 +256,7 @@ def test_intents_above_the_speed_limit_on_the_kernel_equal_numpy(crashed, speeds
         assert v.max() > kinematics.MAX_SPEED and np.all(v[:, -1] < v.max(axis=1))
 
 
-@pytest.mark.parametrize("where", ["turned road", "lane ends"])
+@pytest.mark.parametrize("where", ["turned road", "lane ends", "changing past a lane end"])
 def test_intents_on_a_turned_road_and_across_lane_ends_on_the_kernel_equal_numpy(where):
     """Two cases the random scenes seldom reach: lanes not along x (the lateral coordinate is a dot product
     with the lane normal) with lane changes, and CAVs driving past the end of their lane during the
@@ -275,6 +275,13 @@ def test_intents_on_a_turned_road_and_across_lane_ends_on_the_kernel_equal_numpy
                              "lane": ["a", "b", lane]})
         scene = Scene.from_dict({"schema": "shieldpis.scene/1", "road": road.to_dict(), "actions": {},
                                  "vehicles": vehicles})
+    elif where == "changing past a lane end":  # a-b-0 ends at x = 100, a-b-1 at 150: LANE_LEFT at x = 103
+        lanes = [{"from": f, "to": t, "id": k, "start": [x0, 4.0 * k], "end": [x1, 4.0 * k]}  # lands past its end
+                 for f, t, k, x0, x1 in (("a", "b", 0, 0, 100), ("a", "b", 1, 0, 150), ("b", "c", 0, 100, 400),
+                                         ("b", "c", 1, 150, 400))]
+        scene = Scene.from_dict({"schema": "shieldpis.scene/1", "road": {"lanes": lanes}, "actions": {},
+                                 "vehicles": [{"id": "cav0", "kind": "cav", "x": 103.0, "y": 4.0, "heading": 0.0,
+                                               "speed": 20.0, "lane": ["a", "b", 1]}]})
     else:
         from .test_scene import EXAMPLE
 
@@ -296,5 +303,7 @@ def test_intents_on_a_turned_road_and_across_lane_ends_on_the_kernel_equal_numpy
     if where == "turned road":  # LANE_RIGHT of cav0 (row 2) and LANE_LEFT of cav1 (row 5) move them across
         r = -np.sin(0.3) * states[..., 0] + np.cos(0.3) * states[..., 1]
         assert r[2, -1] - r[2, 0] > 1.0 and r[5, -1] - r[5, 0] < -1.0
-    else:  # every CAV's target lane moved on during the roll-out
+    elif where == "lane ends":  # every CAV's target lane moved on during the roll-out
         assert all((targets[5 * c + 1] != targets[5 * c + 1, 0]).any() for c in range(scene.n_cavs))
+    else:  # LANE_LEFT (row 0) ends on b-c-0
+        assert scene.road.lanes[int(targets[0, -1])].key == ("b", "c", 0)
