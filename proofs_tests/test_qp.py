@@ -305,6 +305,7 @@ def test_a_cav_closing_on_a_slow_leader_gets_the_closest_safe_profile():
     _recheck(scene, result)
     report = result.extra["qp"]["cav0"]
     assert report["solves"][-1]["status"] == "solved" and not report["dropped_lane_change"]
+    assert report["solves"][-1]["refined"] is False  # OSQP solved it: the refinement did not run
 
 
 def test_a_certified_profile_proposed_again_is_kept_as_it_is():

@@ -1267,3 +1267,20 @@ def test_a_lane_change_margin_counts_the_leader_on_the_lane_the_intent_ends_on()
                    states, targets)
     np.testing.assert_allclose(got, [leader_gap], rtol=0, atol=1e-9)
     assert leader_gap < 30.0
+
+
+@pytest.mark.parametrize("name", ["none", "sem", "fcl", "qp"])
+def test_a_result_names_its_shield_and_records_the_roads_obstacles(name):
+    """Every shield's result (and its file) names the shield and lists the road's obstacles with their
+    length and width: on a user road whose obstacle is 4 m long and 1.5 m wide (the paper road's is square)."""
+    scene = Scene.from_dict({
+        "schema": "shieldpis.scene/1",
+        "road": {"lanes": [{"from": "x", "to": "y", "id": 0, "start": [0, 0], "end": [300, 0]}],
+                 "obstacles": [{"x": 250.0, "y": 0.0, "heading": 0.1, "length": 4.0, "width": 1.5}]},
+        "vehicles": [{"id": "cav0", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0, "speed": 20.0,
+                      "lane": ["x", "y", 0]}],
+        "actions": {"cav0": 1}})
+    result = make_shield(name).correct(scene)
+    d = result.to_dict()
+    assert result.shield == name and d["shield"] == name
+    assert d["obstacles"] == [{"x": 250.0, "y": 0.0, "heading": 0.1, "length": 4.0, "width": 1.5}]
