@@ -943,3 +943,19 @@ def test_a_conflict_free_cav_first_in_the_order_does_not_stop_the_qp_of_the_cavs
     assert result.certified and result.extra.get("fallback") is None
     assert list(result.accelerations) == ["cav0"] and result.extra["passes"] == 1
     _recheck(scene, result)
+
+
+def test_a_second_pass_linearises_a_decided_cav_on_its_profiles_roll_out():
+    """Two CAVs standing at the merge-lane end beside a queue propose LANE_LEFT; both are corrected to IDLE
+    with profiles over two passes. In the second pass, cav0 (decided in the first, action unchanged) is
+    linearised on the roll-out of its first-pass profile (docs/shield-qp.md), not on its reference roll-out
+    under IDLE's own speed controller, which leads to another profile (-0.21, -0.88, ... m/s2 for cav0). A
+    regression pin of the profile this rule gives (found by searching the strategies for scenes where the
+    rule matters); the result is certified either way, the final joint roll-out being checked exactly."""
+    scene = Scene.from_json(Path(__file__).parent / "data" / "second_pass_scene.json")
+    result = assert_sound(make_shield("qp"), scene, {"cav0": 0, "cav1": 0})
+    assert result.certified and result.extra.get("fallback") is None and result.extra["passes"] == 2
+    assert result.actions == {"cav0": 1, "cav1": 1}
+    np.testing.assert_allclose(result.accelerations["cav0"][:4], [1.21, 0.30, -0.42, -0.97], rtol=0, atol=0.01)
+    np.testing.assert_allclose(result.accelerations["cav1"][:4], [5.12, 3.77, 2.63, 1.68], rtol=0, atol=0.01)
+    _recheck(scene, result)
