@@ -1284,3 +1284,20 @@ def test_a_result_names_its_shield_and_records_the_roads_obstacles(name):
     d = result.to_dict()
     assert result.shield == name and d["shield"] == name
     assert d["obstacles"] == [{"x": 250.0, "y": 0.0, "heading": 0.1, "length": 4.0, "width": 1.5}]
+
+
+def test_the_continuous_check_of_each_cav_runs_up_to_its_own_first_conflict():
+    """Two decisions of one 1-s frame. cav0 overlaps hv0 from sample 0; cav1 at 30 m/s passes through hv1
+    between samples 0 and 1 and runs into hv2 at sample 2. cav1's intervals before its own first conflicting
+    sample (2) are checked whatever cav0's first conflict is, so its witness is the interval through hv1."""
+    scene = _scene([_cav(300.0, 0.0, 10.0, ["a", "b", 0]), _hv("hv0", 303.0, 0.0, 10.0, ["a", "b", 0]),
+                    _cav(100.0, 0.0, 30.0, ["a", "b", 0], id="cav1", target_speed=30.0),
+                    _hv("hv1", 118.0, 0.0, 1.0, ["a", "b", 0]),
+                    _hv("hv2", 156.0, 0.0, 0.0, ["a", "b", 0], length=16.0)],  # 148-164 m: every action hits it
+                   {"cav0": 1, "cav1": 1})
+    result = make_shield("fcl", continuous=True, horizon=2, frames_per_decision=1, dt=1.0).correct(scene)
+    assert result.trajectories.crashed[2].tolist() == [False, False, True]  # cav1 hits hv2 at sample 2
+    assert result.actions["cav1"] == 4  # SLOWER, the shield's choice: it hits hv2 all the same
+    assert result.certificates["cav0"].first_conflict == (0, "hv0")
+    cert = result.certificates["cav1"]
+    assert cert.first_conflict == (0, "hv1") and cert.reason.startswith("between samples 0 and 1")
