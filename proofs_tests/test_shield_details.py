@@ -850,6 +850,13 @@ def test_one_shield_on_scenes_of_two_roads_predicts_each_on_its_own():
         np.testing.assert_array_equal(got.trajectories.states, want.trajectories.states)
         assert got.certificates == want.certificates
     assert make_shield("fcl").correct(scenes_[0]).extra["rollouts"] >= 1
+    from shieldpis.shields.batch import correct_batch  # the batched SEM keeps its own simulator cache
+
+    batched = make_shield("sem")
+    correct_batch(batched, [scenes_[0]], [{"cav0": 2}])
+    got = correct_batch(batched, [scenes_[1]], [{"cav0": 2}])[0]
+    want = make_shield("sem").correct(scenes_[1], {"cav0": 2})
+    np.testing.assert_array_equal(got.trajectories.states, want.trajectories.states)
 
 
 def test_one_shield_on_scenes_of_two_cav_speed_grids_predicts_each_on_its_own():
@@ -1012,7 +1019,7 @@ def test_intents_padded_to_ragged_candidate_lists_report_their_interval_and_mode
     of ``intents``; it reports the sample interval and intent model as the full-grid path does."""
     two = _scene([_cav(100.0, 0.0, 20.0, ["a", "b", 0]), _cav(140.0, 0.0, 20.0, ["a", "b", 0], id="cav1")], {})
     out = intents(two, {"cav0": [1], "cav1": [1, 3]}, model="once", dt=0.1)
-    assert out.candidates.tolist() == [[1, -1], [1, 3]]
+    assert out.candidates.tolist() == [[1, -1], [1, 3]] and out.candidates.dtype.kind == "i"
     assert out.dt == 0.1 and out.model == "once"
     np.testing.assert_array_equal(out.of("cav1", 3), intents(two, {"cav0": [3], "cav1": [3]}, model="once",
                                                                 dt=0.1).of("cav1", 3))
