@@ -222,6 +222,18 @@ def test_osqp_and_cvxpy_agree_on_the_instances_of_reference_env_decisions(monkey
 # ---------------------------------------------------------------------------------- soundness
 
 
+def _closing_on_a_slow_leader(*more, **actions):
+    """cav0 at 25 m/s proposing FASTER 17 m behind an HV at 12 m/s (the QP brakes it), with ``more`` vehicles
+    proposing ``actions``."""
+    return _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
+                   _hv("hv0", 222.0, 0.0, 12.0, ["a", "b", 0]), *more], {"cav0": 3, **actions})
+
+
+def _too_fast_for_the_merge_end():
+    """cav0 at 25 m/s 22 m before the merge-lane end's obstacle: no profile within the braking bound stops."""
+    return _scene([_cav(395.0, 4.0, 25.0, ["b", "c", 1])], {"cav0": 1})
+
+
 def _proposal(scene, codes):
     return {cid: codes[k] for k, cid in enumerate(scene.cav_ids)}
 
@@ -296,8 +308,7 @@ def test_interventions_on_reference_env_decisions_are_certified_profiles_or_repo
 
 
 def test_a_cav_closing_on_a_slow_leader_gets_the_closest_safe_profile():
-    scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
-                    _hv("hv0", 222.0, 0.0, 12.0, ["a", "b", 0])], {"cav0": 3})
+    scene = _closing_on_a_slow_leader()
     result = make_shield("qp").correct(scene)
     assert result.certified and result.actions == {"cav0": 3} and result.intervened == ["cav0"]
     acc = np.array(result.accelerations["cav0"])
@@ -311,8 +322,7 @@ def test_a_cav_closing_on_a_slow_leader_gets_the_closest_safe_profile():
 def test_a_certified_profile_proposed_again_is_kept_as_it_is():
     """A result with a profile, proposed again with it (``accelerations=``), comes back unchanged: the joint
     roll-out of actions and profiles is conflict-free, so no QP runs and nothing counts as an intervention."""
-    scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
-                    _hv("hv0", 222.0, 0.0, 12.0, ["a", "b", 0])], {"cav0": 3})
+    scene = _closing_on_a_slow_leader()
     shield = make_shield("qp")
     first = shield.correct(scene)
     assert first.certified and first.accelerations
@@ -401,7 +411,7 @@ def test_a_certified_correction_through_a_dropped_lane_change_is_a_fixed_point()
 def test_an_infeasible_qp_falls_back_to_the_sem_and_says_so():
     """At 25 m/s, 22 m before the obstacle at the merge-lane end, no profile within the braking bound stops in
     time: OSQP reports infeasible, the result is the SEM's, and every certificate names the fallback."""
-    scene = _scene([_cav(395.0, 4.0, 25.0, ["b", "c", 1])], {"cav0": 1})
+    scene = _too_fast_for_the_merge_end()
     result = make_shield("qp").correct(scene)
     sem = make_shield("sem").correct(scene)
     assert result.extra["fallback"] == "sem" and "infeasible" in result.extra["fallback_reason"]
@@ -417,7 +427,7 @@ def test_an_infeasible_qp_falls_back_to_the_sem_and_says_so():
 
 def test_the_sem_fallback_corrects_the_given_proposal():
     """The fallback is the SEM on the proposal passed to ``correct``, not on the scene's own actions."""
-    scene = _scene([_cav(395.0, 4.0, 25.0, ["b", "c", 1])], {"cav0": 1})
+    scene = _too_fast_for_the_merge_end()
     result = make_shield("qp").correct(scene, {"cav0": 3})
     assert result.extra["fallback"] == "sem" and result.proposed == {"cav0": 3}
     assert result.actions == make_shield("sem").correct(scene, {"cav0": 3}).actions
@@ -427,8 +437,7 @@ def test_the_sem_fallback_corrects_the_given_proposal():
 def test_timing_set_after_construction_is_what_the_shield_predicts_with(name):
     """The wrapper sets ``dt`` and ``frames_per_decision`` on a built shield: its next correction predicts
     with them (a cached simulator of the old timing is not reused)."""
-    scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
-                    _hv("hv0", 222.0, 0.0, 12.0, ["a", "b", 0])], {"cav0": 3})
+    scene = _closing_on_a_slow_leader()
     shield = make_shield(name)
     shield.correct(scene)
     shield.dt, shield.frames_per_decision = 0.1, 2
@@ -832,8 +841,7 @@ def test_a_row_no_profile_moves_is_judged_exactly():
 def test_the_qp_keeps_its_configured_hard_gap_to_the_leader():
     """hard_gap is the bumper gap the QP keeps to its leader at every sample: with 4 m instead of the default
     0.5 m the CAV closing on a slow leader brakes harder, and its roll-out never comes within 4 m."""
-    scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
-                    _hv("hv0", 222.0, 0.0, 12.0, ["a", "b", 0])], {"cav0": 3})
+    scene = _closing_on_a_slow_leader()
     default, wide = make_shield("qp").correct(scene), make_shield("qp", hard_gap=4.0).correct(scene)
     for result, gap in ((default, 0.5), (wide, 4.0)):
         assert result.certified and result.extra.get("fallback") is None and result.accelerations
@@ -867,8 +875,8 @@ def test_the_qp_shields_defaults_are_the_documented_ones():
 def test_sem_fallback_certificates_name_the_sems_own_fallback_after_sem():
     """After a fallback to the SEM every certificate's ``fallback`` is ``"sem"``, followed by the SEM's own
     fallback label where it had one (here its brake fallback)."""
-    infeasible = make_shield("qp").correct(_scene([_cav(395.0, 4.0, 25.0, ["b", "c", 1])], {"cav0": 1}))
-    sem = make_shield("sem").correct(_scene([_cav(395.0, 4.0, 25.0, ["b", "c", 1])], {"cav0": 1}))
+    scene = _too_fast_for_the_merge_end()
+    infeasible, sem = make_shield("qp").correct(scene), make_shield("sem").correct(scene)
     own = sem.certificates["cav0"].fallback
     assert infeasible.certificates["cav0"].fallback == ("sem" if own is None else f"sem, {own}")
     impact = _scene([_cav(0.0, 0.0, 0.0, ["a", "b", 0], target_speed=10.0, impact=[0.0, 0.0])], {"cav0": 0})
@@ -909,8 +917,7 @@ def test_a_faster_follower_close_behind_widens_the_follower_row_by_its_opening_s
 def test_the_qp_keeps_its_configured_acceleration_bounds():
     """The CAV closing on a slow leader brakes at up to 5.3 m/s2 under the default bounds; with a_min = -4 the
     profile stays within -4 m/s2 (or the QP is infeasible and the SEM decides)."""
-    scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
-                    _hv("hv0", 222.0, 0.0, 12.0, ["a", "b", 0])], {"cav0": 3})
+    scene = _closing_on_a_slow_leader()
     assert min(make_shield("qp").correct(scene).accelerations["cav0"]) < -5.0
     result = make_shield("qp", a_min=-4.0, a_max=3.0).correct(scene)
     if result.accelerations:
@@ -923,7 +930,7 @@ def test_the_qp_keeps_its_configured_acceleration_bounds():
 def test_the_qps_sem_fallback_predicts_with_the_qps_timing():
     """A QP shield built with dt = 0.1 s and 2 frames per decision that falls back to the SEM returns the SEM's
     decision at that timing (its internal SEM is built with it)."""
-    scene = _scene([_cav(395.0, 4.0, 25.0, ["b", "c", 1])], {"cav0": 1})  # infeasible: falls back
+    scene = _too_fast_for_the_merge_end()  # infeasible: falls back
     timing = {"dt": 0.1, "frames_per_decision": 2}
     result = make_shield("qp", **timing).correct(scene)
     assert result.extra["fallback"] == "sem"
@@ -935,9 +942,8 @@ def test_the_qps_sem_fallback_predicts_with_the_qps_timing():
 def test_a_conflict_free_cav_first_in_the_order_does_not_stop_the_qp_of_the_cavs_after_it():
     """cav1 on the merge lane comes first in the priority order and is in no conflict; cav0 after it closes on
     a slow leader and gets its QP profile in the same pass (no fallback)."""
-    scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
-                    _hv("hv0", 222.0, 0.0, 12.0, ["a", "b", 0]),
-                    _cav(380.0, 4.0, 10.0, ["b", "c", 1], id="cav1", target_speed=10.0)], {"cav0": 3, "cav1": 4})
+    scene = _closing_on_a_slow_leader(_cav(380.0, 4.0, 10.0, ["b", "c", 1], id="cav1", target_speed=10.0),
+                                      cav1=4)
     result = make_shield("qp").correct(scene)
     assert result.extra["priority_order"] == ["cav1", "cav0"]
     assert result.certified and result.extra.get("fallback") is None

@@ -599,13 +599,24 @@ def _two_lane_scene():
                    _hv("hv2", 331.0, 0.0, 24.0, ["b", "c", 0])], {})
 
 
+def _batched_margins(scene, cands, states, targets):
+    """``batch._margins`` of the scene's vehicle 0 (a CAV) for candidate roll-outs ``states``, ``targets``."""
+    from shieldpis.models.neighbours import Objects
+    from shieldpis.models.state import TrafficState, obstacle_lanes
+    from shieldpis.shields.batch import _margins
+
+    state = TrafficState.from_scene(scene)
+    objects = Objects.gather(scene.road, state, obstacle_lanes(scene.road))
+    ego = np.zeros(len(cands), dtype=np.int64)
+    return _margins(scene.road, objects, state, ego, ego, cands, states, targets)
+
+
 def test_the_batched_margins_and_priorities_are_the_sems():
     """``batch._margins`` and ``batch._priorities`` against ``sem.safety_margins`` and
     ``SEMShield.priorities`` on a lane change with followers on both lanes (their distance counts, never a
     signed gap), value for value."""
-    from shieldpis.models.neighbours import Objects
-    from shieldpis.models.state import TrafficState, obstacle_lanes
-    from shieldpis.shields.batch import _margins, _priorities
+    from shieldpis.models.state import TrafficState
+    from shieldpis.shields.batch import _priorities
     from shieldpis.shields.sem import safety_margins
 
     scene = _two_lane_scene()
@@ -614,9 +625,7 @@ def test_the_batched_margins_and_priorities_are_the_sems():
     states, targets = np.stack([t.states for t in trajs]), np.stack([t.target_lane for t in trajs])
     want = safety_margins(scene, 0, cands, states, targets)
     state = TrafficState.from_scene(scene)
-    objects = Objects.gather(scene.road, state, obstacle_lanes(scene.road))
-    got = _margins(scene.road, objects, state, np.zeros(4, dtype=np.int64), np.zeros(4, dtype=np.int64), cands,
-                   states, targets)
+    got = _batched_margins(scene, cands, states, targets)
     np.testing.assert_array_equal(got, want)
     assert got[0] == pytest.approx(9.0)  # LANE_LEFT: hv2, the follower on the main lane, 9 m behind at sample 0
     valid = np.ones((1, 1), dtype=bool)
@@ -1115,17 +1124,23 @@ def test_batched_results_share_the_batchs_time_among_its_scenes():
 def test_a_lane_changes_margin_counts_the_follower_on_the_lane_it_leaves():
     """A CAV on the merge lane changes left with an HV 7 m behind it on the merge lane, closing at 5 m/s and
     nothing on the target lane: the paper's lane-change margin is the smallest gap to that follower over the
-    roll-out (the obstacle ahead on the merge lane is farther)."""
+    roll-out (the obstacle ahead on the merge lane is farther), in the SEM and in the batched SEM
+    (``batch._margins``); keeping the lane is not bound by the follower."""
     from shieldpis.shields.sem import safety_margins
 
     scene = _scene([_cav(350.0, 4.0, 20.0, ["b", "c", 1], target_speed=20.0),
                     _hv("hv0", 343.0, 4.0, 25.0, ["b", "c", 1])], {"cav0": 0})
-    traj = joint_rollout(scene, {"cav0": 0})
+    cands = np.array([0, 1])
+    trajs = [joint_rollout(scene, {"cav0": int(a)}) for a in cands]
+    traj = trajs[0]
     assert traj.target_lane[0, -1] != traj.lane[0, 0]  # a lane change
-    margin = safety_margins(scene, 0, np.array([0]), traj.states[None], traj.target_lane[None])
+    states, targets = np.stack([t.states for t in trajs]), np.stack([t.target_lane for t in trajs])
+    margins = safety_margins(scene, 0, cands, states, targets)
     follower_gap = np.abs(traj.states[1, :, 0] - traj.states[0, :, 0]).min()
     assert 3.0 < follower_gap < 5.0
-    np.testing.assert_allclose(margin, [follower_gap], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(margins[:1], [follower_gap], rtol=0, atol=1e-9)
+    assert margins[0] < 5.0 < margins[1]
+    np.testing.assert_array_equal(_batched_margins(scene, cands, states, targets), margins)
 
 
 def test_continuous_conflicts_uses_the_exact_kernel_it_is_given():
@@ -1183,28 +1198,6 @@ def test_result_lanes_are_the_prediction_models_integer_lane_indices(name):
         np.testing.assert_array_equal(result.trajectories.lane, own.lane)
 
 
-def test_the_batched_margins_count_the_follower_on_the_lane_a_cav_leaves():
-    """The batched SEM's margins (``batch._margins``) equal ``sem.safety_margins`` on the lane change whose
-    binding gap is the follower on the lane the CAV leaves."""
-    from shieldpis.models.neighbours import Objects
-    from shieldpis.models.state import TrafficState, obstacle_lanes
-    from shieldpis.shields.batch import _margins
-    from shieldpis.shields.sem import safety_margins
-
-    scene = _scene([_cav(350.0, 4.0, 20.0, ["b", "c", 1], target_speed=20.0),
-                    _hv("hv0", 343.0, 4.0, 25.0, ["b", "c", 1])], {"cav0": 0})
-    cands = np.array([0, 1])
-    trajs = [joint_rollout(scene, {"cav0": int(a)}) for a in cands]
-    states = np.stack([t.states for t in trajs])
-    targets = np.stack([t.target_lane for t in trajs])
-    want = safety_margins(scene, 0, cands, states, targets)
-    state = TrafficState.from_scenes([scene])
-    objects = Objects.gather(scene.road, state, obstacle_lanes(scene.road))
-    got = _margins(scene.road, objects, state, np.zeros(2, np.int64), np.zeros(2, np.int64), cands, states, targets)
-    np.testing.assert_array_equal(got, want)
-    assert want[0] < 5.0 < want[1]  # the lane change is bound by the follower, keeping the lane is not
-
-
 def test_the_fcl_shields_geometry_time_is_a_part_of_its_decision_time():
     scene = Scene.from_json(DATA / "repair_scene.json")
     for continuous in (False, True):
@@ -1248,9 +1241,6 @@ def test_a_lane_change_margin_counts_the_leader_on_the_lane_the_intent_ends_on()
     lane moves on from a-b-0 to b-c-0 during the roll-out; the HV ahead on b-c-0 bounds the margin (on a-b-0
     nothing does), in the SEM and in the batched SEM. (The paper road cannot show this: its only such case,
     crossing x = 420 from the merge lane, is bound by the merge-end obstacle.)"""
-    from shieldpis.models.neighbours import Objects
-    from shieldpis.models.state import TrafficState, obstacle_lanes
-    from shieldpis.shields.batch import _margins
     from shieldpis.shields.sem import safety_margins
 
     lanes = [{"from": f, "to": t, "id": k, "start": [x0, 4.0 * k], "end": [x1, 4.0 * k]}
@@ -1268,11 +1258,8 @@ def test_a_lane_change_margin_counts_the_leader_on_the_lane_the_intent_ends_on()
     states, targets = traj.states[None], traj.target_lane[None]
     np.testing.assert_allclose(safety_margins(scene, 0, np.array([0]), states, targets), [leader_gap], rtol=0,
                                atol=1e-9)
-    state = TrafficState.from_scenes([scene])
-    objects = Objects.gather(scene.road, state, obstacle_lanes(scene.road))
-    got = _margins(scene.road, objects, state, np.zeros(1, np.int64), np.zeros(1, np.int64), np.array([0]),
-                   states, targets)
-    np.testing.assert_allclose(got, [leader_gap], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(_batched_margins(scene, np.array([0]), states, targets), [leader_gap], rtol=0,
+                               atol=1e-9)
     assert leader_gap < 30.0
 
 

@@ -5,8 +5,8 @@
 Score = killed / all mutants that were tested. Killed: a test failed, timed out, or the test process crashed
 (mutmut's "segfault": a mutant that hands python-fcl no object dies in C; ``make test`` fails on it exactly as
 on a failed assertion, so the suite detects it); the crashes are also counted in their own column. A mutant
-no selected test runs ("no tests") counts as a survivor: it is a line the suite does not reach. ``--diffs`` prints every
-survivor's diff (``mutmut show``).
+no selected test runs ("no tests") counts as a survivor: it is a line the suite does not reach. ``--diffs``
+prints every survivor's diff (``mutmut show``).
 """
 
 from __future__ import annotations
@@ -46,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
         match = re.match(r"^(.*?)\.x[_\u01c1]", name)  # module.x_function__mutmut_N, module.xǁClassǁmethod...
         by_module[match.group(1) if match else name.rsplit(".", 1)[0]][status] += 1
     survivors = [(n, s) for n, s in rows if s not in KILLED | NOT_TESTED]
-    print(f"{'module':<32} {'mutants':>8} {'killed':>7} {'crashed':>8} {'survived':>9} {'no tests':>9} {'score':>7}")
+    print(f"{'module':<32} {'mutants':>8} {'killed':>7} {'crashed':>8} {'survived':>9} {'no tests':>9} "
+          f"{'score':>7}")
     total = collections.Counter()
     for module in sorted(by_module):
         c = by_module[module]
@@ -59,8 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     killed = sum(total[s] for s in KILLED)
     p = killed / max(tested, 1)
     band = f" +- {200 * (p * (1 - p) / max(tested, 1)) ** 0.5:.1f} (95%, a sample)" if only is not None else ""
-    print(f"{'all':<32} {tested:>8} {killed:>7} {total['segfault']:>8} {total['survived']:>9} {total['no tests']:>9} "
-          f"{100 * p:>6.1f}%{band}")
+    print(f"{'all':<32} {tested:>8} {killed:>7} {total['segfault']:>8} {total['survived']:>9} "
+          f"{total['no tests']:>9} {100 * p:>6.1f}%{band}")
     other = {s: n for s, n in total.items() if s not in KILLED | NOT_TESTED | {"survived", "no tests"}}
     if other:
         print("other outcomes:", other)
