@@ -59,13 +59,12 @@ class FCLResult(ShieldResult):
 @dataclass
 class _Check:
     """The geometry of one roll-out: CAV boxes ``(C, T + 1, 5)``, the other boxes ``(V + O, T + 1, 5)``
-    (``self_index[c]`` is CAV c's own row), SAT separation, a lower bound on the distance and per-sample
+    (CAV c's own row is +inf in ``sep`` and ``lower``), SAT separation, a lower bound on the distance and per-sample
     conflicts ``(C, V + O, T + 1)``, between-sample conflicts ``(C, V + O, T)`` (None when not checked),
     crashed ``(C, T + 1)``."""
 
     cav_boxes: np.ndarray
     others: np.ndarray
-    self_index: np.ndarray
     sep: np.ndarray
     lower: np.ndarray
     sample_conflict: np.ndarray
@@ -151,7 +150,7 @@ class FCLShield(SEMShield):
                 proved, _ = gfcl.interval_clearance(cav_boxes[en, cn, kn], cav_boxes[en, cn, kn + 1],
                                                     others[en, on, kn], others[en, on, kn + 1], thr)
                 intervals[en, cn, on, kn] = ~proved
-        return [_Check(cav_boxes[k], others[k], cav, sep[k], lower[k], conflict[k],
+        return [_Check(cav_boxes[k], others[k], sep[k], lower[k], conflict[k],
                        None if intervals is None else intervals[k], crashed[k][cav]) for k in range(e)]
 
     # ------------------------------------------------------------------ hooks of the SEM's procedure
