@@ -149,6 +149,31 @@ def test_single_frames_equal_one_run():
         np.testing.assert_array_equal(getattr(st_, name), getattr(end, name))
 
 
+@pytest.mark.parametrize("kernel", ["c", "numpy"])
+@pytest.mark.parametrize("keep_at", [1, FRAMES, HORIZON * FRAMES])
+def test_the_state_kept_mid_run_is_the_state_of_a_run_that_stops_there(kernel, keep_at):
+    """``run(..., keep_at=k)`` (the SEM's roll-out that is also the env step) keeps exactly the state a run of
+    k frames ends in, for every field, and still runs and records all the frames."""
+    from shieldpis.bench import _decision_scenes
+
+    scenes = [pair[1] for pair in _decision_scenes(3, 7)]
+    sim = Simulator(scenes[0].road, scenes[0].cav_target_speeds, kernel=kernel)
+    state = TrafficState.from_scenes(scenes)
+    schedule = np.full((len(scenes), HORIZON, state.shape[1]), -1)
+    schedule[:, :, :2] = np.random.default_rng(keep_at).integers(0, 5, (len(scenes), HORIZON, 2))
+    end, recorded, kept = sim.run(state, HORIZON * FRAMES, FRAMES, schedule, record=True, keep_at=keep_at)
+    stop, _ = sim.run(state, keep_at, FRAMES, schedule)
+    whole, recorded_whole = sim.run(state, HORIZON * FRAMES, FRAMES, schedule, record=True)
+    for name in state.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(kept, name), getattr(stop, name))
+        np.testing.assert_array_equal(getattr(end, name), getattr(whole, name))
+    for a, b in zip(recorded, recorded_whole):
+        np.testing.assert_array_equal(a, b)
+    assert np.array_equal(kept.x, end.x) == (keep_at == HORIZON * FRAMES)
+    with pytest.raises(ValueError, match="keep_at"):
+        sim.run(state, 3, keep_at=4)
+
+
 def test_kernel_leaves_its_input_intact():
     from shieldpis.bench import _decision_scenes
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from shieldpis.models.state import STYLE_THETA
 
-ABI_VERSION = 3
+ABI_VERSION = 4
 KERNELS = ("auto", "c", "numpy")
 
 _F64, _I64, _U8 = np.float64, np.int64, np.uint8
@@ -106,6 +106,11 @@ def _numpy_math() -> list:
         args = tuple(np.ascontiguousarray(a) for a in args)
         if not np.array_equal(_call_loop(loop, data, *args), ufunc(*args), equal_nan=True):
             raise RuntimeError(f"numpy.{ufunc.__name__}: its float64 loop does not reproduce it")
+        if ufunc is not np.power:  # the kernel copies zeros instead of passing them to these loops
+            zeros = np.array([0.0, -0.0])
+            if (_call_loop(loop, data, zeros).tobytes() != zeros.tobytes()
+                    or ufunc(zeros).tobytes() != zeros.tobytes()):
+                raise RuntimeError(f"numpy.{ufunc.__name__}: does not map +-0 to itself")
         out += [loop, data]
     import math  # the kernel's sin and cos are the C library's: numpy's must be the same functions here
 
@@ -136,7 +141,7 @@ def _load():
             lib.shieldpis_set_math(*([None] * 8))
         lib.shieldpis_run.restype = ctypes.c_int64
         lib.shieldpis_run.argtypes = [ctypes.POINTER(_Road), ctypes.POINTER(_State)] + [ctypes.c_int64] * 4 + [
-            _P, ctypes.c_int64, _P, _P, _P, _P, _P, _P]
+            _P, ctypes.c_int64, _P, _P, _P, _P, _P, _P, ctypes.c_int64, _P]
         _LIB = lib
     except (ImportError, OSError, AttributeError) as exc:
         _LOAD_ERROR = str(exc) or type(exc).__name__
@@ -197,16 +202,18 @@ class RoadTables:
 
 
 def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, schedule: np.ndarray | None = None,
-        accelerations: np.ndarray | None = None, record: bool = False):
+        accelerations: np.ndarray | None = None, record: bool = False, keep_at: int | None = None):
     """``n_frames`` frames of ``state`` (a TrafficState, left intact). ``schedule (E, H, V)``: meta-action codes
     per decision (-1: none), decisions at frames ``k % frames_per_decision == 0``; ``accelerations (E,
     n_frames, V)``: CAV overrides (NaN: none).
 
     Returns ``(fields, recorded)``: the new state's fields as a dict, and with ``record`` the tuple (states
     ``(E, V, n_frames + 1, 4)``, crashed, lane, target_lane, target_speed ``(E, V, n_frames + 1)``), else
-    None."""
+    None. With ``keep_at`` (1 .. n_frames), a third item: the fields of the state after that frame."""
     lib = _load()
     e, v = state.shape
+    if keep_at is not None and not 1 <= keep_at <= n_frames:
+        raise ValueError(f"keep_at: must lie in 1 .. n_frames = {n_frames}, got {keep_at}")
     # the fields, copied into one block per dtype (one pointer each, the fields at fixed offsets)
     blocks = {dtype: np.empty((len(names), e, v), dtype=dtype) for dtype, names in _BY_DTYPE.items()}
     for dtype, names in _BY_DTYPE.items():
@@ -218,6 +225,15 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
         base, stride = _ptr(block), block.strides[0]
         pointers += [base + k * stride for k in range(block.shape[0])]
     st = _State(*[pointers[k] for k in _STRUCT_ORDER])
+    kept_blocks, kept_ref = None, None
+    if keep_at is not None:
+        kept_blocks = {dtype: block.copy() for dtype, block in blocks.items()}
+        kept_pointers = []
+        for block in kept_blocks.values():
+            base, stride = _ptr(block), block.strides[0]
+            kept_pointers += [base + k * stride for k in range(block.shape[0])]
+        kept_st = _State(*[kept_pointers[k] for k in _STRUCT_ORDER])
+        kept_ref = ctypes.byref(kept_st)
     sched_ptr, horizon = None, 0
     if schedule is not None:
         schedule = np.ascontiguousarray(schedule, dtype=_I64)
@@ -238,18 +254,26 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
                     np.empty((e, v, t), dtype=_I64), np.empty((e, v, t)))
         rec = tuple(_ptr(a) for a in recorded)
     code = lib.shieldpis_run(ctypes.byref(tables.struct), ctypes.byref(st), e, v, n_frames, frames_per_decision,
-                             sched_ptr, horizon, acc_ptr, *rec)
+                             sched_ptr, horizon, acc_ptr, *rec, 0 if keep_at is None else keep_at, kept_ref)
     if code == -2:
         raise ValueError("state.lane: lane indices must lie in 0 .. n_lanes - 1")
     if code != 0:
         raise MemoryError("shieldpis kernel: out of memory")
+    if recorded is not None:
+        recorded = (recorded[0], recorded[1].view(bool), *recorded[2:])
+    if kept_blocks is not None:
+        return _fields(state, blocks), recorded, _fields(state, kept_blocks)
+    return _fields(state, blocks), recorded
+
+
+def _fields(state, blocks: dict) -> dict:
+    """The state fields of the kernel's blocks: the written ones from the blocks, the others the very arrays
+    of ``state`` (caches keyed on them stay valid)."""
     out = {}
     for dtype, names in _BY_DTYPE.items():
         for k, name in enumerate(names):
-            if name not in WRITTEN:  # the very arrays it was given: caches keyed on them stay valid
+            if name not in WRITTEN:
                 out[name] = getattr(state, name)
             else:
                 out[name] = blocks[dtype][k].view(bool) if dtype is _U8 else blocks[dtype][k]
-    if recorded is not None:
-        recorded = (recorded[0], recorded[1].view(bool), *recorded[2:])
-    return out, recorded
+    return out

@@ -18,7 +18,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI_VERSION 3
+#define ABI_VERSION 4
 #define NONE (-1)
 
 /* highway-env 1.12.1 constants (names as in shieldpis.models) */
@@ -83,18 +83,36 @@ static inline double np_pow(double x, double y) {
     return out;
 }
 
-/* out[i] = f(in[i]) for n elements, in one call of numpy's loop (elementwise: the same values as n calls) */
+/* out[i] = f(in[i]) for n elements, in calls of numpy's loop (elementwise: the same values as n calls). f is an
+   odd function with f(+-0) = +-0 (arctan, arcsin, tan: C99 Annex F, and numpy's loops, checked when they are
+   installed), so zeros, the common case of a vehicle driving straight, are copied and the others passed on. */
 static inline void unary_n(loop_fn f, void *data, double (*fallback)(double), const double *in, double *out,
                            intptr_t n) {
-    if (n <= 0) return;
-    if (!f) {
-        for (intptr_t i = 0; i < n; i++) out[i] = fallback(in[i]);
-        return;
-    }
-    char *args[2] = {(char *)in, (char *)out};
     const intptr_t steps[2] = {sizeof(double), sizeof(double)};
-    f(args, &n, steps, data);
+    double zin[64], zout[64];
+    intptr_t zidx[64];
+    for (intptr_t i = 0; i < n;) {
+        intptr_t m = 0, j = i;
+        for (; j < n && m < 64; j++) {
+            if (in[j] == 0) out[j] = in[j];
+            else zin[m] = in[j], zidx[m++] = j;
+        }
+        if (m && !f) {
+            for (intptr_t k = 0; k < m; k++) out[zidx[k]] = fallback(zin[k]);
+        } else if (m == j - i) { /* no zeros: in place, no copy */
+            char *args[2] = {(char *)(in + i), (char *)(out + i)};
+            f(args, &m, steps, data);
+        } else if (m) {
+            char *args[2] = {(char *)zin, (char *)zout};
+            f(args, &m, steps, data);
+            for (intptr_t k = 0; k < m; k++) out[zidx[k]] = zout[k];
+        }
+        i = j;
+    }
 }
+/* sin and cos with their exact values at +-0 (sin(+-0) = +-0, cos(+-0) = 1: C99 Annex F) without the call */
+static inline double sin0(double x) { return x == 0 ? x : sin(x); }
+static inline double cos0(double x) { return x == 0 ? 1.0 : cos(x); }
 static inline void pow_n(const double *x, const double *y, double *out, intptr_t n) {
     if (n <= 0) return;
     if (!LOOP_POW) {
@@ -121,6 +139,9 @@ void shieldpis_set_math(void *atan_loop, void *atan_data, void *asin_loop, void 
 static inline double np_min(double a, double b) { return (isnan(a) || a < b) ? a : b; }
 static inline double np_max(double a, double b) { return (isnan(a) || a > b) ? a : b; }
 static inline double np_clip(double x, double lo, double hi) { return np_min(np_max(x, lo), hi); }
+/* np_max(a, 0.0) but for the sign of a zero result (-0.0 for a = -0.0, where numpy gives +0.0): one maxsd, no
+   branch. Used only as a term added to a sum that starts at a fabs (>= +0), where the two give the same sum. */
+static inline double pos_part(double a) { return 0.0 > a ? 0.0 : a; }
 
 static inline double not_zero(double x) {
     if (fabs(x) > NOT_ZERO_EPS) return x;
@@ -176,7 +197,7 @@ static int64_t next_lane(const RoadT *R, int64_t l, double x, double y) {
         if (c < 0) continue;
         double cs, cr;
         lane_sr(R, c, px, py, &cs, &cr);
-        double d = fabs(cr) + np_max(cs - R->length[c], 0.0) + np_max(-cs, 0.0);
+        double d = fabs(cr) + pos_part(cs - R->length[c]) + pos_part(-cs);
         if (best < 0) {
             best = c;
             best_d = d;
@@ -214,8 +235,8 @@ typedef struct {
 #define S(w, n, l) ((w)->s[(n) * (w)->L + (l)])
 static inline void trig(Work *w, int64_t n) {
     if (!w->trig_done[n]) {
-        w->cos_h[n] = cos(w->heading[n]);
-        w->sin_h[n] = sin(w->heading[n]);
+        w->cos_h[n] = cos0(w->heading[n]);
+        w->sin_h[n] = sin0(w->heading[n]);
         w->trig_done[n] = 1;
     }
 }
@@ -734,14 +755,15 @@ static void frame(const RoadT *R, Work *w, StateT *st, int64_t row, const int64_
     for (int64_t i = 0; i < V; i++) {
         if (!is_cav[i] && active[i]) timer[i] = timer[i] + dt;
         double acc = w->acc[i], v = speed[i], beta = val[i];
-        double nx = x[i] + v * cos(heading[i] + beta) * dt;
-        double ny = y[i] + v * sin(heading[i] + beta) * dt;
+        double course = heading[i] + beta;
+        double nx = x[i] + v * cos0(course) * dt;
+        double ny = y[i] + v * sin0(course) * dt;
         if (!isnan(ix[i])) {
             nx = nx + ix[i];
             ny = ny + iy[i];
             if (active[i]) crashed[i] = 1;
         }
-        heading[i] = heading[i] + v * sin(beta) / (length[i] / 2) * dt;
+        heading[i] = heading[i] + v * sin0(beta) / (length[i] / 2) * dt;
         speed[i] = v + acc * dt;
         x[i] = nx;
         y[i] = ny;
@@ -766,7 +788,7 @@ static void frame(const RoadT *R, Work *w, StateT *st, int64_t row, const int64_
             /* the heading error, once per group of straight lanes of equal heading (the same value) */
             double he = g == l ? fabs(wrap_to_pi(heading[i] - R->heading[l])) : w->heading_error[i * L + g];
             w->heading_error[i * L + l] = he;
-            double d = fabs(R_AT(w, i, l)) + np_max(s - R->length[l], 0.0) + np_max(-s, 0.0) + he;
+            double d = fabs(R_AT(w, i, l)) + pos_part(s - R->length[l]) + pos_part(-s) + he;
             w->dist[i * L + l] = d;
             if (d < best_straight[i]) best_straight[i] = d;
         }
@@ -776,7 +798,7 @@ static void frame(const RoadT *R, Work *w, StateT *st, int64_t row, const int64_
         int64_t m = 0;
         for (int64_t i = 0; i < V; i++) {
             double s = S(w, i, l);
-            double bound = abs_r_bound(R, w, i, l) + np_max(s - R->length[l], 0.0) + np_max(-s, 0.0);
+            double bound = abs_r_bound(R, w, i, l) + pos_part(s - R->length[l]) + pos_part(-s);
             if (!active[i] || bound > best_straight[i]) {
                 w->dist[i * L + l] = INFINITY; /* above a straight lane's distance (or no vehicle): not the minimum */
                 continue;
@@ -789,7 +811,7 @@ static void frame(const RoadT *R, Work *w, StateT *st, int64_t row, const int64_
         for (int64_t k = 0; k < m; k++) {
             int64_t i = w->idx[k];
             double s = S(w, i, l);
-            w->dist[i * L + l] = fabs(RR(R, w, i, l)) + np_max(s - R->length[l], 0.0) + np_max(-s, 0.0) +
+            w->dist[i * L + l] = fabs(RR(R, w, i, l)) + pos_part(s - R->length[l]) + pos_part(-s) +
                                  fabs(wrap_to_pi(heading[i] - (R->heading[l] + val[k])));
         }
     }
@@ -819,12 +841,14 @@ int64_t shieldpis_abi(void) { return ABI_VERSION; }
  * schedule (E, H, V): meta-action codes of the decisions (frames k with k % frames_per_decision == 0 take row
  * k / frames_per_decision; -1 = no action), or NULL. accelerations (E, n_frames, V): CAV overrides (NaN: none),
  * or NULL. rec_* (E, V, n_frames + 1 [, 4]): the states (x, y, heading, speed), crashed, lane, target lane and
- * target speed of every sample, sample 0 the input; all NULL for no record.
+ * target speed of every sample, sample 0 the input; all NULL for no record. kept: NULL, or a state whose written
+ * fields receive each scene's state after frame keep_frame (1 .. n_frames) of this run.
  * Returns 0; -1 when out of memory; -2 when a lane or target lane index is not a lane of the road.
  */
 int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t n_frames, int64_t frames_per_decision,
                       const int64_t *schedule, int64_t H, const double *accelerations, double *rec_states,
-                      uint8_t *rec_crashed, int64_t *rec_lane, int64_t *rec_target, double *rec_target_speed) {
+                      uint8_t *rec_crashed, int64_t *rec_lane, int64_t *rec_target, double *rec_target_speed,
+                      int64_t keep_frame, StateT *kept) {
     int64_t O = R->n_obstacles, N = V + O, L = R->n_lanes, T = n_frames + 1;
     for (int64_t k = 0; k < E * V; k++)
         if (st->lane[k] < 0 || st->lane[k] >= L || st->target_lane[k] < 0 || st->target_lane[k] >= L) return -2;
@@ -949,6 +973,21 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
             const double *override = accelerations ? accelerations + (e * n_frames + k) * V : NULL;
             frame(R, &w, st, row, actions, override, k == 0);
             RECORD(k + 1)
+            if (kept && k + 1 == keep_frame) {
+                for (int64_t i = row; i < row + V; i++) {
+                    kept->x[i] = st->x[i];
+                    kept->y[i] = st->y[i];
+                    kept->heading[i] = st->heading[i];
+                    kept->speed[i] = st->speed[i];
+                    kept->lane[i] = st->lane[i];
+                    kept->target_lane[i] = st->target_lane[i];
+                    kept->target_speed[i] = st->target_speed[i];
+                    kept->crashed[i] = st->crashed[i];
+                    kept->timer[i] = st->timer[i];
+                    kept->impact_x[i] = st->impact_x[i];
+                    kept->impact_y[i] = st->impact_y[i];
+                }
+            }
         }
 #undef RECORD
     }

@@ -64,20 +64,28 @@ class Simulator:
         return cached[1]
 
     def run(self, state: TrafficState, n_frames: int, frames_per_decision: int = 1,
-            schedule: np.ndarray | None = None, accelerations: np.ndarray | None = None, record: bool = False):
+            schedule: np.ndarray | None = None, accelerations: np.ndarray | None = None, record: bool = False,
+            keep_at: int | None = None):
         """``n_frames`` frames in one go: decisions ``schedule (E, H, V)`` (-1: none) at the frames ``k`` with
         ``k % frames_per_decision == 0`` (row ``k // frames_per_decision``), CAV overrides ``accelerations (E,
         n_frames, V)`` (NaN: none).
 
         Returns ``(state, recorded)``; with ``record``, recorded is (states ``(E, V, n_frames + 1, 4)`` x, y,
         heading, speed; crashed, lane, target_lane, target_speed ``(E, V, n_frames + 1)``), sample 0 the input;
-        else None."""
+        else None. With ``keep_at`` (1 .. n_frames), ``(state, recorded, kept)``: kept the state after frame
+        ``keep_at`` (what a run of ``keep_at`` frames gives, so that a roll-out need not stop there)."""
+        if keep_at is not None and not 1 <= keep_at <= n_frames:
+            raise ValueError(f"keep_at: must lie in 1 .. n_frames = {n_frames}, got {keep_at}")
         if self.kernel == "c":
-            fields, recorded = _ckernel.run(self._tables, state, n_frames, frames_per_decision, schedule,
-                                            accelerations, record)
-            st = object.__new__(type(state))
-            st.__dict__.update(fields)
-            return st, recorded
+            out = _ckernel.run(self._tables, state, n_frames, frames_per_decision, schedule, accelerations, record,
+                               keep_at)
+            states = []
+            for fields in (out[0],) + out[2:]:
+                st = object.__new__(type(state))
+                st.__dict__.update(fields)
+                states.append(st)
+            return (states[0], out[1], *states[1:])
+        kept = None
         e, v = state.shape
         recorded = None
         if record:
@@ -93,13 +101,15 @@ class Simulator:
                     decision = schedule[:, row // frames_per_decision]
                 override = accelerations[:, row] if accelerations is not None else None
                 state = self.frame(state, decision, override)
+                if k == keep_at:
+                    kept = state
             if record:
                 states, crashed, lanes, targets, speeds = recorded
                 states[:, :, k, 0], states[:, :, k, 1], states[:, :, k, 2], states[:, :, k, 3] = (
                     state.x, state.y, state.heading, state.speed)
                 crashed[:, :, k], lanes[:, :, k], targets[:, :, k] = state.crashed, state.lane, state.target_lane
                 speeds[:, :, k] = state.target_speed
-        return state, recorded
+        return (state, recorded) if keep_at is None else (state, recorded, kept)
 
     def frame(self, state: TrafficState, cav_actions: np.ndarray | None = None,
               acceleration_override: np.ndarray | None = None, behaviour: Behaviour | None = None) -> TrafficState:

@@ -49,7 +49,7 @@ class BatchDecision:
     states: np.ndarray | None = None  # (E, V, T + 1, 4)
     crashed: np.ndarray | None = None  # (E, V, T + 1)
     targets: np.ndarray | None = None  # (E, V, T + 1)
-    separation: np.ndarray | None = None  # (E, C, V + O, T + 1); from correct_state +inf where far beyond
+    separation: np.ndarray | None = None  # (E, C, V + O, T + 1); None from correct_state
     order: list[list[int]] | None = None
     fallbacks: list[dict[int, str]] | None = None
     repaired: list[list[int]] | None = None
@@ -196,9 +196,8 @@ def _rollout(sim: Simulator, state: TrafficState, schedule: np.ndarray, frames: 
     if not keep_next:
         _, (states, crashed, _, targets, _) = sim.run(state, horizon * frames, frames, schedule, record=True)
         return states, crashed, targets, None
-    kept, first = sim.run(state, frames, frames, schedule[:, :1], record=True)
-    _, rest = sim.run(kept, (horizon - 1) * frames, frames, schedule[:, 1:], record=True)
-    states, crashed, targets = (np.concatenate([first[i], rest[i][:, :, 1:]], axis=2) for i in (0, 1, 3))
+    _, (states, crashed, _, targets, _), kept = sim.run(state, horizon * frames, frames, schedule, record=True,
+                                                        keep_at=frames)
     return states, crashed, targets, kept
 
 
@@ -208,61 +207,89 @@ PRUNE_MARGIN = 1e-6  # [m] slack of the far-pair bound over the SAT kernel's rou
 def _separation(road: Road, state: TrafficState, rows: np.ndarray, cav_cols: np.ndarray, valid: np.ndarray,
                 states: np.ndarray, threshold: float | None = None) -> np.ndarray:
     """``pairwise_separation`` of roll-outs ``states (K, V, T + 1, 4)`` of the scenes ``rows (K,)``:
-    ``(K, C, V + O, T + 1)``, +inf against itself, padded vehicles and padded CAV slots.
+    ``(K, C, V + O, T + 1)``, +inf against itself, padded vehicles and padded CAV slots. With ``threshold``,
+    only the pairs that may be within it are computed (:func:`_near_separations`), the others are +inf."""
+    k, v, t1, _ = states.shape
+    obst = road.obstacle_boxes
+    o = len(obst)
+    cols = cav_cols[rows]  # (K, C)
+    if threshold is not None:
+        kk, cc, jj, tt, values = _near_separations(road, state, rows, cav_cols, valid, states, threshold)
+        sep = np.full((k, cols.shape[1], v + o, t1), np.inf)
+        sep[kk, cc, jj, tt] = values
+        return sep
+    ks = np.arange(k)[:, None]
+    length, width = state.length[rows], state.width[rows]  # (K, V)
+    boxes = np.stack([states[..., 0], states[..., 1], states[..., 2],
+                      np.broadcast_to(length[:, :, None], (k, v, t1)),
+                      np.broadcast_to(width[:, :, None], (k, v, t1))], axis=-1)  # (K, V, T + 1, 5)
+    others = np.concatenate([boxes, np.broadcast_to(obst[None, :, None, :], (k, o, t1, 5))], axis=1)
+    sep = separation(boxes[ks, cols][:, :, None], others[:, None])  # (K, C, V + O, T + 1)
+    present = np.concatenate([state.active[rows], np.ones((k, len(obst)), dtype=bool)], axis=1)  # (K, V + O)
+    sep = np.where(present[:, None, :, None], sep, np.inf)
+    sep[np.arange(k)[:, None], np.arange(cols.shape[1])[None, :], cols] = np.inf
+    sep[~valid[rows]] = np.inf
+    return sep
 
-    With ``threshold``, only pairs that may be within it are computed, the others are +inf: the SAT
-    separation is at least ``|c_b - c_a| / sqrt(2) - R_a - R_b`` (R the half-diagonals; of two orthogonal
-    edge axes one carries at least ``1/sqrt(2)`` of the centre offset, and a box projects to at most R), so a
-    pair with ``|c_b - c_a|^2 > 2 (R_a + R_b + threshold + PRUNE_MARGIN)^2`` is beyond it. Every comparison
-    with the threshold is the same as on the full array."""
+
+def _near_separations(road: Road, state: TrafficState, rows: np.ndarray, cav_cols: np.ndarray, valid: np.ndarray,
+                      states: np.ndarray, threshold: float):
+    """The separations of :func:`_separation` that may be within ``threshold``, as ``(kk, cc, jj, tt,
+    values)``: the entries ``[kk, cc, jj, tt]`` of the full array, every other entry of which is beyond it.
+
+    The SAT separation is at least ``|c_b - c_a| / sqrt(2) - R_a - R_b`` (R the half-diagonals; of two
+    orthogonal edge axes one carries at least ``1/sqrt(2)`` of the centre offset, and a box projects to at
+    most R), so a pair with ``|c_b - c_a|^2 > 2 (R_a + R_b + threshold + PRUNE_MARGIN)^2`` is beyond it.
+    Every comparison with the threshold is the same as on the full array."""
     k, v, t1, _ = states.shape
     obst = road.obstacle_boxes
     o = len(obst)
     cols = cav_cols[rows]  # (K, C)
     ks = np.arange(k)[:, None]
     length, width = state.length[rows], state.width[rows]  # (K, V)
-    if threshold is None:
-        boxes = np.stack([states[..., 0], states[..., 1], states[..., 2],
-                          np.broadcast_to(length[:, :, None], (k, v, t1)),
-                          np.broadcast_to(width[:, :, None], (k, v, t1))], axis=-1)  # (K, V, T + 1, 5)
-        others = np.concatenate([boxes, np.broadcast_to(obst[None, :, None, :], (k, o, t1, 5))], axis=1)
-        sep = separation(boxes[ks, cols][:, :, None], others[:, None])  # (K, C, V + O, T + 1)
-    else:
-        x = np.concatenate([states[..., 0], np.broadcast_to(obst[None, :, None, 0], (k, o, t1))], axis=1)
-        y = np.concatenate([states[..., 1], np.broadcast_to(obst[None, :, None, 1], (k, o, t1))], axis=1)
-        half_diag = np.concatenate([np.hypot(length, width), np.broadcast_to(np.hypot(obst[:, 3], obst[:, 4]),
-                                                                             (k, o))], axis=1) / 2  # (K, V + O)
-        reach = half_diag[ks, cols][:, :, None] + half_diag[:, None, :] + (threshold + PRUNE_MARGIN)  # (K, C, V+O)
-        # pairs whose trajectories' x / y ranges are too far apart at every sample, then sample by sample
-        lo_x, hi_x, lo_y, hi_y = x.min(-1), x.max(-1), y.min(-1), y.max(-1)  # (K, V + O)
-        mx_lo, mx_hi, my_lo, my_hi = lo_x[ks, cols], hi_x[ks, cols], lo_y[ks, cols], hi_y[ks, cols]  # (K, C)
-        gx = np.maximum(np.maximum(lo_x[:, None, :] - mx_hi[..., None], mx_lo[..., None] - hi_x[:, None, :]), 0.0)
-        gy = np.maximum(np.maximum(lo_y[:, None, :] - my_hi[..., None], my_lo[..., None] - hi_y[:, None, :]), 0.0)
-        present = np.concatenate([state.active[rows], np.ones((k, o), dtype=bool)], axis=1)  # (K, V + O)
-        pairs = (gx * gx + gy * gy <= 2 * reach * reach) & present[:, None, :] & valid[rows][:, :, None]
-        pairs[ks, np.arange(cols.shape[1])[None, :], cols] = False  # not against itself
-        sep = np.full((k, cols.shape[1], v + o, t1), np.inf)
-        pk, pc, pj = np.nonzero(pairs)
-        if pk.size:
-            mj = cols[pk, pc]
-            dx, dy = x[pk, pj] - x[pk, mj], y[pk, pj] - y[pk, mj]  # (P, T + 1)
-            near = dx * dx + dy * dy <= 2 * (reach[pk, pc, pj] ** 2)[:, None]
-            pp, tt = np.nonzero(near)
-            if pp.size:
-                kk, cc, jj, mm = pk[pp], pc[pp], pj[pp], mj[pp]
-                heading = np.concatenate([states[..., 2], np.broadcast_to(obst[None, :, None, 2], (k, o, t1))],
-                                         axis=1)
-                size_l = np.concatenate([length, np.broadcast_to(obst[:, 3], (k, o))], axis=1)
-                size_w = np.concatenate([width, np.broadcast_to(obst[:, 4], (k, o))], axis=1)
-                a = np.stack([x[kk, mm, tt], y[kk, mm, tt], heading[kk, mm, tt], size_l[kk, mm], size_w[kk, mm]], -1)
-                b = np.stack([x[kk, jj, tt], y[kk, jj, tt], heading[kk, jj, tt], size_l[kk, jj], size_w[kk, jj]], -1)
-                sep[kk, cc, jj, tt] = separation(a, b)
-        return sep
-    present = np.concatenate([state.active[rows], np.ones((k, len(obst)), dtype=bool)], axis=1)  # (K, V + O)
-    sep = np.where(present[:, None, :, None], sep, np.inf)
-    sep[np.arange(k)[:, None], np.arange(cols.shape[1])[None, :], cols] = np.inf
-    sep[~valid[rows]] = np.inf
-    return sep
+    empty = np.empty(0, dtype=np.int64)
+    x = np.concatenate([states[..., 0], np.broadcast_to(obst[None, :, None, 0], (k, o, t1))], axis=1)
+    y = np.concatenate([states[..., 1], np.broadcast_to(obst[None, :, None, 1], (k, o, t1))], axis=1)
+    half_diag = np.concatenate([np.hypot(length, width), np.broadcast_to(np.hypot(obst[:, 3], obst[:, 4]),
+                                                                         (k, o))], axis=1) / 2  # (K, V + O)
+    reach = half_diag[ks, cols][:, :, None] + half_diag[:, None, :] + (threshold + PRUNE_MARGIN)  # (K, C, V+O)
+    # pairs whose trajectories' x / y ranges are too far apart at every sample, then sample by sample
+    lo_x, hi_x, lo_y, hi_y = x.min(-1), x.max(-1), y.min(-1), y.max(-1)  # (K, V + O)
+    mx_lo, mx_hi, my_lo, my_hi = lo_x[ks, cols], hi_x[ks, cols], lo_y[ks, cols], hi_y[ks, cols]  # (K, C)
+    gx = np.maximum(np.maximum(lo_x[:, None, :] - mx_hi[..., None], mx_lo[..., None] - hi_x[:, None, :]), 0.0)
+    gy = np.maximum(np.maximum(lo_y[:, None, :] - my_hi[..., None], my_lo[..., None] - hi_y[:, None, :]), 0.0)
+    present = np.concatenate([state.active[rows], np.ones((k, o), dtype=bool)], axis=1)  # (K, V + O)
+    pairs = (gx * gx + gy * gy <= 2 * reach * reach) & present[:, None, :] & valid[rows][:, :, None]
+    pairs[ks, np.arange(cols.shape[1])[None, :], cols] = False  # not against itself
+    pk, pc, pj = np.nonzero(pairs)
+    if pk.size:
+        mj = cols[pk, pc]
+        dx, dy = x[pk, pj] - x[pk, mj], y[pk, pj] - y[pk, mj]  # (P, T + 1)
+        near = dx * dx + dy * dy <= 2 * (reach[pk, pc, pj] ** 2)[:, None]
+        pp, tt = np.nonzero(near)
+        if pp.size:
+            kk, cc, jj, mm = pk[pp], pc[pp], pj[pp], mj[pp]
+            heading = np.concatenate([states[..., 2], np.broadcast_to(obst[None, :, None, 2], (k, o, t1))],
+                                     axis=1)
+            size_l = np.concatenate([length, np.broadcast_to(obst[:, 3], (k, o))], axis=1)
+            size_w = np.concatenate([width, np.broadcast_to(obst[:, 4], (k, o))], axis=1)
+            a = np.stack([x[kk, mm, tt], y[kk, mm, tt], heading[kk, mm, tt], size_l[kk, mm], size_w[kk, mm]], -1)
+            b = np.stack([x[kk, jj, tt], y[kk, jj, tt], heading[kk, jj, tt], size_l[kk, jj], size_w[kk, jj]], -1)
+            return kk, cc, jj, tt, separation(a, b)
+    return (empty,) * 4 + (np.empty(0),)
+
+
+def _near_flags(shield, shape: tuple[int, int], near: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """From :func:`_near_separations`' entries, per roll-out and CAV slot ``(K, C)``: whether some separation
+    is within the safety distance as :func:`_conflicts` tests it, and as :func:`_certified` tests it (the two
+    round differently)."""
+    kk, cc, _, _, values = near
+    flat = kk * shape[1] + cc
+    within = np.zeros(shape[0] * shape[1], dtype=bool)
+    within[flat[values <= shield.safety_distance + TOUCH_TOL]] = True
+    short = np.zeros(shape[0] * shape[1], dtype=bool)
+    short[flat[(values - shield.safety_distance) <= TOUCH_TOL]] = True
+    return within.reshape(shape), short.reshape(shape)
 
 
 def _conflicts(shield, sep: np.ndarray, crashed: np.ndarray, cav_cols: np.ndarray, rows: np.ndarray,
@@ -396,7 +423,8 @@ class _Batch:
 
     def rollouts(self, rows: np.ndarray, sets: np.ndarray):
         """Roll-outs of scenes ``rows (K,)`` with CAV actions ``sets (K, C)``; (states, crashed, targets, kept,
-        separation, conflict)."""
+        separation, conflict). Without ``full_separation`` the separation item is ``(K, C)``: whether the
+        certificate's rule fails for that CAV slot (some separation within the safety distance, or a crash)."""
         k = len(rows)
         v = self.state.shape[1]
         schedule = np.full((k, self.shield.horizon, v), control.NO_ACTION, dtype=np.int64)
@@ -405,9 +433,15 @@ class _Batch:
         schedule[kk, :, self.cav_cols[rows][kk, jj]] = sched[kk, :, jj]
         start = self.state if k == self.e and np.array_equal(rows, self.rows_all) else _take(self.state, rows)
         states, crashed, targets, kept = _rollout(self.sim, start, schedule, self.frames, self.keep_next)
-        sep = _separation(self.road, self.state, rows, self.cav_cols, self.valid, states, self.threshold)
-        conflict = _conflicts(self.shield, sep, crashed, self.cav_cols, rows, self.valid)
-        return states, crashed, targets, kept, sep, conflict
+        if self.threshold is None:
+            sep = _separation(self.road, self.state, rows, self.cav_cols, self.valid, states)
+            conflict = _conflicts(self.shield, sep, crashed, self.cav_cols, rows, self.valid)
+            return states, crashed, targets, kept, sep, conflict
+        # lean: no separation array, its two tests per CAV slot (the certificate's in the slot of the array)
+        near = _near_separations(self.road, self.state, rows, self.cav_cols, self.valid, states, self.threshold)
+        within, short = _near_flags(self.shield, (k, self.c), near)
+        cav_crashed = crashed[np.arange(k)[:, None], self.cav_cols[rows]].any(axis=-1)  # (K, C)
+        return states, crashed, targets, kept, short | cav_crashed, (within | cav_crashed) & self.valid[rows]
 
     def margins(self, rows, ego, cands, states, targets):
         if self.objects is None:
@@ -415,11 +449,29 @@ class _Batch:
         return _margins(self.road, self.objects, self.state, rows, ego, cands, states, targets)
 
 
+class _Traces(Sequence):
+    """``BatchDecision.trace``: per scene, its CAVs' actions after each of its ranks, read off the snapshots
+    of all scenes' actions taken after each rank (one copy per rank, not one per scene and rank)."""
+
+    def __init__(self, counts: np.ndarray, snapshots: list[np.ndarray]) -> None:
+        self._counts, self._snapshots = counts, snapshots
+
+    def __len__(self) -> int:
+        return len(self._counts)
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self[j] for j in range(len(self))[k]]
+        k = range(len(self))[k]
+        return [snap[k].copy() for snap in self._snapshots[: int(self._counts[k])]]
+
+
 def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, valid: np.ndarray,
                codes: np.ndarray, sim: Simulator, keep_next: bool, full_separation: bool = True) -> BatchDecision:
     """``SEMShield._correct`` for every scene of a batch (see the module docstring). Without
-    ``full_separation`` the separations far beyond the safety distance are left +inf (the decisions and
-    certificates are the same; the margins' values are not kept)."""
+    ``full_separation`` (the env's path) only the separations that may be within the safety distance are
+    computed, and the decision keeps no separation array (``separation`` None; the decisions and
+    certificates are the same)."""
     b = _Batch(shield, road, state, cav_cols, valid, codes, sim, keep_next, full_separation)
     e, c = codes.shape
     rows_all = np.arange(e)
@@ -433,7 +485,7 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
         order = np.argsort(np.where(valid, -prio, np.inf), axis=1, kind="stable")  # valid slots first
     orders = [list(order[k, : counts[k]]) for k in range(e)]
     fallbacks: list[dict[int, str]] = [{} for _ in range(e)]
-    traces: list[list[np.ndarray]] = [[] for _ in range(e)]
+    snapshots: list[np.ndarray] = []  # the actions of every scene after each rank
     repaired: list[list[int]] = [[] for _ in range(e)]
     decided = np.zeros((e, c), dtype=bool)  # CAVs of earlier ranks (the 'keep' rule reads them with conflict)
     next_rows = {} if keep_next else None
@@ -489,8 +541,7 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
                 picks_row.append(mine[pick])
             adopt(np.array(picks_scene), np.array(picks_row), rb)
         decided[at_rank, slot] = True
-        for k in at_rank:
-            traces[k].append(b.current[k].copy())
+        snapshots.append(b.current.copy())
 
     # the repair passes, rank by rank in priority order, on the final joint roll-outs; a scene passes again
     # while its last pass repaired a CAV and some CAV is still in conflict (SEMShield._correct)
@@ -548,13 +599,21 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
         next_state = kept
         if next_rows:
             arrays = {f.name: np.array(getattr(kept, f.name)) for f in fields(kept)}
+            groups: dict[int, tuple] = {}  # the scenes whose final roll-out is in one candidate batch
             for scene, (b_kept, p) in next_rows.items():
+                group = groups.setdefault(id(b_kept), (b_kept, [], []))
+                group[1].append(scene)
+                group[2].append(p)
+            for b_kept, scenes, picks in groups.values():
                 for name, arr in arrays.items():
-                    arr[scene] = getattr(b_kept, name)[p]
+                    arr[scenes] = getattr(b_kept, name)[picks]
             next_state = TrafficState(**arrays)
-    certified = _certified(shield, sep, crashed, cav_cols, valid)
+    if full_separation:
+        certified = _certified(shield, sep, crashed, cav_cols, valid)
+    else:
+        certified, sep = ~sep & valid, None
     return BatchDecision(b.current, codes.copy(), certified, valid, next_state, states, crashed, targets, sep,
-                         orders, fallbacks, repaired, traces, rollouts)
+                         orders, fallbacks, repaired, _Traces(counts, snapshots), rollouts)
 
 
 def _candidate_order() -> tuple[int, ...]:
