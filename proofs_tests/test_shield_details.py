@@ -431,6 +431,45 @@ def test_far_pair_pruning_keeps_every_separation_within_the_threshold(case):
     np.testing.assert_array_equal(pruned[computed], full[computed])  # what it computes is exact
 
 
+@settings(max_examples=at_least(150), deadline=None)
+@given(_box_rollouts(), st.floats(0.0, 1.0), st.integers(-3, 3))
+def test_the_sems_two_tests_without_the_separation_array_are_those_of_the_full_array(case, pick, ulps):
+    """The env path's per-slot tests (``_near_flags`` of the pruned separations, and the compiled
+    ``near_flags`` that the env uses) equal the tests on the full separation array: some separation within
+    ``d + TOUCH_TOL`` (conflict), some with ``sep - d <= TOUCH_TOL`` (no certificate). The safety distance is
+    put within a few ulps of ``s - TOUCH_TOL`` for one of the separations s, so that both tests sit on their
+    boundaries (where the two round differently)."""
+    from types import SimpleNamespace
+
+    from shieldpis.models import _ckernel
+    from shieldpis.road import paper_merge
+    from shieldpis.shields.batch import PRUNE_MARGIN, TOUCH_TOL, _near_flags, _near_separations, _separation
+
+    states, n_cavs, c, length, width, active, threshold = case
+    k = states.shape[0]
+    road = paper_merge()
+    state = SimpleNamespace(length=length, width=width, active=active)
+    valid = np.arange(c)[None, :] < n_cavs[:, None]
+    cav_cols = np.ascontiguousarray(np.broadcast_to(np.arange(c), (k, c)))
+    rows = np.arange(k)
+    full = _separation(road, state, rows, cav_cols, valid, states)
+    finite = np.sort(full[np.isfinite(full) & (full < threshold + 1.0)])  # overlaps too: the tests take any d
+    d = max(threshold - 1e-9, 0.0)
+    if finite.size:
+        d = finite[int(pick * (finite.size - 1))] - TOUCH_TOL
+        d = float(np.nextafter(d, np.inf if ulps > 0 else -np.inf) if ulps else d)
+        for _ in range(abs(ulps) - 1):
+            d = float(np.nextafter(d, np.inf if ulps > 0 else -np.inf))
+    shield = SimpleNamespace(safety_distance=d)
+    want = ((full <= d + TOUCH_TOL).any(axis=(2, 3)), ((full - d) <= TOUCH_TOL).any(axis=(2, 3)))
+    near = _near_separations(road, state, rows, cav_cols, valid, states, d + TOUCH_TOL)
+    for got in (_near_flags(shield, (k, c), near),) + ((_ckernel.near_flags(
+            states, length, width, active, cav_cols, valid, road.obstacle_boxes, d + TOUCH_TOL + PRUNE_MARGIN,
+            d + TOUCH_TOL, d, TOUCH_TOL),) if _ckernel.available() else ()):
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+
+
 @pytest.mark.parametrize("threshold", [0.5, 2.0, 7.0])
 @pytest.mark.parametrize("moving", [False, True])
 def test_far_pair_pruning_keeps_diagonal_neighbours_within_the_threshold(threshold, moving):

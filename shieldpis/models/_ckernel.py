@@ -139,6 +139,8 @@ def _load():
             EXACT_MATH = True
         except (RuntimeError, ValueError, OSError):  # the C library's, within an ulp or so of numpy's
             lib.shieldpis_set_math(*([None] * 8))
+        lib.shieldpis_near_flags.restype = ctypes.c_int64
+        lib.shieldpis_near_flags.argtypes = [ctypes.c_int64] * 5 + [_P] * 7 + [ctypes.c_double] * 4 + [_P, _P]
         lib.shieldpis_run.restype = ctypes.c_int64
         lib.shieldpis_run.argtypes = [ctypes.POINTER(_Road), ctypes.POINTER(_State)] + [ctypes.c_int64] * 4 + [
             _P, ctypes.c_int64, _P, _P, _P, _P, _P, _P, ctypes.c_int64, _P]
@@ -277,3 +279,25 @@ def _fields(state, blocks: dict) -> dict:
             else:
                 out[name] = blocks[dtype][k].view(bool) if dtype is _U8 else blocks[dtype][k]
     return out
+
+
+def near_flags(states: np.ndarray, length: np.ndarray, width: np.ndarray, active: np.ndarray, cols: np.ndarray,
+               valid: np.ndarray, obstacles: np.ndarray, reach_extra: float, within_at: float, d: float,
+               tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """The SEM's two tests per roll-out and CAV slot ``(K, C)`` on roll-outs ``states (K, V, T, 4)``, without
+    the separation array (``shieldpis.shields.batch._near_separations`` and ``_near_flags``, in C): whether
+    some SAT separation from another present object is ``<= within_at``, and whether some has
+    ``separation - d <= tol``. Pairs beyond ``R_a + R_b + reach_extra`` at a sample are skipped."""
+    lib = _load()
+    k, v, t, _ = states.shape
+    c = cols.shape[1]
+    arrays = [np.ascontiguousarray(states, dtype=_F64), np.ascontiguousarray(length, dtype=_F64),
+              np.ascontiguousarray(width, dtype=_F64), np.ascontiguousarray(active, dtype=_U8),
+              np.ascontiguousarray(cols, dtype=_I64), np.ascontiguousarray(valid, dtype=_U8),
+              np.ascontiguousarray(obstacles, dtype=_F64).reshape(-1, 5)]
+    within, short = np.empty((k, c), dtype=_U8), np.empty((k, c), dtype=_U8)
+    code = lib.shieldpis_near_flags(k, v, t, c, arrays[6].shape[0], *[_ptr(a) for a in arrays], float(reach_extra),
+                                    float(within_at), float(d), float(tol), _ptr(within), _ptr(short))
+    if code != 0:
+        raise MemoryError("shieldpis kernel: out of memory")
+    return within.view(bool), short.view(bool)

@@ -998,6 +998,90 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
     return 0;
 }
 
+/* ------------------------------------------------------------------ separations of roll-outs (the SEM's tests) */
+
+/* geometry.sat.separation of boxes a and b, its operations in its order */
+static inline double sat_separation(double ax, double ay, double ah, double al, double aw, double bx, double by,
+                                    double bh, double bl, double bw) {
+    double ca = cos0(ah), sa = sin0(ah), cb = cos0(bh), sb = sin0(bh);
+    double la = al / 2, wa = aw / 2, lb = bl / 2, wb = bw / 2;
+    double dx = bx - ax, dy = by - ay;
+    double cos_d = fabs(ca * cb + sa * sb), sin_d = fabs(sa * cb - ca * sb);
+    double g0 = fabs(dx * ca + dy * sa) - la - (lb * cos_d + wb * sin_d);
+    double g1 = fabs(-dx * sa + dy * ca) - wa - (lb * sin_d + wb * cos_d);
+    double g2 = fabs(dx * cb + dy * sb) - lb - (la * cos_d + wa * sin_d);
+    double g3 = fabs(-dx * sb + dy * cb) - wb - (la * sin_d + wa * cos_d);
+    return np_max(np_max(g0, g1), np_max(g2, g3));
+}
+
+/*
+ * The SEM's two tests on K roll-outs, without the separation array: states (K, V, T, 4) as recorded, the
+ * vehicles' sizes length, width and presence active (K, V), the CAV slots' columns cols (K, C) and validity
+ * valid (K, C), the road's O obstacle boxes (x, y, heading, length, width). For every valid slot (k, c), over
+ * every sample and every other present object (vehicles and obstacles):
+ *   within[k, c] = some separation <= within_at,   short[k, c] = some (separation - d) <= tol.
+ * Pairs are skipped where batch._near_separations proves them beyond within_at (the same bound, reach =
+ * R_a + R_b + reach_extra); both tests can only hold within it. Returns 0, or -1 when out of memory.
+ */
+int64_t shieldpis_near_flags(int64_t K, int64_t V, int64_t T, int64_t C, int64_t O, const double *states,
+                             const double *length, const double *width, const uint8_t *active, const int64_t *cols,
+                             const uint8_t *valid, const double *obstacles, double reach_extra, double within_at,
+                             double d, double tol, uint8_t *within, uint8_t *short_) {
+    int64_t N = V + O;
+    double *buf = malloc((5 * N + 1) * sizeof(double));
+    if (!buf) return -1;
+    double *lo_x = buf, *hi_x = buf + N, *lo_y = buf + 2 * N, *hi_y = buf + 3 * N, *half = buf + 4 * N;
+    for (int64_t o = 0; o < O; o++) {
+        const double *box = obstacles + 5 * o;
+        lo_x[V + o] = hi_x[V + o] = box[0];
+        lo_y[V + o] = hi_y[V + o] = box[1];
+        half[V + o] = hypot(box[3], box[4]) / 2;
+    }
+    for (int64_t k = 0; k < K; k++) {
+        const double *sk = states + k * V * T * 4;
+        for (int64_t i = 0; i < V; i++) {
+            const double *p = sk + i * T * 4;
+            double ax = p[0], bx = p[0], ay = p[1], by = p[1];
+            for (int64_t t = 1; t < T; t++) {
+                double x = p[4 * t], y = p[4 * t + 1];
+                ax = np_min(ax, x), bx = np_max(bx, x), ay = np_min(ay, y), by = np_max(by, y);
+            }
+            lo_x[i] = ax, hi_x[i] = bx, lo_y[i] = ay, hi_y[i] = by;
+            half[i] = hypot(length[k * V + i], width[k * V + i]) / 2;
+        }
+        for (int64_t c = 0; c < C; c++) {
+            int64_t kc = k * C + c;
+            within[kc] = short_[kc] = 0;
+            if (!valid[kc]) continue;
+            int64_t m = cols[kc];
+            const double *pm = sk + m * T * 4;
+            double ml = length[k * V + m], mw = width[k * V + m];
+            for (int64_t j = 0; j < N && !(within[kc] && short_[kc]); j++) {
+                if (j == m || (j < V && !active[k * V + j])) continue;
+                double reach = half[m] + half[j] + reach_extra;
+                double gx = np_max(np_max(lo_x[j] - hi_x[m], lo_x[m] - hi_x[j]), 0.0);
+                double gy = np_max(np_max(lo_y[j] - hi_y[m], lo_y[m] - hi_y[j]), 0.0);
+                if (!(gx * gx + gy * gy <= 2 * reach * reach)) continue;
+                double reach2 = 2 * (reach * reach);
+                const double *pj = j < V ? sk + j * T * 4 : NULL, *box = j < V ? NULL : obstacles + 5 * (j - V);
+                double jl = j < V ? length[k * V + j] : box[3], jw = j < V ? width[k * V + j] : box[4];
+                for (int64_t t = 0; t < T; t++) {
+                    double jx = pj ? pj[4 * t] : box[0], jy = pj ? pj[4 * t + 1] : box[1];
+                    double jh = pj ? pj[4 * t + 2] : box[2];
+                    double dx = jx - pm[4 * t], dy = jy - pm[4 * t + 1];
+                    if (!(dx * dx + dy * dy <= reach2)) continue;
+                    double sep = sat_separation(pm[4 * t], pm[4 * t + 1], pm[4 * t + 2], ml, mw, jx, jy, jh, jl, jw);
+                    if (sep <= within_at) within[kc] = 1;
+                    if (sep - d <= tol) short_[kc] = 1;
+                    if (within[kc] && short_[kc]) break;
+                }
+            }
+        }
+    }
+    free(buf);
+    return 0;
+}
+
 static struct PyModuleDef kernel_module = {PyModuleDef_HEAD_INIT, "_kernel",
                                            "The compiled simulation frame (used through ctypes).", -1, NULL};
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from shieldpis.geometry.sat import TOUCH_TOL, separation
 from shieldpis.intent import action_schedule
-from shieldpis.models import Simulator, TrafficState, control
+from shieldpis.models import Simulator, TrafficState, _ckernel, control
 from shieldpis.models.neighbours import NONE, Objects, neighbours_of
 from shieldpis.models.state import obstacle_lanes
 from shieldpis.predict import Trajectories, cav_actions
@@ -438,8 +438,15 @@ class _Batch:
             conflict = _conflicts(self.shield, sep, crashed, self.cav_cols, rows, self.valid)
             return states, crashed, targets, kept, sep, conflict
         # lean: no separation array, its two tests per CAV slot (the certificate's in the slot of the array)
-        near = _near_separations(self.road, self.state, rows, self.cav_cols, self.valid, states, self.threshold)
-        within, short = _near_flags(self.shield, (k, self.c), near)
+        if self.sim.kernel == "c" and _ckernel.EXACT_MATH:  # in C, rounding as numpy
+            d = self.shield.safety_distance
+            within, short = _ckernel.near_flags(states, self.state.length[rows], self.state.width[rows],
+                                                self.state.active[rows], self.cav_cols[rows], self.valid[rows],
+                                                self.road.obstacle_boxes, self.threshold + PRUNE_MARGIN,
+                                                d + TOUCH_TOL, d, TOUCH_TOL)
+        else:
+            near = _near_separations(self.road, self.state, rows, self.cav_cols, self.valid, states, self.threshold)
+            within, short = _near_flags(self.shield, (k, self.c), near)
         cav_crashed = crashed[np.arange(k)[:, None], self.cav_cols[rows]].any(axis=-1)  # (K, C)
         return states, crashed, targets, kept, short | cav_crashed, (within | cav_crashed) & self.valid[rows]
 
