@@ -262,24 +262,33 @@ static inline double abs_r_bound(const RoadT *R, const Work *w, int64_t n, int64
 }
 
 static void coordinates(const RoadT *R, Work *w, int64_t from, int64_t to) {
-    for (int64_t n = from; n < to; n++) {
-        for (int64_t l = 0; l < w->L; l++) {
-            int64_t k = n * w->L + l;
-            double ex = w->x[n] - R->sx[l], ey = w->y[n] - R->sy[l], s, r;
-            if (R->along_x) {
-                s = ex;
-                r = ey;
-            } else {
-                s = ex * R->dx[l] + ey * R->dy[l];
-                r = ex * R->nx[l] + ey * R->ny[l];
+    int64_t L = w->L;
+    for (int64_t l = 0; l < L; l++) {
+        double sx = R->sx[l], sy = R->sy[l], dx = R->dx[l], dy = R->dy[l], nx = R->nx[l], ny = R->ny[l];
+        double half = R->width[l] / 2 + ON_LANE_MARGIN, lo = -VEHICLE_LENGTH, hi = R->length[l] + VEHICLE_LENGTH;
+        int along_x = (int)R->along_x;
+        if (!R->sine[l]) { /* straight lanes: no branch */
+            for (int64_t n = from; n < to; n++) {
+                int64_t k = n * L + l;
+                double ex = w->x[n] - sx, ey = w->y[n] - sy;
+                double s = along_x ? ex : ex * dx + ey * dy, r = along_x ? ey : ex * nx + ey * ny;
+                w->s[k] = s;
+                w->r[k] = r;
+                w->r_done[k] = 1;
+                ON(w, n, l) = (uint8_t)((lo <= s) & (s < hi) & (w->present[n] != 0) & (fabs(r) <= half));
             }
+            continue;
+        }
+        for (int64_t n = from; n < to; n++) {
+            int64_t k = n * L + l;
+            double ex = w->x[n] - sx, ey = w->y[n] - sy;
+            double s = along_x ? ex : ex * dx + ey * dy, r = along_x ? ey : ex * nx + ey * ny;
             w->s[k] = s;
             w->r[k] = r;
-            w->r_done[k] = !R->sine[l];
-            double half = R->width[l] / 2 + ON_LANE_MARGIN;
-            int in_range = (-VEHICLE_LENGTH <= s) && (s < R->length[l] + VEHICLE_LENGTH) && w->present[n];
+            w->r_done[k] = 0;
+            int in_range = (lo <= s) && (s < hi) && w->present[n];
             if (!in_range) ON(w, n, l) = 0;
-            else if (R->sine[l] && abs_r_bound(R, w, n, l) > half) ON(w, n, l) = 0; /* |r| > half for sure */
+            else if (abs_r_bound(R, w, n, l) > half) ON(w, n, l) = 0; /* |r| > half for sure */
             else ON(w, n, l) = fabs(RR(R, w, n, l)) <= half;
         }
     }
@@ -338,10 +347,11 @@ static double acceleration(const RoadT *R, Work *w, int64_t ego, int64_t front, 
             w->free_acc[ei] = free;
             w->free_delta[ei] = delta;
         }
+        if (!has_front) return free; /* the interaction term is not used (its gap only fills caches) */
         double gap = desired_gap(w, ei, fi, time_wanted);
         double q = gap / not_zero(d);
         double interaction = COMFORT_ACC_MAX * (q * q);
-        return has_front ? free - interaction : free;
+        return free - interaction;
     }
     double vt = ego_is_vehicle ? v0 - v : 0.0;
     double d_safe = DISTANCE_WANTED + np_max(v, 0) * time_wanted;
