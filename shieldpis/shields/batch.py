@@ -370,23 +370,28 @@ def _margins(road: Road, objects: Objects, state: TrafficState, rows: np.ndarray
     lanes = np.stack([lane0, target_lane], axis=-1)  # (K, 2)
     front, rear = neighbours_of(objects, rows, ego, lanes)
     obst = road.obstacle_boxes
-    t = states.shape[2]
-    xs = np.concatenate([states[..., 0], np.broadcast_to(obst[None, :, None, 0], (k, len(obst), t))], axis=1)
-    ys = np.concatenate([states[..., 1], np.broadcast_to(obst[None, :, None, 1], (k, len(obst), t))], axis=1)
-    s, _ = road.lane_coordinates(lane0[:, None, None], xs, ys)  # (K, V + O, T + 1)
-    ks = np.arange(k)
-    s_ego = s[ks, ego]  # (K, T + 1)
+    v = states.shape[1]
+    # the longitudinal coordinates on the ego's lane of the ego and its four neighbours only: (K, 5, T + 1)
+    cols = np.stack([ego, front[:, 0], rear[:, 0], front[:, 1], rear[:, 1]], axis=1)  # (K, 5), NONE: none
+    present = cols != NONE
+    cols = np.where(present, cols, ego[:, None])
+    vehicle = cols < v
+    ks = np.arange(k)[:, None]
+    picked = states[ks, np.where(vehicle, cols, 0), :, :2]  # (K, 5, T + 1, 2)
+    boxes = obst[np.where(vehicle, 0, cols - v)] if len(obst) else np.zeros(cols.shape + (5,))
+    xs = np.where(vehicle[..., None], picked[..., 0], boxes[..., None, 0])
+    ys = np.where(vehicle[..., None], picked[..., 1], boxes[..., None, 1])
+    s, _ = road.lane_coordinates(lane0[:, None, None], xs, ys)
+    s_ego = s[:, 0]  # (K, T + 1)
 
-    def gap(idx, signed):
-        present = idx != NONE
-        g = s[ks, np.where(present, idx, 0)] - s_ego
+    def gap(j, signed):
+        g = s[:, j] - s_ego
         g = g if signed else np.abs(g)
-        return np.where(present[:, None], g, np.inf)
+        return np.where(present[:, j, None], g, np.inf)
 
     change = np.isin(cands, (control.LANE_LEFT, control.LANE_RIGHT)) & (target_lane != lane0)
-    lane_change = np.minimum.reduce([gap(front[:, 0], False), gap(rear[:, 0], False),
-                                     gap(front[:, 1], False), gap(rear[:, 1], False)])
-    keep = gap(front[:, 0], True)
+    lane_change = np.minimum.reduce([gap(1, False), gap(2, False), gap(3, False), gap(4, False)])
+    keep = gap(1, True)
     d = np.where(change[:, None], lane_change, keep)
     return np.minimum(d, MARGIN_CAP).min(axis=1)
 
