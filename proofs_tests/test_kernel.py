@@ -332,3 +332,30 @@ def test_intents_on_a_turned_road_and_across_lane_ends_on_the_kernel_equal_numpy
         assert all((targets[5 * c + 1] != targets[5 * c + 1, 0]).any() for c in range(scene.n_cavs))
     else:  # LANE_LEFT (row 0) ends on b-c-0
         assert scene.road.lanes[int(targets[0, -1])].key == ("b", "c", 0)
+
+
+@pytest.mark.parametrize("mode", ["easy", "hard"])
+def test_headway_distances_on_the_kernel_equal_numpy(mode):
+    """The kernel's headway distances (the env's reward term and the SEM's priorities) are numpy's, along
+    random episodes that pass the merge and its lane ends; and so are the priorities computed with them."""
+    from shieldpis import make_shield
+    from shieldpis.envs.fast_merge import FastMergeEnv, headway_distances
+    from shieldpis.shields.batch import _priorities
+
+    env = FastMergeEnv(16, config={"mode": mode})
+    env.reset(seed=5)
+    rng = np.random.default_rng(5)
+    c = env.max_cavs
+    cols = np.broadcast_to(np.arange(c), (env.num_envs, c))
+    valid = env.agents_mask
+    shared = 0
+    for _ in range(60):
+        st_ = env.state
+        want = headway_distances(env.road, st_, c, 60.0)
+        np.testing.assert_array_equal(headway_distances(env.road, st_, c, 60.0, env.sim._tables), want)
+        one, two = make_shield("sem", seed=3), make_shield("sem", seed=3)
+        np.testing.assert_array_equal(_priorities(one, env.road, st_, cols, valid, env.sim),
+                                      _priorities(two, env.road, st_, cols, valid))
+        shared += int((want < 60.0).sum())
+        env.step(rng.integers(0, 5, size=(env.num_envs, c)))
+    assert shared > 0

@@ -59,7 +59,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from shieldpis.models import Simulator, TrafficState, control
+from shieldpis.models import Simulator, TrafficState, _ckernel, control
 from shieldpis.road import Road
 from shieldpis.scene import CAV_TARGET_SPEEDS, STYLES, Scene, default_lane_change_timer
 
@@ -474,7 +474,8 @@ class FastMergeEnv(VectorEnv):
         """The info arrays of the envs ``rows`` (all when None); ``codes``: the executed actions (None: a reset)."""
         st, mask, n, n_hvs, decisions = self._rows(rows)
         c = self.max_cavs
-        terms = reward_terms(self.road, st, c, self.config, self._merge_lane)
+        terms = reward_terms(self.road, st, c, self.config, self._merge_lane,
+                             self.sim._tables if self.sim.kernel == "c" else None)
         cfg = self.config
         total = 0.0 + cfg["collision_reward"] * terms["collision_reward"]  # Python sum's order
         for name in _REWARD_TERMS[1:]:
@@ -593,9 +594,13 @@ def observe(road: Road, st: TrafficState, c: int, agents_mask: np.ndarray, perce
     return obs.astype(np.float32)
 
 
-def headway_distances(road: Road, st: TrafficState, c: int, default: float = 60.0) -> np.ndarray:
+def headway_distances(road: Road, st: TrafficState, c: int, default: float = 60.0, tables=None) -> np.ndarray:
     """``PaperMergeEnv.headway_distance`` of every CAV slot ``(E, C)``: the smallest x gap to an active
-    vehicle ahead whose lane is the CAV's or ``next_lane`` of it, at most ``default`` [m]."""
+    vehicle ahead whose lane is the CAV's or ``next_lane`` of it, at most ``default`` [m]. With ``tables``
+    (the road's compiled tables, ``Simulator._tables``) computed by the kernel, to the same values."""
+    if tables is not None:
+        cols = np.broadcast_to(np.arange(c), (st.x.shape[0], c))
+        return _ckernel.headways(tables, st.x, st.y, st.lane, st.active, cols, default)
     lane = st.lane[:, :c]
     nxt = road.next_lane_many(lane, np.stack([st.x[:, :c], st.y[:, :c]], axis=-1))
     x = st.x
@@ -605,7 +610,8 @@ def headway_distances(road: Road, st: TrafficState, c: int, default: float = 60.
     return np.minimum(gap.min(axis=-1), default)
 
 
-def reward_terms(road: Road, st: TrafficState, c: int, cfg: dict, merge_lane: int) -> dict[str, np.ndarray]:
+def reward_terms(road: Road, st: TrafficState, c: int, cfg: dict, merge_lane: int,
+                 tables=None) -> dict[str, np.ndarray]:
     """``PaperMergeEnv.agent_reward_terms`` of every CAV slot ``(E, C)`` (unweighted terms by weight key)."""
     paper = cfg["reward"] == "paper"
     v = st.speed[:, :c]
@@ -621,7 +627,7 @@ def reward_terms(road: Road, st: TrafficState, c: int, cfg: dict, merge_lane: in
     for k, i in zip(*np.nonzero(on_merge)):
         square[k, i] = float(x[k, i] - ref.MERGE_END_X) ** 2
     merging = np.where(on_merge, -np.exp(-square / (10.0 * ref.MERGE_LENGTH)), 0.0)
-    d = headway_distances(road, st, c, ref.HEADWAY_DEFAULT_DISTANCE)
+    d = headway_distances(road, st, c, ref.HEADWAY_DEFAULT_DISTANCE, tables)
     positive = v > 0
     with np.errstate(divide="ignore", invalid="ignore"):
         log_headway = np.log(d / (cfg["headway_time"] * np.where(positive, v, 1.0)))

@@ -141,6 +141,9 @@ def _load():
             lib.shieldpis_set_math(*([None] * 8))
         lib.shieldpis_near_flags.restype = ctypes.c_int64
         lib.shieldpis_near_flags.argtypes = [ctypes.c_int64] * 5 + [_P] * 7 + [ctypes.c_double] * 4 + [_P, _P]
+        lib.shieldpis_headways.restype = None
+        lib.shieldpis_headways.argtypes = [ctypes.POINTER(_Road)] + [ctypes.c_int64] * 3 + [_P] * 5 + [
+            ctypes.c_double, _P]
         lib.shieldpis_run.restype = ctypes.c_int64
         lib.shieldpis_run.argtypes = [ctypes.POINTER(_Road), ctypes.POINTER(_State)] + [ctypes.c_int64] * 4 + [
             _P, ctypes.c_int64, _P, _P, _P, _P, _P, _P, ctypes.c_int64, _P]
@@ -301,3 +304,21 @@ def near_flags(states: np.ndarray, length: np.ndarray, width: np.ndarray, active
     if code != 0:
         raise MemoryError("shieldpis kernel: out of memory")
     return within.view(bool), short.view(bool)
+
+
+def headways(tables: RoadTables, x: np.ndarray, y: np.ndarray, lane: np.ndarray, active: np.ndarray,
+             cols: np.ndarray, default: float) -> np.ndarray:
+    """Headway distances ``(E, C)`` of the vehicles ``cols (E, C)`` (``fast_merge.headway_distances``, in C):
+    the smallest x gap to an active vehicle ahead on the vehicle's lane or its next lane, at most
+    ``default``."""
+    lib = _load()
+    e, v = x.shape
+    arrays = [np.ascontiguousarray(x, dtype=_F64), np.ascontiguousarray(y, dtype=_F64),
+              np.ascontiguousarray(lane, dtype=_I64), np.ascontiguousarray(active, dtype=_U8),
+              np.ascontiguousarray(cols, dtype=_I64)]
+    if arrays[2].size and (arrays[2].min() < 0 or arrays[2].max() >= tables.n_lanes):
+        raise ValueError("lane: lane indices must lie in 0 .. n_lanes - 1")
+    out = np.empty(arrays[4].shape, dtype=_F64)
+    lib.shieldpis_headways(ctypes.byref(tables.struct), e, v, arrays[4].shape[1], *[_ptr(a) for a in arrays],
+                           float(default), _ptr(out))
+    return out

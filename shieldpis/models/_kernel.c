@@ -1092,6 +1092,30 @@ int64_t shieldpis_near_flags(int64_t K, int64_t V, int64_t T, int64_t C, int64_t
     return 0;
 }
 
+/* ------------------------------------------------------------------ headway distances */
+
+/*
+ * PaperMergeEnv.headway_distance (and the SEM priorities' headway) of the vehicles cols (E, C) of E scenes
+ * of V vehicles (x, y, lane, active (E, V)): the smallest x gap to an active vehicle ahead whose lane is the
+ * vehicle's own or next_lane of it, at most def, into out (E, C).
+ */
+void shieldpis_headways(const RoadT *R, int64_t E, int64_t V, int64_t C, const double *x, const double *y,
+                        const int64_t *lane, const uint8_t *active, const int64_t *cols, double def, double *out) {
+    for (int64_t e = 0; e < E; e++) {
+        const double *xe = x + e * V;
+        const int64_t *le = lane + e * V;
+        const uint8_t *ae = active + e * V;
+        for (int64_t c = 0; c < C; c++) {
+            int64_t i = cols[e * C + c], l = le[i];
+            int64_t nxt = next_lane(R, l, xe[i], y[e * V + i]);
+            double best = INFINITY;
+            for (int64_t j = 0; j < V; j++)
+                if (xe[j] > xe[i] && (le[j] == l || le[j] == nxt) && ae[j]) best = np_min(best, xe[j] - xe[i]);
+            out[e * C + c] = np_min(best, def);
+        }
+    }
+}
+
 static struct PyModuleDef kernel_module = {PyModuleDef_HEAD_INIT, "_kernel",
                                            "The compiled simulation frame (used through ctypes).", -1, NULL};
 

@@ -315,8 +315,10 @@ def _merge_lanes(road: Road) -> np.ndarray:
     return merge_lanes(road)
 
 
-def _priorities(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """``SEMShield.priorities`` of every CAV slot ``(E, C)``; the noise drawn in scene order (-inf padded)."""
+def _priorities(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, valid: np.ndarray,
+                sim: Simulator | None = None) -> np.ndarray:
+    """``SEMShield.priorities`` of every CAV slot ``(E, C)``; the noise drawn in scene order (-inf padded).
+    With ``sim`` on the compiled kernel, its headway distances are the kernel's (the same values)."""
     from shieldpis.shields.sem import HEADWAY_DEFAULT
 
     e = state.shape[0]
@@ -327,11 +329,14 @@ def _priorities(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, v
     s, _ = road.lane_coordinates(lane, x, y)
     p_m = np.where(merge, 0.5, 0.0)
     p_e = np.where(merge, s / road.length[lane], 0.0)
-    nxt = road.next_lane_many(lane, np.stack([x, y], axis=-1))
-    ahead = state.x[:, None, :] > x[..., None]  # (E, C, V)
-    same = (state.lane[:, None, :] == lane[..., None]) | (state.lane[:, None, :] == nxt[..., None])
-    gap = np.where(ahead & same & state.active[:, None, :], state.x[:, None, :] - x[..., None], np.inf)
-    d = np.minimum(gap.min(axis=-1, initial=np.inf), HEADWAY_DEFAULT)
+    if sim is not None and sim.kernel == "c" and sim.road is road:
+        d = _ckernel.headways(sim._tables, state.x, state.y, state.lane, state.active, cav_cols, HEADWAY_DEFAULT)
+    else:
+        nxt = road.next_lane_many(lane, np.stack([x, y], axis=-1))
+        ahead = state.x[:, None, :] > x[..., None]  # (E, C, V)
+        same = (state.lane[:, None, :] == lane[..., None]) | (state.lane[:, None, :] == nxt[..., None])
+        gap = np.where(ahead & same & state.active[:, None, :], state.x[:, None, :] - x[..., None], np.inf)
+        d = np.minimum(gap.min(axis=-1, initial=np.inf), HEADWAY_DEFAULT)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         p_h = np.where(v > 0, -np.log(d / (shield.headway_time * np.where(v > 0, v, 1.0))), 0.0)
     a1, a2, a3 = shield.alpha
@@ -493,7 +498,7 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
     has_cavs = counts > 0
     order = np.zeros((e, c), dtype=np.int64)
     if has_cavs.any():
-        prio = _priorities(shield, road, state, cav_cols, valid)
+        prio = _priorities(shield, road, state, cav_cols, valid, sim)
         order = np.argsort(np.where(valid, -prio, np.inf), axis=1, kind="stable")  # valid slots first
     orders = [list(order[k, : counts[k]]) for k in range(e)]
     fallbacks: list[dict[int, str]] = [{} for _ in range(e)]
