@@ -359,3 +359,35 @@ def test_headway_distances_on_the_kernel_equal_numpy(mode):
         shared += int((want < 60.0).sum())
         env.step(rng.integers(0, 5, size=(env.num_envs, c)))
     assert shared > 0
+
+
+@pytest.mark.parametrize("mode", ["easy", "hard"])
+def test_observations_on_the_kernel_equal_numpy(mode):
+    """The kernel's observations are numpy's bit for bit along random episodes, with padded slots, ties in
+    the distance along the lane, fewer than 4 vehicles in range, and a vehicle exactly at the perception
+    distance (where numpy decides)."""
+    from shieldpis.envs.fast_merge import FastMergeEnv, observe
+
+    env = FastMergeEnv(12, config={"mode": mode})
+    env.reset(seed=11)
+    rng = np.random.default_rng(11)
+    c = env.max_cavs
+    perception = env._ref.PERCEPTION_DISTANCE
+    for step in range(60):
+        st_ = env.state.copy()
+        mask = env.agents_mask.copy()
+        if step % 3 == 1:  # a tie: vehicle 1 as far behind vehicle 0 as vehicle 2 is ahead of it
+            st_.x[:, 1], st_.x[:, 2] = st_.x[:, 0] - 7.0, st_.x[:, 0] + 7.0
+            st_.y[:, 1] = st_.y[:, 2] = st_.y[:, 0]
+            mask[::4, -1] = False
+        if step % 3 == 2:  # most vehicles far away
+            st_.x[:, 3:] += 500.0
+        want = observe(env.road, st_, c, mask, perception)
+        np.testing.assert_array_equal(observe(env.road, st_, c, mask, perception, tables=env.sim._tables), want)
+        env.step(rng.integers(0, 5, size=(env.num_envs, c)))
+    st_ = env.state.copy()
+    st_.x[:, 1], st_.y[:, 1] = st_.x[:, 0] + perception, st_.y[:, 0]  # exactly at the boundary: numpy's test
+    assert _ckernel.observe(env.sim._tables, st_, c, env.agents_mask, perception,
+                            ((-150.0, 150.0), (-12.0, 12.0), (-45.0, 45.0), (-45.0, 45.0))) is None
+    np.testing.assert_array_equal(observe(env.road, st_, c, env.agents_mask, perception, tables=env.sim._tables),
+                                  observe(env.road, st_, c, env.agents_mask, perception))

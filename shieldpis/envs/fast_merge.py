@@ -464,7 +464,8 @@ class FastMergeEnv(VectorEnv):
 
     def _observe(self, rows=None) -> np.ndarray:
         st, mask, *_ = self._rows(rows)
-        return observe(self.road, st, self.max_cavs, mask, self._ref.PERCEPTION_DISTANCE)
+        return observe(self.road, st, self.max_cavs, mask, self._ref.PERCEPTION_DISTANCE,
+                       tables=self.sim._tables if self.sim.kernel == "c" else None)
 
     def action_masks(self) -> np.ndarray:
         """(E, C, 5) int8: the reference env's ``action_masks`` per env (padded slots: IDLE only)."""
@@ -551,13 +552,20 @@ def scene_of(road: Road, state: TrafficState, index: int, n_cavs: int) -> Scene:
 
 
 def observe(road: Road, st: TrafficState, c: int, agents_mask: np.ndarray, perception: float,
-            features_range=((-150.0, 150.0), (-12.0, 12.0), (-45.0, 45.0), (-45.0, 45.0))) -> np.ndarray:
+            features_range=((-150.0, 150.0), (-12.0, 12.0), (-45.0, 45.0), (-45.0, 45.0)),
+            tables=None) -> np.ndarray:
     """The reference env's observation of every CAV slot of every scene ``(E, C, 5, 5)`` float32.
 
     For ego e and the other active vehicles j: candidates ``||p_j - p_e|| < perception``; the 4 of smallest
     |s_j - s_e| along e's lane (road order on ties); rows [1, x, y, vx, vy] (ego absolute, others minus
     the ego), each feature ``-1 + (f - f_min) * 2 / (f_max - f_min)``, zero rows where nobody is left. The
-    arithmetic follows ``NumpyMultiAgentKinematicObservation`` step by step (bit-identical)."""
+    arithmetic follows ``NumpyMultiAgentKinematicObservation`` step by step (bit-identical). With
+    ``tables`` (the road's compiled tables) the kernel computes it, to the same values, except where a
+    distance lies at the perception boundary (numpy decides there)."""
+    if tables is not None and _ckernel.EXACT_MATH:
+        obs = _ckernel.observe(tables, st, c, agents_mask, perception, features_range)
+        if obs is not None:
+            return obs
     e, v = st.x.shape
     x, y = st.x, st.y
     vx, vy = st.speed * np.cos(st.heading), st.speed * np.sin(st.heading)

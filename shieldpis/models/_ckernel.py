@@ -144,6 +144,9 @@ def _load():
         lib.shieldpis_headways.restype = None
         lib.shieldpis_headways.argtypes = [ctypes.POINTER(_Road)] + [ctypes.c_int64] * 3 + [_P] * 5 + [
             ctypes.c_double, _P]
+        lib.shieldpis_observe.restype = ctypes.c_int64
+        lib.shieldpis_observe.argtypes = [ctypes.POINTER(_Road)] + [ctypes.c_int64] * 3 + [_P] * 7 + [
+            ctypes.c_double, _P, _P]
         lib.shieldpis_run.restype = ctypes.c_int64
         lib.shieldpis_run.argtypes = [ctypes.POINTER(_Road), ctypes.POINTER(_State)] + [ctypes.c_int64] * 4 + [
             _P, ctypes.c_int64, _P, _P, _P, _P, _P, _P, ctypes.c_int64, _P]
@@ -322,3 +325,24 @@ def headways(tables: RoadTables, x: np.ndarray, y: np.ndarray, lane: np.ndarray,
     lib.shieldpis_headways(ctypes.byref(tables.struct), e, v, arrays[4].shape[1], *[_ptr(a) for a in arrays],
                            float(default), _ptr(out))
     return out
+
+
+def observe(tables: RoadTables, state, c: int, agents_mask: np.ndarray, perception: float,
+            features_range) -> np.ndarray | None:
+    """``fast_merge.observe`` in C: ``(E, C, 5, 5)`` float32, or None where numpy must decide (a distance
+    within 1e-9 of the perception distance, which numpy recomputes as highway-env does, or a key that is not
+    finite)."""
+    lib = _load()
+    e, v = state.x.shape
+    arrays = [np.ascontiguousarray(getattr(state, name), dtype=dtype) for name, dtype in (
+        ("x", _F64), ("y", _F64), ("speed", _F64), ("heading", _F64), ("lane", _I64), ("active", _U8))]
+    if arrays[4].size and (arrays[4].min() < 0 or arrays[4].max() >= tables.n_lanes):
+        raise ValueError("state.lane: lane indices must lie in 0 .. n_lanes - 1")
+    mask = np.ascontiguousarray(agents_mask, dtype=_U8)
+    ranges = np.ascontiguousarray(features_range, dtype=_F64).reshape(4, 2)
+    obs = np.empty((e, c, 5, 5), dtype=np.float32)
+    code = lib.shieldpis_observe(ctypes.byref(tables.struct), e, v, c, *[_ptr(a) for a in arrays], _ptr(mask),
+                                 float(perception), _ptr(ranges), _ptr(obs))
+    if code < 0:
+        raise MemoryError("shieldpis kernel: out of memory")
+    return obs if code == 0 else None

@@ -1116,6 +1116,75 @@ void shieldpis_headways(const RoadT *R, int64_t E, int64_t V, int64_t C, const d
     }
 }
 
+/* ------------------------------------------------------------------ observations */
+
+/*
+ * fast_merge.observe for E scenes of V vehicles whose first C are the CAV slots (x, y, speed, heading, lane,
+ * active (E, V); agents_mask (E, C)): per slot the rows [1, x, y, vx, vy] of the ego (absolute) and of its
+ * 4 nearest candidates along its lane (relative), each feature f as -1 + (v - lo_f) * 2 / (hi_f - lo_f)
+ * (ranges: lo_0, hi_0, ..., lo_3, hi_3), zero rows where nobody is left, as float32 into obs (E, C, 5, 5).
+ * Returns 0, or 1 where a distance lies within 1e-9 of the perception distance or a key is not finite (numpy
+ * function then decides; obs is then incomplete).
+ */
+int64_t shieldpis_observe(const RoadT *R, int64_t E, int64_t V, int64_t C, const double *x, const double *y,
+                          const double *speed, const double *heading, const int64_t *lane, const uint8_t *active,
+                          const uint8_t *agents_mask, double perception, const double *ranges, float *obs) {
+    double *buf = malloc((3 * V + 1) * sizeof(double));
+    if (!buf) return -1;
+    double *vx = buf, *vy = buf + V, *key = buf + 2 * V;
+    double scale[4];
+    for (int f = 0; f < 4; f++) scale[f] = ranges[2 * f + 1] - ranges[2 * f];
+    for (int64_t e = 0; e < E; e++) {
+        const double *xe = x + e * V, *ye = y + e * V;
+        for (int64_t j = 0; j < V; j++) {
+            vx[j] = speed[e * V + j] * cos0(heading[e * V + j]);
+            vy[j] = speed[e * V + j] * sin0(heading[e * V + j]);
+        }
+        for (int64_t i = 0; i < C; i++) {
+            float *out = obs + (e * C + i) * 25;
+            for (int q = 0; q < 25; q++) out[q] = 0.0f;
+            if (!agents_mask[e * C + i]) continue;
+            int64_t l = lane[e * V + i];
+            double sx = R->sx[l], sy = R->sy[l], ux = R->dx[l], uy = R->dy[l];
+            double ex = xe[i], ey = ye[i];
+            double s_ego = (ex - sx) * ux + (ey - sy) * uy;
+            int64_t count = 0;
+            for (int64_t j = 0; j < V; j++) {
+                double dx = xe[j] - ex, dy = ye[j] - ey;
+                double dist = sqrt(dx * dx + dy * dy);
+                if (fabs(dist - perception) <= 1e-9 * perception) {
+                    free(buf);
+                    return 1;
+                }
+                int cand = dist < perception && active[e * V + j] && j != i;
+                double s_j = (xe[j] - sx) * ux + (ye[j] - sy) * uy;
+                key[j] = cand ? fabs(s_j - s_ego) : INFINITY;
+                if (cand && !isfinite(key[j])) {
+                    free(buf);
+                    return 1;
+                }
+                count += cand;
+            }
+            if (count > 4) count = 4;
+            double ego[4] = {ex, ey, vx[i], vy[i]};
+            for (int f = 0; f < 4; f++) out[1 + f] = (float)(-1.0 + (ego[f] - ranges[2 * f]) * 2.0 / scale[f]);
+            out[0] = 1.0f;
+            for (int64_t r = 0; r < count; r++) { /* the r-th smallest key, the first index on ties */
+                int64_t best = -1;
+                for (int64_t j = 0; j < V; j++)
+                    if (key[j] < INFINITY && (best < 0 || key[j] < key[best])) best = j;
+                key[best] = INFINITY;
+                double rel[4] = {xe[best] - ex, ye[best] - ey, vx[best] - vx[i], vy[best] - vy[i]};
+                float *row = out + 5 * (r + 1);
+                row[0] = 1.0f;
+                for (int f = 0; f < 4; f++) row[1 + f] = (float)(-1.0 + (rel[f] - ranges[2 * f]) * 2.0 / scale[f]);
+            }
+        }
+    }
+    free(buf);
+    return 0;
+}
+
 static struct PyModuleDef kernel_module = {PyModuleDef_HEAD_INIT, "_kernel",
                                            "The compiled simulation frame (used through ctypes).", -1, NULL};
 
