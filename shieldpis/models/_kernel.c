@@ -643,18 +643,22 @@ static void frame(const RoadT *R, Work *w, StateT *st, int64_t row, const int64_
     }
 
     /* 2. act */
-    {   /* the IDM free-road term of every vehicle for its own delta (the HVs' own accelerations need it, and
-           MOBIL's evaluations whenever the evaluator's delta is the same), in one call of numpy's power */
+    {   /* the IDM free-road term of every HV for its own delta (its own acceleration needs it, and MOBIL's
+           evaluations whenever the evaluator's delta is the same), in one call of numpy's power; a CAV's is
+           computed when a MOBIL evaluation asks for it (np_pow: the same loop, the same value) */
         double *base = w->t1, *ex = w->t2, *val = w->t3;
+        int64_t m = 0;
         for (int64_t i = 0; i < V; i++) {
+            if (is_cav[i] || !active[i]) continue;
             double v0_idm = np_clip(w->target_speed[i], 0, R->speed_limit[w->lane[i]]);
-            base[i] = np_max(w->speed[i], 0) / fabs(not_zero(v0_idm));
-            ex[i] = delta[i];
+            w->idx[m] = i;
+            base[m] = np_max(w->speed[i], 0) / fabs(not_zero(v0_idm));
+            ex[m++] = delta[i];
         }
-        pow_n(base, ex, val, V);
-        for (int64_t i = 0; i < V; i++) {
-            w->free_acc[i] = COMFORT_ACC_MAX * (1 - val[i]);
-            w->free_delta[i] = delta[i];
+        pow_n(base, ex, val, m);
+        for (int64_t k = 0; k < m; k++) {
+            w->free_acc[w->idx[k]] = COMFORT_ACC_MAX * (1 - val[k]);
+            w->free_delta[w->idx[k]] = delta[w->idx[k]];
         }
     }
     for (int64_t i = 0; i < V; i++) {
