@@ -518,6 +518,41 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
             for scene, p in zip(rows_k, pick_rows):
                 next_rows[int(scene)] = (b_kept, int(p))
 
+    def rollouts_or_current(rows_k, sets_k, same):
+        """``b.rollouts(rows_k, sets_k)``, where the roll-outs marked ``same`` (the scene's current actions)
+        are copied from its current final roll-out instead of simulated again (the same deterministic run)."""
+        if not same.any():
+            return b.rollouts(rows_k, sets_k)
+        n, run, cur = len(rows_k), np.flatnonzero(~same), np.flatnonzero(same)
+        ran = b.rollouts(rows_k[run], sets_k[run]) if len(run) else None
+        out = []
+        for q, arr in enumerate((states, crashed, targets, None, sep, conflict)):
+            if arr is None:
+                out.append(None)
+                continue
+            whole = np.empty((n,) + arr.shape[1:], dtype=arr.dtype)
+            whole[cur] = arr[rows_k[cur]]
+            if ran is not None:
+                whole[run] = ran[q]
+            out.append(whole)
+        if keep_next:
+            arrays = {f.name: np.empty((n,) + getattr(kept, f.name).shape[1:], dtype=getattr(kept, f.name).dtype)
+                      for f in fields(kept)}
+            groups: dict[int, tuple] = {}  # where each current final roll-out's kept state lies
+            for j, scene in zip(cur, rows_k[cur]):
+                source, p = next_rows.get(int(scene), (kept, int(scene)))
+                group = groups.setdefault(id(source), (source, [], []))
+                group[1].append(j)
+                group[2].append(p)
+            for source, js, ps in groups.values():
+                for name, arr in arrays.items():
+                    arr[js] = getattr(source, name)[ps]
+            if ran is not None:
+                for name, arr in arrays.items():
+                    arr[run] = getattr(ran[3], name)
+            out[3] = TrafficState(**arrays)
+        return tuple(out)
+
     for r in range(c):
         at_rank = np.flatnonzero(counts > r)
         slot = order[at_rank, r]
@@ -533,7 +568,7 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
             pairs_row, pairs_cand, owner = np.array(pairs_row), np.array(pairs_cand), np.array(owner)
             sets = b.current[pairs_row].copy()
             sets[np.arange(len(pairs_row)), slots[owner]] = pairs_cand
-            rb = b.rollouts(pairs_row, sets)
+            rb = rollouts_or_current(pairs_row, sets, pairs_cand == b.current[pairs_row, slots[owner]])
             b_conflict = rb[5]
             ego = cav_cols[pairs_row, slots[owner]]
             margins = b.margins(pairs_row, ego, pairs_cand, rb[0], rb[2])
