@@ -226,12 +226,15 @@ def test_correct_state_asks_a_shield_that_is_not_batched_scene_by_scene_and_keep
 
 
 def test_correct_state_next_state_is_the_env_step():
-    fast = FastMergeEnv(6, config={"mode": "hard"})
-    fast.reset(seed=9)
-    plain = FastMergeEnv(6, config={"mode": "hard"})
-    plain.reset(seed=9)
+    """The state the SEM keeps from its final roll-outs is the env step of the executed actions, over enough
+    scenes and steps that final roll-outs come from every source: the proposal's, a candidate batch, and a
+    candidate equal to the current action (whose roll-out is taken from an earlier batch)."""
+    fast = FastMergeEnv(64, config={"mode": "hard"})
+    fast.reset(seed=0)
+    plain = FastMergeEnv(64, config={"mode": "hard"})
+    plain.reset(seed=0)
     shield = make_shield("sem")
-    for a in _random_actions(fast, 9, 6):
+    for a in _random_actions(fast, 0, 80):
         out = correct_state(shield, fast.road, fast.state, fast.n_cavs, a, fast.sim)
         fast.step(out.actions)
         plain.step(out.actions)
