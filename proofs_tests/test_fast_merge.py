@@ -226,21 +226,27 @@ def test_correct_state_asks_a_shield_that_is_not_batched_scene_by_scene_and_keep
 
 
 def test_correct_state_next_state_is_the_env_step():
-    """The state the SEM keeps from its final roll-outs is the env step of the executed actions, over enough
-    scenes and steps that final roll-outs come from every source: the proposal's, a candidate batch, and a
-    candidate equal to the current action (whose roll-out is taken from an earlier batch)."""
-    fast = FastMergeEnv(64, config={"mode": "hard"})
+    """The state the SEM keeps from its final roll-outs is the env step of the executed actions (for the
+    envs whose episode goes on; the others are reset by the step), over enough scenes and steps that final
+    roll-outs come from every source: the proposal's, a candidate batch, and a candidate equal to the current
+    action after an earlier rank changed its action (its roll-out is taken from that rank's batch)."""
+    fast = FastMergeEnv(256, config={"mode": "hard"})
     fast.reset(seed=0)
-    plain = FastMergeEnv(64, config={"mode": "hard"})
+    plain = FastMergeEnv(256, config={"mode": "hard"})
     plain.reset(seed=0)
     shield = make_shield("sem")
+    ended = 0
     for a in _random_actions(fast, 0, 80):
         out = correct_state(shield, fast.road, fast.state, fast.n_cavs, a, fast.sim)
         fast.step(out.actions)
-        plain.step(out.actions)
+        _, _, terminated, truncated, _ = plain.step(out.actions)
+        going = ~(terminated | truncated)
+        ended += int((~going).sum())
         for name in ("x", "y", "heading", "speed", "lane", "target_lane", "target_speed", "timer", "crashed"):
-            assert np.array_equal(getattr(out.next_state, name), getattr(plain.state, name), equal_nan=True)
+            assert np.array_equal(getattr(out.next_state, name)[going], getattr(plain.state, name)[going],
+                                  equal_nan=True)
         assert np.array_equal(fast.state.x, plain.state.x)
+    assert ended > 0
 
 
 # ------------------------------------------------------------------------------------------ vector env API
