@@ -266,30 +266,22 @@ static void coordinates(const RoadT *R, Work *w, int64_t from, int64_t to) {
     for (int64_t l = 0; l < L; l++) {
         double sx = R->sx[l], sy = R->sy[l], dx = R->dx[l], dy = R->dy[l], nx = R->nx[l], ny = R->ny[l];
         double half = R->width[l] / 2 + ON_LANE_MARGIN, lo = -VEHICLE_LENGTH, hi = R->length[l] + VEHICLE_LENGTH;
-        int along_x = (int)R->along_x;
-        if (!R->sine[l]) { /* straight lanes: no branch */
-            for (int64_t n = from; n < to; n++) {
-                int64_t k = n * L + l;
-                double ex = w->x[n] - sx, ey = w->y[n] - sy;
-                double s = along_x ? ex : ex * dx + ey * dy, r = along_x ? ey : ex * nx + ey * ny;
-                w->s[k] = s;
-                w->r[k] = r;
-                w->r_done[k] = 1;
-                ON(w, n, l) = (uint8_t)((lo <= s) & (s < hi) & (w->present[n] != 0) & (fabs(r) <= half));
-            }
-            continue;
-        }
+        int along_x = (int)R->along_x, sine = R->sine[l];
         for (int64_t n = from; n < to; n++) {
             int64_t k = n * L + l;
             double ex = w->x[n] - sx, ey = w->y[n] - sy;
             double s = along_x ? ex : ex * dx + ey * dy, r = along_x ? ey : ex * nx + ey * ny;
             w->s[k] = s;
             w->r[k] = r;
-            w->r_done[k] = 0;
-            int in_range = (lo <= s) && (s < hi) && w->present[n];
-            if (!in_range) ON(w, n, l) = 0;
-            else if (abs_r_bound(R, w, n, l) > half) ON(w, n, l) = 0; /* |r| > half for sure */
-            else ON(w, n, l) = fabs(RR(R, w, n, l)) <= half;
+            w->r_done[k] = !sine;
+            if (!sine) /* a straight lane: no branch */
+                ON(w, n, l) = (uint8_t)((lo <= s) & (s < hi) & (w->present[n] != 0) & (fabs(r) <= half));
+            else if (!((lo <= s) && (s < hi) && w->present[n]))
+                ON(w, n, l) = 0;
+            else if (abs_r_bound(R, w, n, l) > half)
+                ON(w, n, l) = 0; /* |r| > half for sure */
+            else
+                ON(w, n, l) = fabs(RR(R, w, n, l)) <= half;
         }
     }
 }

@@ -466,6 +466,18 @@ class _Batch:
         return _margins(self.road, self.objects, self.state, rows, ego, cands, states, targets)
 
 
+def _fill_rows(arrays: dict[str, np.ndarray], places) -> None:
+    """``arrays[name][dest] = getattr(source, name)[row]`` for every ``(dest, (source, row))`` of
+    ``places`` and every field name: one fancy-index assignment per source state and field."""
+    groups: dict[int, tuple] = {}
+    for dest, (source, row) in places:
+        group = groups.setdefault(id(source), (source, [], []))
+        group[1].append(dest)
+        group[2].append(row)
+    for source, dests, rows in groups.values():
+        for name, arr in arrays.items():
+            arr[dests] = getattr(source, name)[rows]
+
 class _Traces(Sequence):
     """``BatchDecision.trace``: per scene, its CAVs' actions after each of its ranks, read off the snapshots
     of all scenes' actions taken after each rank (one copy per rank, not one per scene and rank)."""
@@ -538,15 +550,9 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
         if keep_next:
             arrays = {f.name: np.empty((n,) + getattr(kept, f.name).shape[1:], dtype=getattr(kept, f.name).dtype)
                       for f in fields(kept)}
-            groups: dict[int, tuple] = {}  # where each current final roll-out's kept state lies
-            for j, scene in zip(cur, rows_k[cur]):
-                source, p = next_rows.get(int(scene), (kept, int(scene)))
-                group = groups.setdefault(id(source), (source, [], []))
-                group[1].append(j)
-                group[2].append(p)
-            for source, js, ps in groups.values():
-                for name, arr in arrays.items():
-                    arr[js] = getattr(source, name)[ps]
+            # where each current final roll-out's kept state lies
+            _fill_rows(arrays, ((j, next_rows.get(int(scene), (kept, int(scene)))) for j, scene in
+                                zip(cur, rows_k[cur])))
             if ran is not None:
                 for name, arr in arrays.items():
                     arr[run] = getattr(ran[3], name)
@@ -651,14 +657,7 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
         next_state = kept
         if next_rows:
             arrays = {f.name: np.array(getattr(kept, f.name)) for f in fields(kept)}
-            groups: dict[int, tuple] = {}  # the scenes whose final roll-out is in one candidate batch
-            for scene, (b_kept, p) in next_rows.items():
-                group = groups.setdefault(id(b_kept), (b_kept, [], []))
-                group[1].append(scene)
-                group[2].append(p)
-            for b_kept, scenes, picks in groups.values():
-                for name, arr in arrays.items():
-                    arr[scenes] = getattr(b_kept, name)[picks]
+            _fill_rows(arrays, next_rows.items())  # the scenes whose final roll-out is in a candidate batch
             next_state = TrafficState(**arrays)
     if full_separation:
         certified = _certified(shield, sep, crashed, cav_cols, valid)
