@@ -394,7 +394,7 @@ def _margins(road: Road, objects: Objects, state: TrafficState, rows: np.ndarray
         g = g if signed else np.abs(g)
         return np.where(present[:, j, None], g, np.inf)
 
-    change = np.isin(cands, (control.LANE_LEFT, control.LANE_RIGHT)) & (target_lane != lane0)
+    change = ((cands == control.LANE_LEFT) | (cands == control.LANE_RIGHT)) & (target_lane != lane0)
     lane_change = np.minimum.reduce([gap(1, False), gap(2, False), gap(3, False), gap(4, False)])
     keep = gap(1, True)
     d = np.where(change[:, None], lane_change, keep)
@@ -465,6 +465,19 @@ class _Batch:
             self.objects = Objects.gather(self.road, self.state, obstacle_lanes(self.road))
         return _margins(self.road, self.objects, self.state, rows, ego, cands, states, targets)
 
+
+def _candidate_pairs(available: np.ndarray, current: np.ndarray, scenes: np.ndarray, slots: np.ndarray,
+                     skip_current: bool):
+    """The SEM's candidates of CAV ``slots[j]`` of scene ``scenes[j]``, every j, in candidate order (without
+    its current action with ``skip_current``): ``(pairs_row, pairs_cand, owner, bounds)``, pair p the
+    candidate ``pairs_cand[p]`` of scene ``pairs_row[p]`` for query ``owner[p]``; query j owns the pairs
+    ``bounds[j]`` to ``bounds[j + 1]``."""
+    order = np.array(_CANDIDATE_ORDER, dtype=np.int64)
+    avail = available[scenes, slots][:, order]  # (J, 5) in candidate order
+    if skip_current:
+        avail = avail & (order[None, :] != current[scenes, slots][:, None])
+    owner, which = np.nonzero(avail)  # row-major: query by query, candidates in order
+    return scenes[owner], order[which], owner, np.searchsorted(owner, np.arange(len(scenes) + 1))
 
 def _fill_rows(arrays: dict[str, np.ndarray], places) -> None:
     """``arrays[name][dest] = getattr(source, name)[row]`` for every ``(dest, (source, row))`` of
@@ -565,13 +578,7 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
         need = conflict[at_rank, slot]
         scenes, slots = at_rank[need], slot[need]
         if len(scenes):
-            pairs_row, pairs_cand, owner = [], [], []
-            for j, (k, i) in enumerate(zip(scenes, slots)):
-                cands = [a for a in _CANDIDATE_ORDER if b.available[k, i, a]]
-                pairs_row += [k] * len(cands)
-                pairs_cand += cands
-                owner += [j] * len(cands)
-            pairs_row, pairs_cand, owner = np.array(pairs_row), np.array(pairs_cand), np.array(owner)
+            pairs_row, pairs_cand, owner, bounds = _candidate_pairs(b.available, b.current, scenes, slots, False)
             sets = b.current[pairs_row].copy()
             sets[np.arange(len(pairs_row)), slots[owner]] = pairs_cand
             rb = rollouts_or_current(pairs_row, sets, pairs_cand == b.current[pairs_row, slots[owner]])
@@ -583,7 +590,7 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
                 b_conflict & keep[pairs_row]).any(axis=1)
             picks_scene, picks_row = [], []
             for j, (k, i) in enumerate(zip(scenes, slots)):
-                mine = np.flatnonzero(owner == j)
+                mine = np.arange(bounds[j], bounds[j + 1])
                 acc, m = acceptable[mine], margins[mine]
                 if acc.any():
                     pick = int(np.flatnonzero(acc)[np.argmax(m[acc])])
@@ -611,15 +618,9 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
             slot = order[at_rank, r]
             need = conflict[at_rank, slot]
             scenes, slots = at_rank[need], slot[need]
-            pairs_row, pairs_cand, owner = [], [], []
-            for j, (k, i) in enumerate(zip(scenes, slots)):
-                cands = [a for a in _CANDIDATE_ORDER if b.available[k, i, a] and a != b.current[k, i]]
-                pairs_row += [k] * len(cands)
-                pairs_cand += cands
-                owner += [j] * len(cands)
-            if not pairs_row:
+            pairs_row, pairs_cand, owner, bounds = _candidate_pairs(b.available, b.current, scenes, slots, True)
+            if not len(pairs_row):
                 continue
-            pairs_row, pairs_cand, owner = np.array(pairs_row), np.array(pairs_cand), np.array(owner)
             sets = b.current[pairs_row].copy()
             sets[np.arange(len(pairs_row)), slots[owner]] = pairs_cand
             rb = b.rollouts(pairs_row, sets)
@@ -630,7 +631,7 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
             margins = None
             picks_scene, picks_row = [], []
             for j, (k, i) in enumerate(zip(scenes, slots)):
-                mine = np.flatnonzero(owner == j)
+                mine = np.arange(bounds[j], bounds[j + 1])
                 if not len(mine):
                     continue
                 rollouts[k] += len(mine)
