@@ -383,7 +383,9 @@ def test_observations_on_the_kernel_equal_numpy(mode):
         if step % 3 == 2:  # most vehicles far away
             st_.x[:, 3:] += 500.0
         want = observe(env.road, st_, c, mask, perception)
-        np.testing.assert_array_equal(observe(env.road, st_, c, mask, perception, tables=env.sim._tables), want)
+        got = observe(env.road, st_, c, mask, perception, tables=env.sim._tables)
+        assert got.dtype == want.dtype == np.float32
+        np.testing.assert_array_equal(got, want)
         env.step(rng.integers(0, 5, size=(env.num_envs, c)))
     st_ = env.state.copy()
     st_.x[:, 1], st_.y[:, 1] = st_.x[:, 0] + perception, st_.y[:, 0]  # exactly at the boundary: numpy's test

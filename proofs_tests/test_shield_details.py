@@ -362,6 +362,7 @@ def test_the_envs_batched_sem_path_equals_the_sem_on_near_touching_queues(config
         want = shield.correct(sc, {f"cav{i}": int(codes[k, i]) for i in range(n)})
         assert [want.actions[f"cav{i}"] for i in range(n)] == out.actions[k, :n].tolist()
         assert [want.certificates[f"cav{i}"].certified for i in range(n)] == out.certified[k, :n].tolist()
+        assert not out.certified[k, n:].any()  # padded slots are never certified
         assert [f"cav{i}" for i in out.order[k]] == want.extra["priority_order"]
         assert [t[:n].tolist() for t in out.trace[k]] == want.extra["trace"]
         assert [f"cav{i}" for i in out.repaired[k]] == want.extra["repaired"]
@@ -671,6 +672,23 @@ def test_the_batched_margins_and_priorities_are_the_sems():
     sem_a, sem_b = make_shield("sem", seed=5), make_shield("sem", seed=5)
     np.testing.assert_array_equal(_priorities(sem_a, scene.road, state, np.zeros((1, 1), np.int64), valid)[0],
                                   sem_b.priorities(scene))
+
+
+def test_the_batched_margins_find_the_second_obstacle_of_a_road_as_a_leader():
+    """On a road with two obstacles, the second one ahead of the CAV on its lane: ``batch._margins`` takes
+    that obstacle's position (not the first's) as the leader's, as ``sem.safety_margins`` does."""
+    from shieldpis.shields.sem import safety_margins
+
+    base = _two_lane_scene().to_dict()
+    base["road"] = {"lanes": [lane.to_dict() for lane in _two_lane_scene().road.lanes],
+                    "obstacles": [{"x": 60.0, "y": 0.0}, {"x": 356.0, "y": 4.0}]}
+    scene = Scene.from_dict(base)
+    cands = np.array([1, 3, 4])
+    trajs = [joint_rollout(scene, {"cav0": int(a)}) for a in cands]
+    states, targets = np.stack([t.states for t in trajs]), np.stack([t.target_lane for t in trajs])
+    want = safety_margins(scene, 0, cands, states, targets)
+    np.testing.assert_array_equal(_batched_margins(scene, cands, states, targets), want)
+    assert want[0] < 16.0  # the obstacle 16 m ahead (centres) is the leader
 
 
 def test_correct_state_without_a_simulator_and_with_the_qp_profiles():
