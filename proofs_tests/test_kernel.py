@@ -352,7 +352,7 @@ def test_headway_distances_on_the_kernel_equal_numpy(mode):
     for _ in range(60):
         st_ = env.state
         want = headway_distances(env.road, st_, c, 60.0)
-        np.testing.assert_array_equal(headway_distances(env.road, st_, c, 60.0, env.sim._tables), want)
+        np.testing.assert_array_equal(headway_distances(env.road, st_, c, 60.0, env.sim.exact_tables), want)
         one, two = make_shield("sem", seed=3), make_shield("sem", seed=3)
         np.testing.assert_array_equal(_priorities(one, env.road, st_, cols, valid, env.sim),
                                       _priorities(two, env.road, st_, cols, valid))
@@ -383,7 +383,7 @@ def test_observations_on_the_kernel_equal_numpy(mode):
         if step % 3 == 2:  # most vehicles far away
             st_.x[:, 3:] += 500.0
         want = observe(env.road, st_, c, mask, perception)
-        got = observe(env.road, st_, c, mask, perception, tables=env.sim._tables)
+        got = observe(env.road, st_, c, mask, perception, tables=env.sim.exact_tables)
         assert got.dtype == want.dtype == np.float32
         np.testing.assert_array_equal(got, want)
         env.step(rng.integers(0, 5, size=(env.num_envs, c)))
@@ -391,5 +391,5 @@ def test_observations_on_the_kernel_equal_numpy(mode):
     st_.x[:, 1], st_.y[:, 1] = st_.x[:, 0] + perception, st_.y[:, 0]  # exactly at the boundary: numpy's test
     assert _ckernel.observe(env.sim._tables, st_, c, env.agents_mask, perception,
                             ((-150.0, 150.0), (-12.0, 12.0), (-45.0, 45.0), (-45.0, 45.0))) is None
-    np.testing.assert_array_equal(observe(env.road, st_, c, env.agents_mask, perception, tables=env.sim._tables),
+    np.testing.assert_array_equal(observe(env.road, st_, c, env.agents_mask, perception, tables=env.sim.exact_tables),
                                   observe(env.road, st_, c, env.agents_mask, perception))

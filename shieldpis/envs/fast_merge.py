@@ -465,7 +465,7 @@ class FastMergeEnv(VectorEnv):
     def _observe(self, rows=None) -> np.ndarray:
         st, mask, *_ = self._rows(rows)
         return observe(self.road, st, self.max_cavs, mask, self._ref.PERCEPTION_DISTANCE,
-                       tables=self.sim._tables if self.sim.kernel == "c" else None)
+                       tables=self.sim.exact_tables)
 
     def action_masks(self) -> np.ndarray:
         """(E, C, 5) int8: the reference env's ``action_masks`` per env (padded slots: IDLE only)."""
@@ -475,8 +475,7 @@ class FastMergeEnv(VectorEnv):
         """The info arrays of the envs ``rows`` (all when None); ``codes``: the executed actions (None: a reset)."""
         st, mask, n, n_hvs, decisions = self._rows(rows)
         c = self.max_cavs
-        terms = reward_terms(self.road, st, c, self.config, self._merge_lane,
-                             self.sim._tables if self.sim.kernel == "c" else None)
+        terms = reward_terms(self.road, st, c, self.config, self._merge_lane, self.sim.exact_tables)
         cfg = self.config
         total = 0.0 + cfg["collision_reward"] * terms["collision_reward"]  # Python sum's order
         for name in _REWARD_TERMS[1:]:
@@ -560,9 +559,9 @@ def observe(road: Road, st: TrafficState, c: int, agents_mask: np.ndarray, perce
     |s_j - s_e| along e's lane (road order on ties); rows [1, x, y, vx, vy] (ego absolute, others minus
     the ego), each feature ``-1 + (f - f_min) * 2 / (f_max - f_min)``, zero rows where nobody is left. The
     arithmetic follows ``NumpyMultiAgentKinematicObservation`` step by step (bit-identical). With
-    ``tables`` (the road's compiled tables) the kernel computes it, to the same values, except where a
+    ``tables`` (``Simulator.exact_tables``) the kernel computes it, to the same values, except where a
     distance lies at the perception boundary (numpy decides there)."""
-    if tables is not None and _ckernel.EXACT_MATH:
+    if tables is not None:
         obs = _ckernel.observe(tables, st, c, agents_mask, perception, features_range)
         if obs is not None:
             return obs
@@ -605,7 +604,7 @@ def observe(road: Road, st: TrafficState, c: int, agents_mask: np.ndarray, perce
 def headway_distances(road: Road, st: TrafficState, c: int, default: float = 60.0, tables=None) -> np.ndarray:
     """``PaperMergeEnv.headway_distance`` of every CAV slot ``(E, C)``: the smallest x gap to an active
     vehicle ahead whose lane is the CAV's or ``next_lane`` of it, at most ``default`` [m]. With ``tables``
-    (the road's compiled tables, ``Simulator._tables``) computed by the kernel, to the same values."""
+    (``Simulator.exact_tables``) computed by the kernel, to the same values."""
     if tables is not None:
         cols = np.broadcast_to(np.arange(c), (st.x.shape[0], c))
         return _ckernel.headways(tables, st.x, st.y, st.lane, st.active, cols, default)

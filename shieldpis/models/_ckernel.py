@@ -228,19 +228,11 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
         block = blocks[dtype]
         for k, name in enumerate(names):
             block[k] = getattr(state, name)
-    pointers = []
-    for block in blocks.values():
-        base, stride = _ptr(block), block.strides[0]
-        pointers += [base + k * stride for k in range(block.shape[0])]
-    st = _State(*[pointers[k] for k in _STRUCT_ORDER])
+    st = _state_struct(blocks)
     kept_blocks, kept_ref = None, None
-    if keep_at is not None:
-        kept_blocks = {dtype: block.copy() for dtype, block in blocks.items()}
-        kept_pointers = []
-        for block in kept_blocks.values():
-            base, stride = _ptr(block), block.strides[0]
-            kept_pointers += [base + k * stride for k in range(block.shape[0])]
-        kept_st = _State(*[kept_pointers[k] for k in _STRUCT_ORDER])
+    if keep_at is not None:  # the kernel writes every written field of every scene there; _fields reads no other
+        kept_blocks = {dtype: np.empty_like(block) for dtype, block in blocks.items()}
+        kept_st = _state_struct(kept_blocks)
         kept_ref = ctypes.byref(kept_st)
     sched_ptr, horizon = None, 0
     if schedule is not None:
@@ -272,6 +264,15 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
     if kept_blocks is not None:
         return _fields(state, blocks), recorded, _fields(state, kept_blocks)
     return _fields(state, blocks), recorded
+
+
+def _state_struct(blocks: dict) -> _State:
+    """The kernel's view of the fields in ``blocks`` (one block per dtype, the fields at fixed offsets)."""
+    pointers = []
+    for block in blocks.values():
+        base, stride = _ptr(block), block.strides[0]
+        pointers += [base + k * stride for k in range(block.shape[0])]
+    return _State(*[pointers[k] for k in _STRUCT_ORDER])
 
 
 def _fields(state, blocks: dict) -> dict:

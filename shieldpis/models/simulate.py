@@ -63,6 +63,13 @@ class Simulator:
             self._behaviour_of = cached
         return cached[1]
 
+    @property
+    def exact_tables(self):
+        """The road's compiled tables where the kernel runs and rounds as numpy (``_ckernel.EXACT_MATH``): the
+        C routines beside the frame (observations, headways, the SEM's tests) then give numpy's values;
+        None where numpy must compute them."""
+        return self._tables if self.kernel == "c" and _ckernel.EXACT_MATH else None
+
     def run(self, state: TrafficState, n_frames: int, frames_per_decision: int = 1,
             schedule: np.ndarray | None = None, accelerations: np.ndarray | None = None, record: bool = False,
             keep_at: int | None = None):

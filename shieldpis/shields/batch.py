@@ -318,7 +318,8 @@ def _merge_lanes(road: Road) -> np.ndarray:
 def _priorities(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, valid: np.ndarray,
                 sim: Simulator | None = None) -> np.ndarray:
     """``SEMShield.priorities`` of every CAV slot ``(E, C)``; the noise drawn in scene order (-inf padded).
-    With ``sim`` on the compiled kernel, its headway distances are the kernel's (the same values)."""
+    With ``sim`` (on this road) whose kernel rounds as numpy, its headway distances are the kernel's (the
+    same values)."""
     from shieldpis.shields.sem import HEADWAY_DEFAULT
 
     e = state.shape[0]
@@ -329,8 +330,9 @@ def _priorities(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, v
     s, _ = road.lane_coordinates(lane, x, y)
     p_m = np.where(merge, 0.5, 0.0)
     p_e = np.where(merge, s / road.length[lane], 0.0)
-    if sim is not None and sim.kernel == "c" and sim.road is road:
-        d = _ckernel.headways(sim._tables, state.x, state.y, state.lane, state.active, cav_cols, HEADWAY_DEFAULT)
+    tables = sim.exact_tables if sim is not None and sim.road is road else None
+    if tables is not None:
+        d = _ckernel.headways(tables, state.x, state.y, state.lane, state.active, cav_cols, HEADWAY_DEFAULT)
     else:
         nxt = road.next_lane_many(lane, np.stack([x, y], axis=-1))
         ahead = state.x[:, None, :] > x[..., None]  # (E, C, V)
@@ -448,7 +450,7 @@ class _Batch:
             conflict = _conflicts(self.shield, sep, crashed, self.cav_cols, rows, self.valid)
             return states, crashed, targets, kept, sep, conflict
         # lean: no separation array, its two tests per CAV slot (the certificate's in the slot of the array)
-        if self.sim.kernel == "c" and _ckernel.EXACT_MATH:  # in C, rounding as numpy
+        if self.sim.exact_tables is not None:  # in C, rounding as numpy
             d = self.shield.safety_distance
             within, short = _ckernel.near_flags(states, self.state.length[rows], self.state.width[rows],
                                                 self.state.active[rows], self.cav_cols[rows], self.valid[rows],
@@ -479,6 +481,7 @@ def _candidate_pairs(available: np.ndarray, current: np.ndarray, scenes: np.ndar
     owner, which = np.nonzero(avail)  # row-major: query by query, candidates in order
     return scenes[owner], order[which], owner, np.searchsorted(owner, np.arange(len(scenes) + 1))
 
+
 def _fill_rows(arrays: dict[str, np.ndarray], places) -> None:
     """``arrays[name][dest] = getattr(source, name)[row]`` for every ``(dest, (source, row))`` of
     ``places`` and every field name: one fancy-index assignment per source state and field."""
@@ -490,6 +493,7 @@ def _fill_rows(arrays: dict[str, np.ndarray], places) -> None:
     for source, dests, rows in groups.values():
         for name, arr in arrays.items():
             arr[dests] = getattr(source, name)[rows]
+
 
 class _Traces(Sequence):
     """``BatchDecision.trace``: per scene, its CAVs' actions after each of its ranks, read off the snapshots
