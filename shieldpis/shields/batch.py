@@ -495,6 +495,39 @@ def _fill_rows(arrays: dict[str, np.ndarray], places) -> None:
             arr[dests] = getattr(source, name)[rows]
 
 
+def _first_best(acceptable: np.ndarray, margins: np.ndarray, owner: np.ndarray, n: int) -> np.ndarray:
+    """Per query j of pairs ``owner`` (nondecreasing), what ``np.flatnonzero(acc)[np.argmax(m[acc])]`` gives
+    on its pairs (acc, m the query's acceptable flags and margins), as a pair index: the first acceptable
+    pair of largest margin, a NaN margin counting as the largest (numpy's argmax); -1 where none is
+    acceptable."""
+    masked = np.where(acceptable, margins, -np.inf)
+    best = np.full(n, -np.inf)
+    np.maximum.at(best, owner, masked)  # NaN propagates: the query's best is NaN where an acceptable one is
+    top = best[owner]
+    hit = acceptable & ((masked == top) | (np.isnan(masked) & np.isnan(top)))
+    idx = np.flatnonzero(hit)
+    first = idx[np.r_[True, owner[idx][1:] != owner[idx][:-1]]] if len(idx) else idx
+    picks = np.full(n, -1, dtype=np.int64)
+    picks[owner[first]] = first
+    return picks
+
+
+class _Orders(Sequence):
+    """``BatchDecision.order``: per scene, its CAV slots in priority order, read off the ``(E, C)`` order."""
+
+    def __init__(self, order: np.ndarray, counts: np.ndarray) -> None:
+        self._order, self._counts = order, counts
+
+    def __len__(self) -> int:
+        return len(self._counts)
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self[j] for j in range(len(self))[k]]
+        k = range(len(self))[k]
+        return list(self._order[k, : self._counts[k]])
+
+
 class _Traces(Sequence):
     """``BatchDecision.trace``: per scene, its CAVs' actions after each of its ranks, read off the snapshots
     of all scenes' actions taken after each rank (one copy per rank, not one per scene and rank)."""
@@ -529,7 +562,7 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
     if has_cavs.any():
         prio = _priorities(shield, road, state, cav_cols, valid, sim)
         order = np.argsort(np.where(valid, -prio, np.inf), axis=1, kind="stable")  # valid slots first
-    orders = [list(order[k, : counts[k]]) for k in range(e)]
+    orders = _Orders(order, counts)
     fallbacks: list[dict[int, str]] = [{} for _ in range(e)]
     snapshots: list[np.ndarray] = []  # the actions of every scene after each rank
     repaired: list[list[int]] = [[] for _ in range(e)]
@@ -543,13 +576,14 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
         states[rows_k], crashed[rows_k], targets[rows_k] = b_states[pick_rows], b_crashed[pick_rows], b_targets[
             pick_rows]
         sep[rows_k], conflict[rows_k] = b_sep[pick_rows], b_conflict[pick_rows]
-        if keep_next:
-            for scene, p in zip(rows_k, pick_rows):
-                next_rows[int(scene)] = (b_kept, int(p))
+        if keep_next:  # where the kept state lies: a row of a batch's kept states (a list: each row's place)
+            for scene, p in zip(rows_k.tolist(), pick_rows.tolist()):
+                next_rows[scene] = b_kept[p] if isinstance(b_kept, list) else (b_kept, p)
 
     def rollouts_or_current(rows_k, sets_k, same):
         """``b.rollouts(rows_k, sets_k)``, where the roll-outs marked ``same`` (the scene's current actions)
-        are copied from its current final roll-out instead of simulated again (the same deterministic run)."""
+        are copied from its current final roll-out instead of simulated again (the same deterministic run).
+        Where some are copied, the kept item is the list of each row's place ``(kept states, row)``."""
         if not same.any():
             return b.rollouts(rows_k, sets_k)
         n, run, cur = len(rows_k), np.flatnonzero(~same), np.flatnonzero(same)
@@ -565,15 +599,12 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
                 whole[run] = ran[q]
             out.append(whole)
         if keep_next:
-            arrays = {f.name: np.empty((n,) + getattr(kept, f.name).shape[1:], dtype=getattr(kept, f.name).dtype)
-                      for f in fields(kept)}
-            # where each current final roll-out's kept state lies
-            _fill_rows(arrays, ((j, next_rows.get(int(scene), (kept, int(scene)))) for j, scene in
-                                zip(cur, rows_k[cur])))
-            if ran is not None:
-                for name, arr in arrays.items():
-                    arr[run] = getattr(ran[3], name)
-            out[3] = TrafficState(**arrays)
+            places: list = [None] * n
+            for j, scene in zip(cur.tolist(), rows_k[cur].tolist()):
+                places[j] = next_rows.get(scene, (kept, scene))
+            for q, j in enumerate(run.tolist()):
+                places[j] = (ran[3], q)
+            out[3] = places
         return tuple(out)
 
     for r in range(c):
@@ -592,23 +623,19 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
             keep = decided & ~conflict  # (E, C) decided CAVs not in conflict now
             acceptable = ~b_conflict[np.arange(len(pairs_row)), slots[owner]] & ~(
                 b_conflict & keep[pairs_row]).any(axis=1)
-            picks_scene, picks_row = [], []
-            for j, (k, i) in enumerate(zip(scenes, slots)):
+            picks = _first_best(acceptable, margins, owner, len(scenes))
+            for j in np.flatnonzero(picks < 0).tolist():  # no acceptable candidate: the fallback
+                k, i = int(scenes[j]), int(slots[j])
                 mine = np.arange(bounds[j], bounds[j + 1])
-                acc, m = acceptable[mine], margins[mine]
-                if acc.any():
-                    pick = int(np.flatnonzero(acc)[np.argmax(m[acc])])
+                if shield.fallback == "max-margin":
+                    pick = int(np.argmax(margins[mine]))
                 else:
-                    if shield.fallback == "max-margin":
-                        pick = int(np.argmax(m))
-                    else:
-                        pick = int(np.argmin(_set_points(state, k, cav_cols[k, i], pairs_cand[mine], grid)))
-                    fallbacks[k][int(i)] = f"{shield.fallback}: {ACTIONS[pairs_cand[mine][pick]]}"
-                b.current[k, i] = pairs_cand[mine][pick]
-                rollouts[k] += len(mine)
-                picks_scene.append(k)
-                picks_row.append(mine[pick])
-            adopt(np.array(picks_scene), np.array(picks_row), rb)
+                    pick = int(np.argmin(_set_points(state, k, cav_cols[k, i], pairs_cand[mine], grid)))
+                fallbacks[k][i] = f"{shield.fallback}: {ACTIONS[pairs_cand[mine][pick]]}"
+                picks[j] = mine[pick]
+            b.current[scenes, slots] = pairs_cand[picks]
+            rollouts[scenes] += np.diff(bounds)  # one query per scene at a rank
+            adopt(scenes, picks, rb)
         decided[at_rank, slot] = True
         snapshots.append(b.current.copy())
 
@@ -632,29 +659,20 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
             clear = ~conflict & valid  # (E, C)
             acceptable = ~b_conflict[np.arange(len(pairs_row)), slots[owner]] & ~(
                 b_conflict & clear[pairs_row]).any(axis=1)
-            margins = None
-            picks_scene, picks_row = [], []
-            for j, (k, i) in enumerate(zip(scenes, slots)):
-                mine = np.arange(bounds[j], bounds[j + 1])
-                if not len(mine):
-                    continue
-                rollouts[k] += len(mine)
-                acc = acceptable[mine]
-                if not acc.any():
-                    continue
-                if margins is None:
-                    ego = cav_cols[pairs_row, slots[owner]]
-                    margins = b.margins(pairs_row, ego, pairs_cand, rb[0], rb[2])
-                m = margins[mine]
-                pick = int(np.flatnonzero(acc)[np.argmax(m[acc])])
-                b.current[k, i] = pairs_cand[mine][pick]
-                fallbacks[k].pop(int(i), None)
-                repaired[k].append(int(i))
-                repaired_now[k] = True
-                picks_scene.append(k)
-                picks_row.append(mine[pick])
-            if picks_scene:
-                adopt(np.array(picks_scene), np.array(picks_row), rb)
+            rollouts[scenes] += np.diff(bounds)
+            if not acceptable.any():
+                continue
+            ego = cav_cols[pairs_row, slots[owner]]
+            margins = b.margins(pairs_row, ego, pairs_cand, rb[0], rb[2])
+            picks = _first_best(acceptable, margins, owner, len(scenes))
+            fixed = np.flatnonzero(picks >= 0)
+            scenes, slots, picks = scenes[fixed], slots[fixed], picks[fixed]
+            b.current[scenes, slots] = pairs_cand[picks]
+            for k, i in zip(scenes.tolist(), slots.tolist()):
+                fallbacks[k].pop(i, None)
+                repaired[k].append(i)
+            repaired_now[scenes] = True
+            adopt(scenes, picks, rb)
         sweeping = sweeping & repaired_now & conflict.any(axis=1)
 
     next_state = None
