@@ -97,6 +97,59 @@ def test_kernel_equals_numpy_mid_episode(scene, seed):
     assert_agree(*both([scene], scene.road, scene.cav_target_speeds, n, schedule))
 
 
+def _bits(a):
+    a = np.asarray(a)
+    return a.view(np.uint64) if a.dtype == np.float64 else a
+
+
+# a resting inactive vehicle, and the one-field changes that do or do not keep it resting
+_RESTING = {"x": 40.0, "y": 4.0, "heading": 0.3, "speed": 0.0, "target_speed": 0.0, "length": 5.0,
+            "impact_x": np.nan, "impact_y": np.nan}
+_CHANGES = [{}, {"speed": -0.0}, {"speed": 1.5}, {"target_speed": 2.0}, {"target_speed": -0.0}, {"x": -0.0},
+            {"x": 0.0}, {"y": -0.0}, {"heading": -0.0}, {"heading": 0.0}, {"length": 0.0}, {"length": np.inf},
+            {"impact_x": 0.5}, {"impact_y": -0.5}, {"x": 1e300}, {"speed": -0.0, "x": -0.0, "heading": -0.0},
+            {"active": True}, {"active": True, "is_cav": True, "style": -1}]
+
+
+@pytest.mark.skipif(not _ckernel.EXACT_MATH, reason="numpy's float64 loops could not be used")
+@settings(max_examples=at_least(30), deadline=None)
+@given(env_scenes(modes=("hard",)), st.lists(st.tuples(st.sampled_from(range(len(_CHANGES))), st.booleans()),
+                                             max_size=3), st.integers(0, 2**32 - 1))
+def test_inactive_vehicles_after_the_last_active_one_equal_numpy_bit_for_bit(scene, middle, seed):
+    """The kernel's frames skip a scene's trailing run of resting inactive vehicles (padding). One batch: the
+    scene, then inactive vehicles each resting or one field away from it (``middle``), then a last vehicle that
+    is each of them in turn (or an active vehicle at rest), crashed or not, or a moving HV: numpy's values bit
+    for bit (signed zeros too)."""
+    base = TrafficState.from_scenes([scene])
+    lasts = [(change, crashed) for change in range(len(_CHANGES)) for crashed in (False, True)] + [None]
+    rows = []
+    for last in lasts:
+        fields = {name: np.repeat(getattr(base, name)[:, -1:], len(middle) + 1, axis=1) for name in
+                  base.__dataclass_fields__}
+        for j, extra in enumerate(middle + [last]):
+            if extra is None:  # an active HV last: nothing before it is trailing
+                continue
+            change, crashed = extra
+            for name, value in {**_RESTING, "crashed": crashed, "active": False, "is_cav": False, "style": 0,
+                                **_CHANGES[change]}.items():
+                fields[name][0, j] = value
+        if last is None:
+            hv = int(np.flatnonzero(~base.is_cav[0])[0]) if (~base.is_cav[0]).any() else 0
+            for name in base.__dataclass_fields__:
+                fields[name][0, -1] = getattr(base, name)[0, hv]
+            fields["is_cav"][0, -1], fields["style"][0, -1], fields["x"][0, -1] = False, 0, -50.0
+        rows.append({name: np.concatenate([getattr(base, name), fields[name]], axis=1) for name in fields})
+    state = TrafficState(**{name: np.concatenate([row[name] for row in rows]) for name in rows[0]})
+    e, v = state.shape
+    schedule = np.full((e, HORIZON, v), -1, dtype=np.int64)
+    schedule[:, :, scene.cav_indices] = np.random.default_rng(seed).integers(0, 5, (e, HORIZON, scene.n_cavs))
+    a, b = both(state, scene.road, scene.cav_target_speeds, HORIZON * FRAMES, schedule)
+    for name in state.__dataclass_fields__:
+        np.testing.assert_array_equal(_bits(getattr(a[0], name)), _bits(getattr(b[0], name)), err_msg=name)
+    for ra, rb in zip(a[1], b[1]):
+        np.testing.assert_array_equal(_bits(ra), _bits(rb))
+
+
 def with_kernel(kernel, fn, *args, **kwargs):
     saved = os.environ.get("SHIELDPIS_KERNEL")
     os.environ["SHIELDPIS_KERNEL"] = kernel

@@ -838,6 +838,17 @@ static void frame(const RoadT *R, Work *w, StateT *st, int64_t row, const int64_
     handle_collisions(w, dt, crashed, ix, iy);
 }
 
+/* A vehicle that a frame leaves as it is, and that takes part in no other vehicle's frame: inactive (so absent
+   from every neighbour, lane-change and collision test), at rest (speed +0, set-point 0: its acceleration is +-0
+   and its speed stays +0, also crashed), no pending impact, and a finite position, heading and nonzero length
+   none of which is -0 (its displacement and turn are then +-0, and x + (+-0) is x for x other than -0). */
+static inline int resting(const StateT *st, int64_t k) {
+    double x = st->x[k], y = st->y[k], h = st->heading[k], v = st->speed[k], l = st->length[k];
+    return !st->active[k] && v == 0 && !signbit(v) && st->target_speed[k] == 0 && isnan(st->impact_x[k]) &&
+           isfinite(x) && isfinite(y) && isfinite(h) && isfinite(l) && l != 0 && !(x == 0 && signbit(x)) &&
+           !(y == 0 && signbit(y)) && !(h == 0 && signbit(h));
+}
+
 /* ------------------------------------------------------------------ the entry point */
 
 int64_t shieldpis_abi(void) { return ABI_VERSION; }
@@ -923,7 +934,14 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
 
     for (int64_t e = 0; e < E; e++) {
         int64_t row = e * V;
-        for (int64_t i = 0; i < V; i++) {
+        /* the frames visit the vehicles before the scene's trailing run of resting ones (padding): a resting
+           vehicle's frame leaves its state as it is, and it takes part in no one else's */
+        int64_t Ve = V;
+        while (Ve > 0 && resting(st, row + Ve - 1)) Ve--;
+        int64_t Ne = Ve + O;
+        w.V = Ve;
+        w.N = Ne;
+        for (int64_t i = 0; i < Ve; i++) {
             int64_t style = st->style[row + i] < 0 ? 0 : st->style[row + i];
             if (style > 2) style = 0;
             w.linear[i] = (uint8_t)STYLE_IS_LINEAR[style];
@@ -937,7 +955,7 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
         }
         for (int64_t o = 0; o < O; o++) {
             const double *box = R->obstacles + 5 * o;
-            int64_t n = V + o;
+            int64_t n = Ve + o;
             w.x[n] = box[0];
             w.y[n] = box[1];
             w.heading[n] = box[2];
@@ -951,10 +969,10 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
             w.present[n] = 1;
         }
         w.n_order = 0; /* the scene's present objects, for the collision pass's x order */
-        for (int64_t n = 0; n < N; n++)
+        for (int64_t n = 0; n < Ne; n++)
             if (w.present[n]) w.order[w.n_order++] = n;
-        coordinates(R, &w, V, N);
-        for (int64_t n = 0; n < N; n++) w.diag[n] = sqrt(w.length[n] * w.length[n] + w.width[n] * w.width[n]);
+        coordinates(R, &w, Ve, Ne);
+        for (int64_t n = 0; n < Ne; n++) w.diag[n] = sqrt(w.length[n] * w.length[n] + w.width[n] * w.width[n]);
 
 #define RECORD(k)                                                                 \
     if (rec_states) {                                                             \
@@ -978,6 +996,8 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
                 actions = schedule + (e * H + k / frames_per_decision) * V;
             const double *override = accelerations ? accelerations + (e * n_frames + k) * V : NULL;
             frame(R, &w, st, row, actions, override, k == 0);
+            for (int64_t i = row + Ve; i < row + V; i++) st->impact_x[i] = st->impact_y[i] = NAN; /* as the
+                                                                            collision pass sets every vehicle's */
             RECORD(k + 1)
             if (kept && k + 1 == keep_frame) {
                 for (int64_t i = row; i < row + V; i++) {
