@@ -61,7 +61,7 @@ from gymnasium.vector.utils import batch_space
 
 from shieldpis.models import Simulator, TrafficState, _ckernel, control
 from shieldpis.road import Road
-from shieldpis.scene import CAV_TARGET_SPEEDS, STYLES, Scene, default_lane_change_timer
+from shieldpis.scene import CAV_TARGET_SPEEDS, LANE_CHANGE_DELAY, STYLES, Scene
 
 MAIN_LANE = ("a", "b", 0)
 RAMP_LANE = ("j", "k", 0)
@@ -253,21 +253,27 @@ class FastMergeEnv(VectorEnv):
         return obs, self._info(None)
 
     def _reset_rows(self, which: np.ndarray) -> None:
-        """Spawn new episodes in the envs ``which (E,)``."""
-        rows = {k: self._spawn(self._rngs[k]) for k in np.flatnonzero(which)}
+        """Spawn new episodes in the envs ``which (E,)``: each env's draws from its own generator, then the
+        vehicles of all of them placed at once (elementwise, the same values as one env at a time)."""
+        rows = np.flatnonzero(which)
+        draws = [self._draw_spawns(self._rngs[k]) for k in rows]
         e, v = self.num_envs, self.max_vehicles
         if self.state is None:
             arrays = {name: np.full((e, v), value, dtype=np.float64 if isinstance(value, float) else
                                     np.asarray(value).dtype) for name, value in _PAD.items()}
         else:
             arrays = {name: getattr(self.state, name).copy() for name in self.state.__dataclass_fields__}
-        for k, (columns, n_cavs, styles) in rows.items():
-            n = len(columns["x"])
+        if len(rows):
+            counts = np.array([len(d[0]) for d in draws], dtype=np.int64)
+            scene = np.repeat(rows, counts)  # the env of each spawned vehicle, and its slot
+            slot = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+            columns = self._place(*(np.concatenate([d[q] for d in draws]) for q in range(4)))
             for name, arr in arrays.items():
-                arr[k] = _PAD[name]
-                arr[k, :n] = columns[name]
-            self.n_cavs[k], self.n_hvs[k], self.hv_styles[k] = n_cavs, n - n_cavs, styles
-            self.decisions[k] = 0
+                arr[rows] = _PAD[name]
+                arr[scene, slot] = columns[name]
+            for k, (lanes, _, _, _, n_cavs, styles) in zip(rows, draws):
+                self.n_cavs[k], self.n_hvs[k], self.hv_styles[k] = n_cavs, len(lanes) - n_cavs, styles
+            self.decisions[rows] = 0
         for arr in arrays.values():
             arr.setflags(write=False)
         self.state = TrafficState(**arrays)
@@ -286,11 +292,10 @@ class FastMergeEnv(VectorEnv):
             n_hvs = int(rng.integers(low, high + 1))
         return int(n_cavs), int(n_hvs)
 
-    def _spawn(self, rng: np.random.Generator):
-        """PaperMergeEnv._make_vehicles as arrays: the same draws in the same order, the same vehicles
-        (``Vehicle.__init__``: the closest lane; ``MDPVehicle``: the set-point snapped to the grid;
-        ``IDMVehicle``: the set-point is the initial speed, the MOBIL timer ``(x + y) pi mod 1``)."""
-        ref, road = self._ref, self.road
+    def _draw_spawns(self, rng: np.random.Generator):
+        """PaperMergeEnv._make_vehicles' draws, the same in the same order: per vehicle its lane, spawn
+        coordinate [m], speed [m/s], CAV flag and style index (CAVs first); the CAV count, the HV styles."""
+        ref = self._ref
         n_cavs, n_hvs = self._draw_counts(rng)
         free = {MAIN_LANE: list(ref.MAIN_SLOTS), RAMP_LANE: list(ref.RAMP_SLOTS)}
 
@@ -312,26 +317,30 @@ class FastMergeEnv(VectorEnv):
         spawns = cav_spawns + hv_spawns
         noise = rng.uniform(-ref.SPAWN_NOISE, ref.SPAWN_NOISE, size=len(spawns))
         speeds = rng.uniform(*ref.INITIAL_SPEED_RANGE, size=len(spawns))
-        n = len(spawns)
         lane = np.array([self._lane[key] for key, _ in spawns], dtype=np.int64)
         s = np.array([x for _, x in spawns], dtype=np.float64) + noise
+        style = np.array([-1] * n_cavs + [STYLES.index(st) for st in styles], dtype=np.int64)
+        return lane, s, speeds.astype(np.float64), style, n_cavs, styles
+
+    def _place(self, lane: np.ndarray, s: np.ndarray, speed: np.ndarray, style: np.ndarray) -> dict:
+        """The spawned vehicles' state columns (``Vehicle.__init__``: the closest lane; ``MDPVehicle``: the
+        set-point snapped to the grid; ``IDMVehicle``: the set-point is the initial speed, the MOBIL timer
+        ``(x + y) pi mod 1``), for vehicles of any envs at once."""
+        road, grid = self.road, self.grid
+        if not len(lane):
+            return {name: np.zeros(0) for name in _PAD}
         pos = road.position(lane, s, 0.0)  # (n, 2)
         heading = road.heading_at(lane, s)
-        closest = road.closest_lane(pos, heading) if n else lane
-        speed = speeds.astype(np.float64)
-        is_cav = np.arange(n) < n_cavs
-        grid = self.grid
-        snapped = grid[control.speed_to_index(speed, grid)] if n else speed
-        timer = np.array([default_lane_change_timer(px, py) for px, py in pos]) if n else np.zeros(0)
-        columns = {
+        closest = road.closest_lane(pos, heading)
+        is_cav = style < 0
+        snapped = grid[control.speed_to_index(speed, grid)]
+        timer = ((pos[:, 0] + pos[:, 1]) * np.pi) % LANE_CHANGE_DELAY  # default_lane_change_timer, elementwise
+        return {
             "x": pos[:, 0], "y": pos[:, 1], "heading": heading, "speed": speed, "length": 5.0, "width": 2.0,
             "lane": closest, "target_lane": closest, "target_speed": np.where(is_cav, snapped, speed),
             "crashed": False, "timer": np.where(is_cav, 0.0, timer), "delta": 4.0, "impact_x": np.nan,
-            "impact_y": np.nan, "is_cav": is_cav,
-            "style": np.array([-1] * n_cavs + [STYLES.index(st) for st in styles], dtype=np.int64),
-            "active": True,
+            "impact_y": np.nan, "is_cav": is_cav, "style": style, "active": True,
         }
-        return columns, n_cavs, styles
 
     # ------------------------------------------------------------------ stepping
 

@@ -266,17 +266,39 @@ static void coordinates(const RoadT *R, Work *w, int64_t from, int64_t to) {
     for (int64_t l = 0; l < L; l++) {
         double sx = R->sx[l], sy = R->sy[l], dx = R->dx[l], dy = R->dy[l], nx = R->nx[l], ny = R->ny[l];
         double half = R->width[l] / 2 + ON_LANE_MARGIN, lo = -VEHICLE_LENGTH, hi = R->length[l] + VEHICLE_LENGTH;
-        int along_x = (int)R->along_x, sine = R->sine[l];
+        double *ws = w->s + l, *wr = w->r + l;
+        uint8_t *on = w->on + l, *done = w->r_done + l;
+        const double *x = w->x, *y = w->y;
+        const uint8_t *present = w->present;
+        if (!R->sine[l]) { /* a straight lane: no branch (one loop per road kind) */
+            if (R->along_x)
+                for (int64_t n = from; n < to; n++) {
+                    double s = x[n] - sx, r = y[n] - sy;
+                    ws[n * L] = s;
+                    wr[n * L] = r;
+                    done[n * L] = 1;
+                    on[n * L] = (uint8_t)((lo <= s) & (s < hi) & (present[n] != 0) & (fabs(r) <= half));
+                }
+            else
+                for (int64_t n = from; n < to; n++) {
+                    double ex = x[n] - sx, ey = y[n] - sy;
+                    double s = ex * dx + ey * dy, r = ex * nx + ey * ny;
+                    ws[n * L] = s;
+                    wr[n * L] = r;
+                    done[n * L] = 1;
+                    on[n * L] = (uint8_t)((lo <= s) & (s < hi) & (present[n] != 0) & (fabs(r) <= half));
+                }
+            continue;
+        }
+        int along_x = (int)R->along_x;
         for (int64_t n = from; n < to; n++) {
             int64_t k = n * L + l;
-            double ex = w->x[n] - sx, ey = w->y[n] - sy;
+            double ex = x[n] - sx, ey = y[n] - sy;
             double s = along_x ? ex : ex * dx + ey * dy, r = along_x ? ey : ex * nx + ey * ny;
             w->s[k] = s;
             w->r[k] = r;
-            w->r_done[k] = !sine;
-            if (!sine) /* a straight lane: no branch */
-                ON(w, n, l) = (uint8_t)((lo <= s) & (s < hi) & (w->present[n] != 0) & (fabs(r) <= half));
-            else if (!((lo <= s) && (s < hi) && w->present[n]))
+            w->r_done[k] = 0;
+            if (!((lo <= s) && (s < hi) && present[n]))
                 ON(w, n, l) = 0;
             else if (abs_r_bound(R, w, n, l) > half)
                 ON(w, n, l) = 0; /* |r| > half for sure */
