@@ -639,16 +639,41 @@ def _two_lane_scene():
                    _hv("hv2", 331.0, 0.0, 24.0, ["b", "c", 0])], {})
 
 
-def _batched_margins(scene, cands, states, targets):
-    """``batch._margins`` of the scene's vehicle 0 (a CAV) for candidate roll-outs ``states``, ``targets``."""
+def _batched_margins(scene, cands, states, targets, ego_index: int = 0):
+    """``batch._margins`` of the scene's vehicle ``ego_index`` (a CAV) for candidate roll-outs ``states``,
+    ``targets``; in numpy and, where the kernel is built, in C, which must give the same values."""
+    from shieldpis.models import Simulator, _ckernel
     from shieldpis.models.neighbours import Objects
     from shieldpis.models.state import TrafficState, obstacle_lanes
     from shieldpis.shields.batch import _margins
 
     state = TrafficState.from_scene(scene)
     objects = Objects.gather(scene.road, state, obstacle_lanes(scene.road))
-    ego = np.zeros(len(cands), dtype=np.int64)
-    return _margins(scene.road, objects, state, ego, ego, cands, states, targets)
+    rows = np.zeros(len(cands), dtype=np.int64)
+    ego = np.full(len(cands), ego_index, dtype=np.int64)
+    got = _margins(scene.road, objects, state, rows, ego, cands, states, targets)
+    if _ckernel.available():
+        tables = Simulator(scene.road, scene.cav_target_speeds, kernel="c")._tables
+        np.testing.assert_array_equal(_margins(scene.road, objects, state, rows, ego, cands, states, targets,
+                                               tables), got)
+    return got
+
+
+@settings(max_examples=at_least(60), deadline=None)
+@given(scenes())
+def test_the_batched_margins_in_c_are_numpys(scene):
+    """``batch._margins`` in C (``_ckernel.margins``) against numpy's, for every CAV and every available
+    candidate on the scene's joint roll-outs (lane changes, neighbours missing, obstacles as leaders), and
+    against ``sem.safety_margins``."""
+    from shieldpis.shields.sem import safety_margins
+
+    mask = available_actions(scene)
+    for c, i in enumerate(scene.cav_indices):
+        cands = np.flatnonzero(mask[c])
+        trajs = [joint_rollout(scene, {scene.ids[i]: int(a)}) for a in cands]
+        states, targets = np.stack([t.states for t in trajs]), np.stack([t.target_lane for t in trajs])
+        np.testing.assert_array_equal(_batched_margins(scene, cands, states, targets, int(i)),
+                                      safety_margins(scene, c, cands, states, targets))
 
 
 def test_the_batched_margins_and_priorities_are_the_sems():

@@ -141,6 +141,9 @@ def _load():
             lib.shieldpis_set_math(*([None] * 8))
         lib.shieldpis_near_flags.restype = ctypes.c_int64
         lib.shieldpis_near_flags.argtypes = [ctypes.c_int64] * 5 + [_P] * 7 + [ctypes.c_double] * 4 + [_P, _P]
+        lib.shieldpis_margins.restype = None
+        lib.shieldpis_margins.argtypes = [ctypes.POINTER(_Road)] + [ctypes.c_int64] * 3 + [_P] * 4 + [
+            ctypes.c_double, _P]
         lib.shieldpis_headways.restype = None
         lib.shieldpis_headways.argtypes = [ctypes.POINTER(_Road)] + [ctypes.c_int64] * 3 + [_P] * 5 + [
             ctypes.c_double, _P]
@@ -308,6 +311,23 @@ def near_flags(states: np.ndarray, length: np.ndarray, width: np.ndarray, active
     if code != 0:
         raise MemoryError("shieldpis kernel: out of memory")
     return within.view(bool), short.view(bool)
+
+
+def margins(tables: RoadTables, states: np.ndarray, cols: np.ndarray, lane0: np.ndarray, change: np.ndarray,
+            cap: float) -> np.ndarray:
+    """``shieldpis.shields.batch._margins`` from its neighbours on, in C: the safety margin ``(K,)`` of roll-outs
+    ``states (K, V, T, 4)`` from the ego and its neighbours ``cols (K, 5)`` (-1: none; V + o: obstacle o), the
+    ego's lane ``lane0 (K,)`` and whether it changes lanes ``change (K,)``."""
+    lib = _load()
+    k, v, t, _ = states.shape
+    lane0 = np.ascontiguousarray(lane0, dtype=_I64)
+    if lane0.size and (lane0.min() < 0 or lane0.max() >= tables.n_lanes):
+        raise ValueError("lane0: lane indices must lie in 0 .. n_lanes - 1")
+    arrays = [np.ascontiguousarray(states, dtype=_F64), np.ascontiguousarray(cols, dtype=_I64).reshape(k, 5), lane0,
+              np.ascontiguousarray(change, dtype=_U8)]
+    out = np.empty(k, dtype=_F64)
+    lib.shieldpis_margins(ctypes.byref(tables.struct), k, v, t, *[_ptr(a) for a in arrays], float(cap), _ptr(out))
+    return out
 
 
 def headways(tables: RoadTables, x: np.ndarray, y: np.ndarray, lane: np.ndarray, active: np.ndarray,

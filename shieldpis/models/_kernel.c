@@ -1063,6 +1063,50 @@ static inline double sat_separation(double ax, double ay, double ah, double al, 
 }
 
 /*
+ * batch._margins after the neighbours, each operation numpy's in its order: roll-out k (states (K, V, T, 4) as
+ * recorded), its ego and neighbours cols (K, 5) = (ego, front and rear on the ego's lane, front and rear on
+ * the target lane), -1 for none, V + o for obstacle o. On the ego's lane lane0[k], the longitudinal coordinate
+ * s of each at every sample; the gap to the front s_1 - s_0 or, changing lanes (change[k]), the smallest
+ * |s_j - s_0| of the four (+inf for none); the margin is the smallest min(gap, cap) over the samples (a NaN
+ * propagates, as in numpy's minimum).
+ */
+void shieldpis_margins(const RoadT *R, int64_t K, int64_t V, int64_t T, const double *states, const int64_t *cols,
+                       const int64_t *lane0, const uint8_t *change, double cap, double *out) {
+    for (int64_t k = 0; k < K; k++) {
+        const int64_t *c = cols + 5 * k;
+        int64_t l = lane0[k];
+        double sx = R->sx[l], sy = R->sy[l], dx = R->dx[l], dy = R->dy[l], best = INFINITY;
+        for (int64_t t = 0; t < T; t++) {
+            double s[5];
+            for (int j = 0; j < 5; j++) {
+                int64_t col = c[j] < 0 ? c[0] : c[j];
+                double x, y;
+                if (col < V) {
+                    const double *p = states + ((k * V + col) * T + t) * 4;
+                    x = p[0], y = p[1];
+                } else {
+                    const double *box = R->obstacles + 5 * (col - V);
+                    x = box[0], y = box[1];
+                }
+                double ex = x - sx, ey = y - sy;
+                s[j] = R->along_x ? ex : ex * dx + ey * dy;
+            }
+            double d;
+            if (change[k]) {
+                double g[4];
+                for (int j = 1; j < 5; j++) g[j - 1] = c[j] < 0 ? INFINITY : fabs(s[j] - s[0]);
+                d = np_min(np_min(np_min(g[0], g[1]), g[2]), g[3]);
+            } else {
+                d = c[1] < 0 ? INFINITY : s[1] - s[0];
+            }
+            double m = np_min(d, cap);
+            best = t == 0 ? m : np_min(best, m);
+        }
+        out[k] = best;
+    }
+}
+
+/*
  * The SEM's two tests on K roll-outs, without the separation array: states (K, V, T, 4) as recorded, the
  * vehicles' sizes length, width and presence active (K, V), the CAV slots' columns cols (K, C) and validity
  * valid (K, C), the road's O obstacle boxes (x, y, heading, length, width). For every valid slot (k, c), over

@@ -366,9 +366,10 @@ def _available(road: Road, state: TrafficState, cav_cols: np.ndarray, grid: np.n
 
 
 def _margins(road: Road, objects: Objects, state: TrafficState, rows: np.ndarray, ego: np.ndarray,
-             cands: np.ndarray, states: np.ndarray, targets: np.ndarray) -> np.ndarray:
+             cands: np.ndarray, states: np.ndarray, targets: np.ndarray, tables=None) -> np.ndarray:
     """``sem.safety_margins`` for K candidate roll-outs at once: scene ``rows[k]``, vehicle ``ego[k]``
-    taking ``cands[k]``, roll-out ``states[k]``; ``objects`` gathered from the batch's initial state."""
+    taking ``cands[k]``, roll-out ``states[k]``; ``objects`` gathered from the batch's initial state. With
+    the compiled ``tables`` of this road, the gaps are computed in C (``_ckernel.margins``: the same values)."""
     from shieldpis.shields.sem import MARGIN_CAP
 
     k = len(rows)
@@ -380,6 +381,9 @@ def _margins(road: Road, objects: Objects, state: TrafficState, rows: np.ndarray
     v = states.shape[1]
     # the longitudinal coordinates on the ego's lane of the ego and its four neighbours only: (K, 5, T + 1)
     cols = np.stack([ego, front[:, 0], rear[:, 0], front[:, 1], rear[:, 1]], axis=1)  # (K, 5), NONE: none
+    change = ((cands == control.LANE_LEFT) | (cands == control.LANE_RIGHT)) & (target_lane != lane0)
+    if tables is not None:
+        return _ckernel.margins(tables, states, cols, lane0, change, MARGIN_CAP)
     present = cols != NONE
     cols = np.where(present, cols, ego[:, None])
     vehicle = cols < v
@@ -396,7 +400,6 @@ def _margins(road: Road, objects: Objects, state: TrafficState, rows: np.ndarray
         g = g if signed else np.abs(g)
         return np.where(present[:, j, None], g, np.inf)
 
-    change = ((cands == control.LANE_LEFT) | (cands == control.LANE_RIGHT)) & (target_lane != lane0)
     lane_change = np.minimum.reduce([gap(1, False), gap(2, False), gap(3, False), gap(4, False)])
     keep = gap(1, True)
     d = np.where(change[:, None], lane_change, keep)
@@ -465,7 +468,8 @@ class _Batch:
     def margins(self, rows, ego, cands, states, targets):
         if self.objects is None:
             self.objects = Objects.gather(self.road, self.state, obstacle_lanes(self.road))
-        return _margins(self.road, self.objects, self.state, rows, ego, cands, states, targets)
+        tables = self.sim.exact_tables if self.sim.road is self.road else None
+        return _margins(self.road, self.objects, self.state, rows, ego, cands, states, targets, tables)
 
 
 def _candidate_pairs(available: np.ndarray, current: np.ndarray, scenes: np.ndarray, slots: np.ndarray,
