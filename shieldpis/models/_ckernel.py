@@ -180,7 +180,7 @@ def resolve(kernel: str | None) -> str:
 
 
 def _ptr(arr: np.ndarray) -> int:
-    return arr.__array_interface__["data"][0]
+    return arr.ctypes.data
 
 
 class RoadTables:
