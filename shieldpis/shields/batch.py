@@ -516,11 +516,11 @@ def _first_best(acceptable: np.ndarray, margins: np.ndarray, owner: np.ndarray, 
     return picks
 
 
-class _Orders(Sequence):
-    """``BatchDecision.order``: per scene, its CAV slots in priority order, read off the ``(E, C)`` order."""
+class _PerScene(Sequence):
+    """A per-scene list read off batch arrays when an entry is asked for (``counts[k]``: scene k's CAVs)."""
 
-    def __init__(self, order: np.ndarray, counts: np.ndarray) -> None:
-        self._order, self._counts = order, counts
+    def __init__(self, counts: np.ndarray) -> None:
+        self._counts = counts
 
     def __len__(self) -> int:
         return len(self._counts)
@@ -528,24 +528,32 @@ class _Orders(Sequence):
     def __getitem__(self, k):
         if isinstance(k, slice):
             return [self[j] for j in range(len(self))[k]]
-        k = range(len(self))[k]
+        return self._entry(range(len(self))[k])
+
+    def _entry(self, k: int):
+        raise NotImplementedError
+
+
+class _Orders(_PerScene):
+    """``BatchDecision.order``: per scene, its CAV slots in priority order, read off the ``(E, C)`` order."""
+
+    def __init__(self, order: np.ndarray, counts: np.ndarray) -> None:
+        super().__init__(counts)
+        self._order = order
+
+    def _entry(self, k: int):
         return list(self._order[k, : self._counts[k]])
 
 
-class _Traces(Sequence):
+class _Traces(_PerScene):
     """``BatchDecision.trace``: per scene, its CAVs' actions after each of its ranks, read off the snapshots
     of all scenes' actions taken after each rank (one copy per rank, not one per scene and rank)."""
 
     def __init__(self, counts: np.ndarray, snapshots: list[np.ndarray]) -> None:
-        self._counts, self._snapshots = counts, snapshots
+        super().__init__(counts)
+        self._snapshots = snapshots
 
-    def __len__(self) -> int:
-        return len(self._counts)
-
-    def __getitem__(self, k):
-        if isinstance(k, slice):
-            return [self[j] for j in range(len(self))[k]]
-        k = range(len(self))[k]
+    def _entry(self, k: int):
         return [snap[k].copy() for snap in self._snapshots[: int(self._counts[k])]]
 
 
