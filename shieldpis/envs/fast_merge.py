@@ -264,15 +264,17 @@ class FastMergeEnv(VectorEnv):
         else:
             arrays = {name: getattr(self.state, name).copy() for name in self.state.__dataclass_fields__}
         if len(rows):
-            counts = np.array([len(d[0]) for d in draws], dtype=np.int64)
+            lanes, coords, speeds, style_ids, n_cavs, styles = zip(*draws)
+            counts = np.array([len(lane) for lane in lanes], dtype=np.int64)
             scene = np.repeat(rows, counts)  # the env of each spawned vehicle, and its slot
             slot = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-            columns = self._place(*(np.concatenate([d[q] for d in draws]) for q in range(4)))
+            columns = self._place(*(np.concatenate(parts) for parts in (lanes, coords, speeds, style_ids)))
             for name, arr in arrays.items():
                 arr[rows] = _PAD[name]
                 arr[scene, slot] = columns[name]
-            for k, (lanes, _, _, _, n_cavs, styles) in zip(rows, draws):
-                self.n_cavs[k], self.n_hvs[k], self.hv_styles[k] = n_cavs, len(lanes) - n_cavs, styles
+            self.n_cavs[rows], self.n_hvs[rows] = n_cavs, counts - np.array(n_cavs)
+            for k, hv_styles in zip(rows, styles):
+                self.hv_styles[k] = hv_styles
             self.decisions[rows] = 0
         for arr in arrays.values():
             arr.setflags(write=False)

@@ -1099,8 +1099,7 @@ void shieldpis_margins(const RoadT *R, int64_t K, int64_t V, int64_t T, const do
             } else {
                 d = c[1] < 0 ? INFINITY : s[1] - s[0];
             }
-            double m = np_min(d, cap);
-            best = t == 0 ? m : np_min(best, m);
+            best = np_min(best, np_min(d, cap)); /* from +inf: np_min(inf, m) is m, a NaN included */
         }
         out[k] = best;
     }
