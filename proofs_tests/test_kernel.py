@@ -227,6 +227,36 @@ def test_the_state_kept_mid_run_is_the_state_of_a_run_that_stops_there(kernel, k
         sim.run(state, 3, keep_at=4)
 
 
+@pytest.mark.parametrize("kernel", ["c", "numpy"])
+@pytest.mark.parametrize("items", [("states",), ("crashed", "target_lane"), ("lane", "target_speed"), ()])
+def test_a_run_records_what_it_is_asked_for_and_the_same_values(kernel, items):
+    """``run(record=names)`` returns those items exactly as ``record=True`` does, None for the others, and the
+    same end state; an unknown name is refused."""
+    from shieldpis.bench import _decision_scenes
+    from shieldpis.models.simulate import RECORDED
+
+    scenes = [pair[1] for pair in _decision_scenes(3, 11)]
+    sim = Simulator(scenes[0].road, scenes[0].cav_target_speeds, kernel=kernel)
+    state = TrafficState.from_scenes(scenes)
+    schedule = np.full((len(scenes), HORIZON, state.shape[1]), -1)
+    schedule[:, :, :2] = np.random.default_rng(len(items)).integers(0, 5, (len(scenes), HORIZON, 2))
+    end_all, every = sim.run(state, HORIZON * FRAMES, FRAMES, schedule, record=True)
+    end, some = sim.run(state, HORIZON * FRAMES, FRAMES, schedule, record=items)
+    if not items:
+        assert some is None
+    else:
+        for name, all_values, values in zip(RECORDED, every, some):
+            if name in items:
+                assert values.dtype == all_values.dtype
+                np.testing.assert_array_equal(values, all_values)
+            else:
+                assert values is None
+    for name in state.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(end, name), getattr(end_all, name))
+    with pytest.raises(ValueError, match="record: unknown"):
+        sim.run(state, 3, record=("states", "speed"))
+
+
 def test_kernel_leaves_its_input_intact():
     from shieldpis.bench import _decision_scenes
 

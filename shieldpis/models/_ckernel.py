@@ -42,6 +42,12 @@ WRITTEN = frozenset(("x", "y", "heading", "speed", "lane", "target_lane", "targe
                      "impact_x", "impact_y"))
 
 
+# the recorded items of run, in order: (name, trailing shape, dtype)
+_RECORD_LAYOUT = (("states", (4,), _F64), ("crashed", (), _U8), ("lane", (), _I64), ("target_lane", (), _I64),
+                  ("target_speed", (), _F64))
+_RECORD_ALL = frozenset(name for name, _, _ in _RECORD_LAYOUT)
+
+
 class _Road(ctypes.Structure):
     _fields_ = _ROAD_FIELDS
 
@@ -220,7 +226,8 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
 
     Returns ``(fields, recorded)``: the new state's fields as a dict, and with ``record`` the tuple (states
     ``(E, V, n_frames + 1, 4)``, crashed, lane, target_lane, target_speed ``(E, V, n_frames + 1)``), else
-    None. With ``keep_at`` (1 .. n_frames), a third item: the fields of the state after that frame."""
+    None; ``record`` may instead be a collection of those names, the others then None. With ``keep_at`` (1 ..
+    n_frames), a third item: the fields of the state after that frame."""
     lib = _load()
     e, v = state.shape
     if keep_at is not None and not 1 <= keep_at <= n_frames:
@@ -251,18 +258,19 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
         acc_ptr = _ptr(accelerations)
     recorded = None
     rec = (None,) * 5
-    if record:
+    wanted = _RECORD_ALL if record is True else (record or ())
+    if wanted:
         t = n_frames + 1
-        recorded = (np.empty((e, v, t, 4)), np.empty((e, v, t), dtype=_U8), np.empty((e, v, t), dtype=_I64),
-                    np.empty((e, v, t), dtype=_I64), np.empty((e, v, t)))
-        rec = tuple(_ptr(a) for a in recorded)
+        recorded = tuple(np.empty((e, v, t) + tail, dtype=dtype) if name in wanted else None
+                         for name, tail, dtype in _RECORD_LAYOUT)
+        rec = tuple(None if a is None else _ptr(a) for a in recorded)
     code = lib.shieldpis_run(ctypes.byref(tables.struct), ctypes.byref(st), e, v, n_frames, frames_per_decision,
                              sched_ptr, horizon, acc_ptr, *rec, 0 if keep_at is None else keep_at, kept_ref)
     if code == -2:
         raise ValueError("state.lane: lane indices must lie in 0 .. n_lanes - 1")
     if code != 0:
         raise MemoryError("shieldpis kernel: out of memory")
-    if recorded is not None:
+    if recorded is not None and recorded[1] is not None:
         recorded = (recorded[0], recorded[1].view(bool), *recorded[2:])
     if kept_blocks is not None:
         return _fields(state, blocks), recorded, _fields(state, kept_blocks)

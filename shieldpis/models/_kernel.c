@@ -440,14 +440,13 @@ static void polygon(double x, double y, double c, double s, double length, doubl
     }
 }
 
-static void normals_of(double p[4][2], double out[4][2]) {
-    for (int k = 0; k < 4; k++) {
-        int j = (k + 1) % 4;
-        double nx = -p[j][1] + p[k][1], ny = p[j][0] - p[k][0];
-        double norm = sqrt(nx * nx + ny * ny);
-        out[k][0] = nx / norm;
-        out[k][1] = ny / norm;
-    }
+/* the unit normal of edge k (corner k to corner k + 1) of polygon p */
+static inline void normal_of(double p[4][2], int k, double out[2]) {
+    int j = (k + 1) % 4;
+    double nx = -p[j][1] + p[k][1], ny = p[j][0] - p[k][0];
+    double norm = sqrt(nx * nx + ny * ny);
+    out[0] = nx / norm;
+    out[1] = ny / norm;
 }
 
 static inline double interval_distance(double min_a, double max_a, double min_b, double max_b) {
@@ -469,18 +468,17 @@ static inline void project(const double n[2], double p[4][2], double *lo, double
     *hi = mx;
 }
 
-/* collision.sat_with_lookahead for one pair */
+/* collision.sat_with_lookahead for one pair. The axes are visited in highway-env's order (a's edge normals,
+   then b's); once one axis has shown both a gap now and a gap over the step, the result is settled (not
+   intersecting, not going to: translation 0) whatever the other axes give, and they are not evaluated. */
 static void sat_pair(double pa[4][2], double pb[4][2], const double da[2], const double db[2], int *intersecting,
                      int *will, double translation[2]) {
-    double normals[8][2], na[4][2], nb[4][2];
-    normals_of(pa, na);
-    normals_of(pb, nb);
-    memcpy(normals, na, sizeof na);
-    memcpy(normals + 4, nb, sizeof nb);
+    double normals[8][2];
     double rel0 = da[0] - db[0], rel1 = da[1] - db[1];
     int inter = 1, wi = 1;
     double distance[8];
     for (int k = 0; k < 8; k++) {
+        normal_of(k < 4 ? pa : pb, k % 4, normals[k]);
         double min_a, max_a, min_b, max_b;
         project(normals[k], pa, &min_a, &max_a);
         project(normals[k], pb, &min_b, &max_b);
@@ -490,6 +488,11 @@ static void sat_pair(double pa[4][2], double pb[4][2], const double da[2], const
         else max_a = max_a + vp;
         distance[k] = interval_distance(min_a, max_a, min_b, max_b);
         if (distance[k] > 0) wi = 0;
+        if (!inter && !wi) {
+            *intersecting = *will = 0;
+            translation[0] = translation[1] = 0.0;
+            return;
+        }
     }
     int best = 0;
     double best_d = fabs(distance[0]);
@@ -880,8 +883,8 @@ int64_t shieldpis_abi(void) { return ABI_VERSION; }
  * schedule (E, H, V): meta-action codes of the decisions (frames k with k % frames_per_decision == 0 take row
  * k / frames_per_decision; -1 = no action), or NULL. accelerations (E, n_frames, V): CAV overrides (NaN: none),
  * or NULL. rec_* (E, V, n_frames + 1 [, 4]): the states (x, y, heading, speed), crashed, lane, target lane and
- * target speed of every sample, sample 0 the input; all NULL for no record. kept: NULL, or a state whose written
- * fields receive each scene's state after frame keep_frame (1 .. n_frames) of this run.
+ * target speed of every sample, sample 0 the input; each NULL where not recorded. kept: NULL, or a state whose
+ * written fields receive each scene's state after frame keep_frame (1 .. n_frames) of this run.
  * Returns 0; -1 when out of memory; -2 when a lane or target lane index is not a lane of the road.
  */
 int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t n_frames, int64_t frames_per_decision,
@@ -889,6 +892,7 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
                       uint8_t *rec_crashed, int64_t *rec_lane, int64_t *rec_target, double *rec_target_speed,
                       int64_t keep_frame, StateT *kept) {
     int64_t O = R->n_obstacles, N = V + O, L = R->n_lanes, T = n_frames + 1;
+    int recording = rec_states || rec_crashed || rec_lane || rec_target || rec_target_speed;
     for (int64_t k = 0; k < E * V; k++)
         if (st->lane[k] < 0 || st->lane[k] >= L || st->target_lane[k] < 0 || st->target_lane[k] >= L) return -2;
     Work w;
@@ -996,19 +1000,20 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
         coordinates(R, &w, Ve, Ne);
         for (int64_t n = 0; n < Ne; n++) w.diag[n] = sqrt(w.length[n] * w.length[n] + w.width[n] * w.width[n]);
 
-#define RECORD(k)                                                                 \
-    if (rec_states) {                                                             \
-        for (int64_t i = 0; i < V; i++) {                                         \
-            double *p = rec_states + (((row + i) * T) + (k)) * 4;                 \
-            p[0] = st->x[row + i];                                                \
-            p[1] = st->y[row + i];                                                \
-            p[2] = st->heading[row + i];                                          \
-            p[3] = st->speed[row + i];                                            \
-            rec_crashed[(row + i) * T + (k)] = st->crashed[row + i];              \
-            rec_lane[(row + i) * T + (k)] = st->lane[row + i];                    \
-            rec_target[(row + i) * T + (k)] = st->target_lane[row + i];           \
-            rec_target_speed[(row + i) * T + (k)] = st->target_speed[row + i];    \
-        }                                                                         \
+#define RECORD(k)                                                                          \
+    for (int64_t i = 0; i < V && recording; i++) {                                         \
+        int64_t at = (row + i) * T + (k);                                                  \
+        if (rec_states) {                                                                  \
+            double *p = rec_states + at * 4;                                               \
+            p[0] = st->x[row + i];                                                         \
+            p[1] = st->y[row + i];                                                         \
+            p[2] = st->heading[row + i];                                                   \
+            p[3] = st->speed[row + i];                                                     \
+        }                                                                                  \
+        if (rec_crashed) rec_crashed[at] = st->crashed[row + i];                           \
+        if (rec_lane) rec_lane[at] = st->lane[row + i];                                    \
+        if (rec_target) rec_target[at] = st->target_lane[row + i];                         \
+        if (rec_target_speed) rec_target_speed[at] = st->target_speed[row + i];            \
     }
 
         RECORD(0)

@@ -24,6 +24,24 @@ from shieldpis.models.state import ACC_MAX, Behaviour, TrafficState, obstacle_la
 from shieldpis.road import Road
 from shieldpis.scene import speed_grid_problem
 
+# what Simulator.run records, in the order of its recorded tuple: (name, trailing shape, dtype)
+_RECORD_LAYOUT = (("states", (4,), np.float64), ("crashed", (), bool), ("lane", (), np.int64),
+                  ("target_lane", (), np.int64), ("target_speed", (), np.float64))
+RECORDED = tuple(name for name, _, _ in _RECORD_LAYOUT)
+
+
+def recorded_items(record) -> frozenset:
+    """The names a ``record`` argument asks for: all for True, none for False / None, else those named."""
+    if record is True:
+        return frozenset(RECORDED)
+    if record is False or record is None:
+        return frozenset()
+    names = frozenset([record] if isinstance(record, str) else record)
+    unknown = sorted(names - set(RECORDED))
+    if unknown:
+        raise ValueError(f"record: unknown item(s) {unknown}; choose from {list(RECORDED)}")
+    return names
+
 
 class Simulator:
     """Steps :class:`TrafficState` batches on one road. Holds what does not change between frames.
@@ -71,7 +89,7 @@ class Simulator:
         return self._tables if self.kernel == "c" and _ckernel.EXACT_MATH else None
 
     def run(self, state: TrafficState, n_frames: int, frames_per_decision: int = 1,
-            schedule: np.ndarray | None = None, accelerations: np.ndarray | None = None, record: bool = False,
+            schedule: np.ndarray | None = None, accelerations: np.ndarray | None = None, record=False,
             keep_at: int | None = None):
         """``n_frames`` frames in one go: decisions ``schedule (E, H, V)`` (-1: none) at the frames ``k`` with
         ``k % frames_per_decision == 0`` (row ``k // frames_per_decision``), CAV overrides ``accelerations (E,
@@ -79,12 +97,14 @@ class Simulator:
 
         Returns ``(state, recorded)``; with ``record``, recorded is (states ``(E, V, n_frames + 1, 4)`` x, y,
         heading, speed; crashed, lane, target_lane, target_speed ``(E, V, n_frames + 1)``), sample 0 the input;
-        else None. With ``keep_at`` (1 .. n_frames), ``(state, recorded, kept)``: kept the state after frame
+        else None. ``record`` may also name the items to record (a subset of :data:`RECORDED`); the others are
+        then None. With ``keep_at`` (1 .. n_frames), ``(state, recorded, kept)``: kept the state after frame
         ``keep_at`` (what a run of ``keep_at`` frames gives, so that a roll-out need not stop there)."""
         if keep_at is not None and not 1 <= keep_at <= n_frames:
             raise ValueError(f"keep_at: must lie in 1 .. n_frames = {n_frames}, got {keep_at}")
+        wanted = recorded_items(record)
         if self.kernel == "c":
-            out = _ckernel.run(self._tables, state, n_frames, frames_per_decision, schedule, accelerations, record,
+            out = _ckernel.run(self._tables, state, n_frames, frames_per_decision, schedule, accelerations, wanted,
                                keep_at)
             states = []
             for fields in (out[0],) + out[2:]:
@@ -95,10 +115,10 @@ class Simulator:
         kept = None
         e, v = state.shape
         recorded = None
-        if record:
+        if wanted:
             t = n_frames + 1
-            recorded = (np.empty((e, v, t, 4)), np.empty((e, v, t), dtype=bool), np.empty((e, v, t), dtype=np.int64),
-                        np.empty((e, v, t), dtype=np.int64), np.empty((e, v, t)))
+            recorded = tuple(np.empty((e, v, t) + tail, dtype=dtype) if name in wanted else None
+                             for name, tail, dtype in _RECORD_LAYOUT)
         for k in range(n_frames + 1):
             if k:
                 row = k - 1
@@ -110,12 +130,15 @@ class Simulator:
                 state = self.frame(state, decision, override)
                 if k == keep_at:
                     kept = state
-            if record:
+            if wanted:
                 states, crashed, lanes, targets, speeds = recorded
-                states[:, :, k, 0], states[:, :, k, 1], states[:, :, k, 2], states[:, :, k, 3] = (
-                    state.x, state.y, state.heading, state.speed)
-                crashed[:, :, k], lanes[:, :, k], targets[:, :, k] = state.crashed, state.lane, state.target_lane
-                speeds[:, :, k] = state.target_speed
+                if states is not None:
+                    states[:, :, k, 0], states[:, :, k, 1], states[:, :, k, 2], states[:, :, k, 3] = (
+                        state.x, state.y, state.heading, state.speed)
+                for arr, values in ((crashed, state.crashed), (lanes, state.lane), (targets, state.target_lane),
+                                    (speeds, state.target_speed)):
+                    if arr is not None:
+                        arr[:, :, k] = values
         return (state, recorded) if keep_at is None else (state, recorded, kept)
 
     def frame(self, state: TrafficState, cav_actions: np.ndarray | None = None,

@@ -188,15 +188,18 @@ def _take(state: TrafficState, rows: np.ndarray) -> TrafficState:
     return TrafficState(**{f.name: getattr(state, f.name)[rows] for f in fields(state)})
 
 
+_RECORD = ("states", "crashed", "target_lane")  # what the SEM reads of a roll-out
+
+
 def _rollout(sim: Simulator, state: TrafficState, schedule: np.ndarray, frames: int, keep_next: bool):
     """``joint_rollout_state`` that also keeps the state after the first decision (``frames`` frames).
 
     Returns states (K, V, T + 1, 4), crashed and target lanes (K, V, T + 1), the kept state (or None)."""
     horizon = schedule.shape[1]
     if not keep_next:
-        _, (states, crashed, _, targets, _) = sim.run(state, horizon * frames, frames, schedule, record=True)
+        _, (states, crashed, _, targets, _) = sim.run(state, horizon * frames, frames, schedule, record=_RECORD)
         return states, crashed, targets, None
-    _, (states, crashed, _, targets, _), kept = sim.run(state, horizon * frames, frames, schedule, record=True,
+    _, (states, crashed, _, targets, _), kept = sim.run(state, horizon * frames, frames, schedule, record=_RECORD,
                                                         keep_at=frames)
     return states, crashed, targets, kept
 
