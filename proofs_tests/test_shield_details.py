@@ -676,6 +676,54 @@ def test_the_batched_margins_in_c_are_numpys(scene):
                                       safety_margins(scene, c, cands, states, targets))
 
 
+@settings(max_examples=at_least(40), deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from(["easy", "hard"]))
+def test_the_margins_in_c_equal_numpys_with_ties_absent_vehicles_and_any_targets(seed, mode):
+    """``_ckernel.margins`` (the neighbour search in C) against numpy's ``batch._margins`` bit for bit on fast-env
+    batches mid-episode, made harder: vehicles on the same spot (ties in s, on the initial state and in the
+    roll-outs), present vehicles made absent where they stand, any candidate and any final target lane (lane
+    changes to another lane or to the same one, other actions with a new target)."""
+    from shieldpis.envs.fast_merge import FastMergeEnv
+    from shieldpis.models import _ckernel
+    from shieldpis.models.neighbours import Objects
+    from shieldpis.models.state import obstacle_lanes
+    from shieldpis.shields.batch import _margins, _take
+
+    rng = np.random.default_rng(seed)
+    env = FastMergeEnv(6, config={"mode": mode})
+    env.reset(seed=seed)
+    for _ in range(int(rng.integers(0, 25))):
+        env.step(rng.integers(0, 5, (6, env.max_cavs)))
+    tables = env.sim.exact_tables
+    if tables is None:
+        pytest.skip("the kernel does not round as numpy here")
+    state = env.state.copy()
+    e, v = state.shape
+    for k in range(e):  # ties: a vehicle put on another's spot; absences: present vehicles switched off
+        i, j = rng.integers(0, v, 2)
+        state.x[k, j], state.y[k, j] = state.x[k, i], state.y[k, i]
+        state.active[k, rng.integers(0, v)] = False
+    n = 96
+    rows, ego = rng.integers(0, e, n), rng.integers(0, v, n)
+    cands = rng.integers(0, 5, n)
+    schedule = np.full((n, 8, v), -1)
+    schedule[:, :, : env.max_cavs] = rng.integers(0, 5, (n, 8, env.max_cavs))
+    _, (states, _, _, targets, _) = env.sim.run(_take(state, rows), 24, 3, schedule, record=True)
+    states, targets = states.copy(), targets.copy()
+    redirect = rng.random(n) < 0.5
+    targets[np.flatnonzero(redirect), ego[redirect], -1] = rng.integers(0, env.road.n_lanes, int(redirect.sum()))
+    for q in range(n):  # ties in the roll-outs: another vehicle on the ego's spot at some samples
+        j, t = rng.integers(0, v), rng.integers(0, states.shape[2], 3)
+        states[q, j, t, :2] = states[q, ego[q], t, :2]
+    objects = Objects.gather(env.road, state, obstacle_lanes(env.road))
+    want = _margins(env.road, objects, state, rows, ego, cands, states, targets)
+    got = _margins(env.road, None, state, rows, ego, cands, states, targets, tables)
+    assert got.tobytes() == want.tobytes()
+    assert np.isfinite(want).any() and (want < 100).any()  # some neighbours found and counted
+    with pytest.raises(ValueError, match="target_lane"):
+        _ckernel.margins(tables, state, rows[:1], ego[:1], cands[:1], np.array([env.road.n_lanes]), states[:1], 100.0)
+
+
 def test_the_batched_margins_and_priorities_are_the_sems():
     """``batch._margins`` and ``batch._priorities`` against ``sem.safety_margins`` and
     ``SEMShield.priorities`` on a lane change with followers on both lanes (their distance counts, never a

@@ -17,7 +17,7 @@ import numpy as np
 
 from shieldpis.models.state import STYLE_THETA
 
-ABI_VERSION = 4
+ABI_VERSION = 5
 KERNELS = ("auto", "c", "numpy")
 
 _F64, _I64, _U8 = np.float64, np.int64, np.uint8
@@ -148,7 +148,7 @@ def _load():
         lib.shieldpis_near_flags.restype = ctypes.c_int64
         lib.shieldpis_near_flags.argtypes = [ctypes.c_int64] * 5 + [_P] * 7 + [ctypes.c_double] * 4 + [_P, _P]
         lib.shieldpis_margins.restype = None
-        lib.shieldpis_margins.argtypes = [ctypes.POINTER(_Road)] + [ctypes.c_int64] * 3 + [_P] * 4 + [
+        lib.shieldpis_margins.argtypes = [ctypes.POINTER(_Road)] + [ctypes.c_int64] * 3 + [_P] * 9 + [
             ctypes.c_double, _P]
         lib.shieldpis_headways.restype = None
         lib.shieldpis_headways.argtypes = [ctypes.POINTER(_Road)] + [ctypes.c_int64] * 3 + [_P] * 5 + [
@@ -321,18 +321,26 @@ def near_flags(states: np.ndarray, length: np.ndarray, width: np.ndarray, active
     return within.view(bool), short.view(bool)
 
 
-def margins(tables: RoadTables, states: np.ndarray, cols: np.ndarray, lane0: np.ndarray, change: np.ndarray,
-            cap: float) -> np.ndarray:
-    """``shieldpis.shields.batch._margins`` from its neighbours on, in C: the safety margin ``(K,)`` of roll-outs
-    ``states (K, V, T, 4)`` from the ego and its neighbours ``cols (K, 5)`` (-1: none; V + o: obstacle o), the
-    ego's lane ``lane0 (K,)`` and whether it changes lanes ``change (K,)``."""
+def margins(tables: RoadTables, state, rows: np.ndarray, ego: np.ndarray, cands: np.ndarray,
+            target_lane: np.ndarray, states: np.ndarray, cap: float) -> np.ndarray:
+    """``shieldpis.shields.batch._margins`` in C, the neighbour search included: the safety margin ``(K,)`` of
+    vehicle ``ego[k]`` of scene ``rows[k]`` of the batch ``state`` taking candidate ``cands[k]``, from its
+    roll-out ``states (K, V, T, 4)`` whose last target lane is ``target_lane[k]``."""
     lib = _load()
     k, v, t, _ = states.shape
-    lane0 = np.ascontiguousarray(lane0, dtype=_I64)
-    if lane0.size and (lane0.min() < 0 or lane0.max() >= tables.n_lanes):
-        raise ValueError("lane0: lane indices must lie in 0 .. n_lanes - 1")
-    arrays = [np.ascontiguousarray(states, dtype=_F64), np.ascontiguousarray(cols, dtype=_I64).reshape(k, 5), lane0,
-              np.ascontiguousarray(change, dtype=_U8)]
+    lane = np.ascontiguousarray(state.lane, dtype=_I64)
+    target_lane = np.ascontiguousarray(target_lane, dtype=_I64)
+    rows, ego = np.ascontiguousarray(rows, dtype=_I64), np.ascontiguousarray(ego, dtype=_I64)
+    for name, values, top in (("rows", rows, lane.shape[0]), ("ego", ego, v), ("target_lane", target_lane,
+                                                                                 tables.n_lanes)):
+        if values.shape != (k,) or (k and (values.min() < 0 or values.max() >= top)):
+            raise ValueError(f"{name}: expected {k} indices in 0 .. {top - 1}")
+    own = lane[rows, ego] if lane.shape[1] == v else None
+    if own is None or (k and (own.min() < 0 or own.max() >= tables.n_lanes)):
+        raise ValueError("state.lane: the egos' lanes must be lanes of the road")
+    arrays = [np.ascontiguousarray(states, dtype=_F64), np.ascontiguousarray(state.x, dtype=_F64),
+              np.ascontiguousarray(state.y, dtype=_F64), lane, np.ascontiguousarray(state.active, dtype=_U8), rows,
+              ego, np.ascontiguousarray(cands, dtype=_I64), target_lane]
     out = np.empty(k, dtype=_F64)
     lib.shieldpis_margins(ctypes.byref(tables.struct), k, v, t, *[_ptr(a) for a in arrays], float(cap), _ptr(out))
     return out

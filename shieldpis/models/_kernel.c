@@ -18,7 +18,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI_VERSION 4
+#define ABI_VERSION 5
 #define NONE (-1)
 
 /* highway-env 1.12.1 constants (names as in shieldpis.models) */
@@ -1067,37 +1067,75 @@ static inline double sat_separation(double ax, double ay, double ah, double al, 
     return np_max(np_max(g0, g1), np_max(g2, g3));
 }
 
+/* neighbours.neighbours_of on a batch state, for one query: the leader (the last on ties) and follower (the
+   first on ties) on lane l of vehicle ego of a scene whose V vehicles have positions x, y and presence active,
+   among its present vehicles and the road's obstacles (object V + o), NONE where there is none. An object is on
+   l as in the neighbour search: |r| <= width / 2 + 1 m and -5 m <= s < length + 5 m (lane_sr's coordinates, the
+   operations of Road.lane_coordinates). */
+static void neighbours_on(const RoadT *R, int64_t V, const double *x, const double *y, const uint8_t *active,
+                          int64_t ego, int64_t l, int64_t *front, int64_t *rear) {
+    double half = R->width[l] / 2 + ON_LANE_MARGIN, lo = -VEHICLE_LENGTH, hi = R->length[l] + VEHICLE_LENGTH;
+    double s_ego, r_ego, best_f = INFINITY, best_r = -INFINITY;
+    int64_t f = NONE, b = NONE;
+    lane_sr(R, l, x[ego], y[ego], &s_ego, &r_ego);
+    for (int64_t n = 0; n < V + R->n_obstacles; n++) {
+        if (n == ego || (n < V && !active[n])) continue;
+        const double *box = n < V ? NULL : R->obstacles + 5 * (n - V);
+        double s, r;
+        lane_sr(R, l, box ? box[0] : x[n], box ? box[1] : y[n], &s, &r);
+        if (!((fabs(r) <= half) && (lo <= s) && (s < hi))) continue;
+        if (s_ego <= s) {
+            if (s <= best_f) {
+                best_f = s;
+                f = n;
+            }
+        } else if (s < s_ego) {
+            if (s > best_r) {
+                best_r = s;
+                b = n;
+            }
+        }
+    }
+    *front = best_f < INFINITY ? f : NONE;
+    *rear = best_r > -INFINITY ? b : NONE;
+}
+
 /*
- * batch._margins after the neighbours, each operation numpy's in its order: roll-out k (states (K, V, T, 4) as
- * recorded), its ego and neighbours cols (K, 5) = (ego, front and rear on the ego's lane, front and rear on
- * the target lane), -1 for none, V + o for obstacle o. On the ego's lane lane0[k], the longitudinal coordinate
- * s of each at every sample; the gap to the front s_1 - s_0 or, changing lanes (change[k]), the smallest
- * |s_j - s_0| of the four (+inf for none); the margin is the smallest min(gap, cap) over the samples (a NaN
- * propagates, as in numpy's minimum).
+ * batch._margins, each operation numpy's in its order. Query k: vehicle ego[k] of scene rows[k] of the batch
+ * state (x, y, lane, active: (E, V)) taking candidate cands[k], its roll-out states (K, V, T, 4) as recorded,
+ * whose last target lane is target_lane[k]. Its neighbours on the initial state: front and rear on its lane
+ * lane0 and on target_lane (neighbours_on). On lane0, the longitudinal coordinate s of the ego and of each
+ * neighbour at every sample; the gap to the front s_1 - s_0 or, for a lane change to another lane, the
+ * smallest |s_j - s_0| of the four (+inf for none); the margin is the smallest min(gap, cap) over the samples
+ * (a NaN propagates, as in numpy's minimum).
  */
-void shieldpis_margins(const RoadT *R, int64_t K, int64_t V, int64_t T, const double *states, const int64_t *cols,
-                       const int64_t *lane0, const uint8_t *change, double cap, double *out) {
+void shieldpis_margins(const RoadT *R, int64_t K, int64_t V, int64_t T, const double *states, const double *x,
+                       const double *y, const int64_t *lane, const uint8_t *active, const int64_t *rows,
+                       const int64_t *ego, const int64_t *cands, const int64_t *target_lane, double cap, double *out) {
     for (int64_t k = 0; k < K; k++) {
-        const int64_t *c = cols + 5 * k;
-        int64_t l = lane0[k];
+        int64_t row = rows[k] * V, l = lane[row + ego[k]], c[5];
+        int change = (cands[k] == 0 || cands[k] == 2) && target_lane[k] != l; /* LANE_LEFT, LANE_RIGHT */
+        c[0] = ego[k];
+        neighbours_on(R, V, x + row, y + row, active + row, ego[k], l, &c[1], &c[2]);
+        neighbours_on(R, V, x + row, y + row, active + row, ego[k], target_lane[k], &c[3], &c[4]);
         double sx = R->sx[l], sy = R->sy[l], dx = R->dx[l], dy = R->dy[l], best = INFINITY;
         for (int64_t t = 0; t < T; t++) {
             double s[5];
             for (int j = 0; j < 5; j++) {
                 int64_t col = c[j] < 0 ? c[0] : c[j];
-                double x, y;
+                double px, py;
                 if (col < V) {
                     const double *p = states + ((k * V + col) * T + t) * 4;
-                    x = p[0], y = p[1];
+                    px = p[0], py = p[1];
                 } else {
                     const double *box = R->obstacles + 5 * (col - V);
-                    x = box[0], y = box[1];
+                    px = box[0], py = box[1];
                 }
-                double ex = x - sx, ey = y - sy;
+                double ex = px - sx, ey = py - sy;
                 s[j] = R->along_x ? ex : ex * dx + ey * dy;
             }
             double d;
-            if (change[k]) {
+            if (change) {
                 double g[4];
                 for (int j = 1; j < 5; j++) g[j - 1] = c[j] < 0 ? INFINITY : fabs(s[j] - s[0]);
                 d = np_min(np_min(np_min(g[0], g[1]), g[2]), g[3]);

@@ -368,16 +368,19 @@ def _available(road: Road, state: TrafficState, cav_cols: np.ndarray, grid: np.n
     return mask
 
 
-def _margins(road: Road, objects: Objects, state: TrafficState, rows: np.ndarray, ego: np.ndarray,
+def _margins(road: Road, objects: Objects | None, state: TrafficState, rows: np.ndarray, ego: np.ndarray,
              cands: np.ndarray, states: np.ndarray, targets: np.ndarray, tables=None) -> np.ndarray:
     """``sem.safety_margins`` for K candidate roll-outs at once: scene ``rows[k]``, vehicle ``ego[k]``
     taking ``cands[k]``, roll-out ``states[k]``; ``objects`` gathered from the batch's initial state. With
-    the compiled ``tables`` of this road, the gaps are computed in C (``_ckernel.margins``: the same values)."""
+    the compiled ``tables`` of this road, it is computed in C, the neighbour search included
+    (``_ckernel.margins``: the same values; ``objects`` may then be None)."""
     from shieldpis.shields.sem import MARGIN_CAP
 
     k = len(rows)
-    lane0 = state.lane[rows, ego]  # (K,)
     target_lane = targets[np.arange(k), ego, -1]
+    if tables is not None:
+        return _ckernel.margins(tables, state, rows, ego, cands, target_lane, states, MARGIN_CAP)
+    lane0 = state.lane[rows, ego]  # (K,)
     lanes = np.stack([lane0, target_lane], axis=-1)  # (K, 2)
     front, rear = neighbours_of(objects, rows, ego, lanes)
     obst = road.obstacle_boxes
@@ -385,8 +388,6 @@ def _margins(road: Road, objects: Objects, state: TrafficState, rows: np.ndarray
     # the longitudinal coordinates on the ego's lane of the ego and its four neighbours only: (K, 5, T + 1)
     cols = np.stack([ego, front[:, 0], rear[:, 0], front[:, 1], rear[:, 1]], axis=1)  # (K, 5), NONE: none
     change = ((cands == control.LANE_LEFT) | (cands == control.LANE_RIGHT)) & (target_lane != lane0)
-    if tables is not None:
-        return _ckernel.margins(tables, states, cols, lane0, change, MARGIN_CAP)
     present = cols != NONE
     cols = np.where(present, cols, ego[:, None])
     vehicle = cols < v
@@ -469,9 +470,9 @@ class _Batch:
         return states, crashed, targets, kept, short | cav_crashed, (within | cav_crashed) & self.valid[rows]
 
     def margins(self, rows, ego, cands, states, targets):
-        if self.objects is None:
-            self.objects = Objects.gather(self.road, self.state, obstacle_lanes(self.road))
         tables = self.sim.exact_tables if self.sim.road is self.road else None
+        if self.objects is None and tables is None:
+            self.objects = Objects.gather(self.road, self.state, obstacle_lanes(self.road))
         return _margins(self.road, self.objects, self.state, rows, ego, cands, states, targets, tables)
 
 
