@@ -719,6 +719,13 @@ def test_the_margins_in_c_equal_numpys_with_ties_absent_vehicles_and_any_targets
     want = _margins(env.road, objects, state, rows, ego, cands, states, targets)
     got = _margins(env.road, None, state, rows, ego, cands, states, targets, tables)
     assert got.tobytes() == want.tobytes()
+    # the roll-outs read from other rows of a larger array (srows), in C and in numpy
+    perm = rng.permutation(n)
+    spread, spread_targets = np.empty_like(states), np.empty_like(targets)
+    spread[perm], spread_targets[perm] = states, targets
+    for kernel_tables in (tables, None):
+        again = _margins(env.road, objects, state, rows, ego, cands, spread, spread_targets, kernel_tables, perm)
+        assert again.tobytes() == want.tobytes()
     assert np.isfinite(want).any() and (want < 100).any()  # some neighbours found and counted
     with pytest.raises(ValueError, match="target_lane"):
         _ckernel.margins(tables, state, rows[:1], ego[:1], cands[:1], np.array([env.road.n_lanes]), states[:1], 100.0)

@@ -17,7 +17,7 @@ import numpy as np
 
 from shieldpis.models.state import STYLE_THETA
 
-ABI_VERSION = 5
+ABI_VERSION = 6
 KERNELS = ("auto", "c", "numpy")
 
 _F64, _I64, _U8 = np.float64, np.int64, np.uint8
@@ -148,7 +148,7 @@ def _load():
         lib.shieldpis_near_flags.restype = ctypes.c_int64
         lib.shieldpis_near_flags.argtypes = [ctypes.c_int64] * 5 + [_P] * 7 + [ctypes.c_double] * 4 + [_P, _P]
         lib.shieldpis_margins.restype = None
-        lib.shieldpis_margins.argtypes = [ctypes.POINTER(_Road)] + [ctypes.c_int64] * 3 + [_P] * 9 + [
+        lib.shieldpis_margins.argtypes = [ctypes.POINTER(_Road)] + [ctypes.c_int64] * 3 + [_P] * 10 + [
             ctypes.c_double, _P]
         lib.shieldpis_headways.restype = None
         lib.shieldpis_headways.argtypes = [ctypes.POINTER(_Road)] + [ctypes.c_int64] * 3 + [_P] * 5 + [
@@ -322,18 +322,25 @@ def near_flags(states: np.ndarray, length: np.ndarray, width: np.ndarray, active
 
 
 def margins(tables: RoadTables, state, rows: np.ndarray, ego: np.ndarray, cands: np.ndarray,
-            target_lane: np.ndarray, states: np.ndarray, cap: float) -> np.ndarray:
+            target_lane: np.ndarray, states: np.ndarray, cap: float, srows: np.ndarray | None = None) -> np.ndarray:
     """``shieldpis.shields.batch._margins`` in C, the neighbour search included: the safety margin ``(K,)`` of
     vehicle ``ego[k]`` of scene ``rows[k]`` of the batch ``state`` taking candidate ``cands[k]``, from its
-    roll-out ``states (K, V, T, 4)`` whose last target lane is ``target_lane[k]``."""
+    roll-out ``states[srows[k]]`` (``states (S, V, T, 4)``; srows None: row k) whose last target lane is
+    ``target_lane[k]``."""
     lib = _load()
-    k, v, t, _ = states.shape
+    k = len(rows)
+    s_all, v, t, _ = states.shape
     lane = np.ascontiguousarray(state.lane, dtype=_I64)
     target_lane = np.ascontiguousarray(target_lane, dtype=_I64)
     rows, ego = np.ascontiguousarray(rows, dtype=_I64), np.ascontiguousarray(ego, dtype=_I64)
-    for name, values, top in (("rows", rows, lane.shape[0]), ("ego", ego, v), ("target_lane", target_lane,
-                                                                                 tables.n_lanes)):
-        if values.shape != (k,) or (k and (values.min() < 0 or values.max() >= top)):
+    if srows is None:
+        if s_all != k:
+            raise ValueError(f"states: expected {k} roll-outs (one per query), got {s_all}")
+    else:
+        srows = np.ascontiguousarray(srows, dtype=_I64)
+    for name, values, top in (("rows", rows, lane.shape[0]), ("ego", ego, v),
+                              ("target_lane", target_lane, tables.n_lanes), ("srows", srows, s_all)):
+        if values is not None and (values.shape != (k,) or (k and (values.min() < 0 or values.max() >= top))):
             raise ValueError(f"{name}: expected {k} indices in 0 .. {top - 1}")
     own = lane[rows, ego] if lane.shape[1] == v else None
     if own is None or (k and (own.min() < 0 or own.max() >= tables.n_lanes)):
@@ -342,7 +349,8 @@ def margins(tables: RoadTables, state, rows: np.ndarray, ego: np.ndarray, cands:
               np.ascontiguousarray(state.y, dtype=_F64), lane, np.ascontiguousarray(state.active, dtype=_U8), rows,
               ego, np.ascontiguousarray(cands, dtype=_I64), target_lane]
     out = np.empty(k, dtype=_F64)
-    lib.shieldpis_margins(ctypes.byref(tables.struct), k, v, t, *[_ptr(a) for a in arrays], float(cap), _ptr(out))
+    lib.shieldpis_margins(ctypes.byref(tables.struct), k, v, t, *[_ptr(a) for a in arrays],
+                          None if srows is None else _ptr(srows), float(cap), _ptr(out))
     return out
 
 

@@ -18,7 +18,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI_VERSION 5
+#define ABI_VERSION 6
 #define NONE (-1)
 
 /* highway-env 1.12.1 constants (names as in shieldpis.models) */
@@ -1102,8 +1102,8 @@ static void neighbours_on(const RoadT *R, int64_t V, const double *x, const doub
 
 /*
  * batch._margins, each operation numpy's in its order. Query k: vehicle ego[k] of scene rows[k] of the batch
- * state (x, y, lane, active: (E, V)) taking candidate cands[k], its roll-out states (K, V, T, 4) as recorded,
- * whose last target lane is target_lane[k]. Its neighbours on the initial state: front and rear on its lane
+ * state (x, y, lane, active: (E, V)) taking candidate cands[k], its roll-out row srows[k] of states (S, V, T, 4)
+ * as recorded (srows NULL: row k), whose last target lane is target_lane[k]. Its neighbours on the initial state: front and rear on its lane
  * lane0 and on target_lane (neighbours_on). On lane0, the longitudinal coordinate s of the ego and of each
  * neighbour at every sample; the gap to the front s_1 - s_0 or, for a lane change to another lane, the
  * smallest |s_j - s_0| of the four (+inf for none); the margin is the smallest min(gap, cap) over the samples
@@ -1111,9 +1111,10 @@ static void neighbours_on(const RoadT *R, int64_t V, const double *x, const doub
  */
 void shieldpis_margins(const RoadT *R, int64_t K, int64_t V, int64_t T, const double *states, const double *x,
                        const double *y, const int64_t *lane, const uint8_t *active, const int64_t *rows,
-                       const int64_t *ego, const int64_t *cands, const int64_t *target_lane, double cap, double *out) {
+                       const int64_t *ego, const int64_t *cands, const int64_t *target_lane, const int64_t *srows,
+                       double cap, double *out) {
     for (int64_t k = 0; k < K; k++) {
-        int64_t row = rows[k] * V, l = lane[row + ego[k]], c[5];
+        int64_t row = rows[k] * V, l = lane[row + ego[k]], c[5], src = srows ? srows[k] : k;
         int change = (cands[k] == 0 || cands[k] == 2) && target_lane[k] != l; /* LANE_LEFT, LANE_RIGHT */
         c[0] = ego[k];
         neighbours_on(R, V, x + row, y + row, active + row, ego[k], l, &c[1], &c[2]);
@@ -1125,7 +1126,7 @@ void shieldpis_margins(const RoadT *R, int64_t K, int64_t V, int64_t T, const do
                 int64_t col = c[j] < 0 ? c[0] : c[j];
                 double px, py;
                 if (col < V) {
-                    const double *p = states + ((k * V + col) * T + t) * 4;
+                    const double *p = states + ((src * V + col) * T + t) * 4;
                     px = p[0], py = p[1];
                 } else {
                     const double *box = R->obstacles + 5 * (col - V);

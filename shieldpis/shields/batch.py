@@ -369,17 +369,21 @@ def _available(road: Road, state: TrafficState, cav_cols: np.ndarray, grid: np.n
 
 
 def _margins(road: Road, objects: Objects | None, state: TrafficState, rows: np.ndarray, ego: np.ndarray,
-             cands: np.ndarray, states: np.ndarray, targets: np.ndarray, tables=None) -> np.ndarray:
+             cands: np.ndarray, states: np.ndarray, targets: np.ndarray, tables=None,
+             srows: np.ndarray | None = None) -> np.ndarray:
     """``sem.safety_margins`` for K candidate roll-outs at once: scene ``rows[k]``, vehicle ``ego[k]``
-    taking ``cands[k]``, roll-out ``states[k]``; ``objects`` gathered from the batch's initial state. With
-    the compiled ``tables`` of this road, it is computed in C, the neighbour search included
-    (``_ckernel.margins``: the same values; ``objects`` may then be None)."""
+    taking ``cands[k]``, roll-out ``states[srows[k]]`` (srows None: ``states[k]``), target lanes likewise;
+    ``objects`` gathered from the batch's initial state. With the compiled ``tables`` of this road, it is
+    computed in C, the neighbour search included (``_ckernel.margins``: the same values; ``objects`` may then
+    be None)."""
     from shieldpis.shields.sem import MARGIN_CAP
 
     k = len(rows)
-    target_lane = targets[np.arange(k), ego, -1]
+    target_lane = targets[np.arange(k) if srows is None else srows, ego, -1]
     if tables is not None:
-        return _ckernel.margins(tables, state, rows, ego, cands, target_lane, states, MARGIN_CAP)
+        return _ckernel.margins(tables, state, rows, ego, cands, target_lane, states, MARGIN_CAP, srows)
+    if srows is not None:
+        states = states[srows]
     lane0 = state.lane[rows, ego]  # (K,)
     lanes = np.stack([lane0, target_lane], axis=-1)  # (K, 2)
     front, rear = neighbours_of(objects, rows, ego, lanes)
@@ -469,11 +473,12 @@ class _Batch:
         cav_crashed = crashed[np.arange(k)[:, None], self.cav_cols[rows]].any(axis=-1)  # (K, C)
         return states, crashed, targets, kept, short | cav_crashed, (within | cav_crashed) & self.valid[rows]
 
-    def margins(self, rows, ego, cands, states, targets):
+    def margins(self, rows, ego, cands, states, targets, srows=None):
+        """The candidates' margins (:func:`_margins`), roll-out k in row ``srows[k]`` of ``states`` (None: k)."""
         tables = self.sim.exact_tables if self.sim.road is self.road else None
         if self.objects is None and tables is None:
             self.objects = Objects.gather(self.road, self.state, obstacle_lanes(self.road))
-        return _margins(self.road, self.objects, self.state, rows, ego, cands, states, targets, tables)
+        return _margins(self.road, self.objects, self.state, rows, ego, cands, states, targets, tables, srows)
 
 
 def _candidate_pairs(available: np.ndarray, current: np.ndarray, scenes: np.ndarray, slots: np.ndarray,
@@ -592,36 +597,9 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
         states[rows_k], crashed[rows_k], targets[rows_k] = b_states[pick_rows], b_crashed[pick_rows], b_targets[
             pick_rows]
         sep[rows_k], conflict[rows_k] = b_sep[pick_rows], b_conflict[pick_rows]
-        if keep_next:  # where the kept state lies: a row of a batch's kept states (a list: each row's place)
+        if keep_next:  # where the kept state lies: a row of a batch's kept states
             for scene, p in zip(rows_k.tolist(), pick_rows.tolist()):
-                next_rows[scene] = b_kept[p] if isinstance(b_kept, list) else (b_kept, p)
-
-    def rollouts_or_current(rows_k, sets_k, same):
-        """``b.rollouts(rows_k, sets_k)``, where the roll-outs marked ``same`` (the scene's current actions)
-        are copied from its current final roll-out instead of simulated again (the same deterministic run).
-        Where some are copied, the kept item is the list of each row's place ``(kept states, row)``."""
-        if not same.any():
-            return b.rollouts(rows_k, sets_k)
-        n, run, cur = len(rows_k), np.flatnonzero(~same), np.flatnonzero(same)
-        ran = b.rollouts(rows_k[run], sets_k[run]) if len(run) else None
-        out = []
-        for q, arr in enumerate((states, crashed, targets, None, sep, conflict)):
-            if arr is None:
-                out.append(None)
-                continue
-            whole = np.empty((n,) + arr.shape[1:], dtype=arr.dtype)
-            whole[cur] = arr[rows_k[cur]]
-            if ran is not None:
-                whole[run] = ran[q]
-            out.append(whole)
-        if keep_next:
-            places: list = [None] * n
-            for j, scene in zip(cur.tolist(), rows_k[cur].tolist()):
-                places[j] = next_rows.get(scene, (kept, scene))
-            for q, j in enumerate(run.tolist()):
-                places[j] = (ran[3], q)
-            out[3] = places
-        return tuple(out)
+                next_rows[scene] = (b_kept, p)
 
     for r in range(c):
         at_rank = np.flatnonzero(counts > r)
@@ -630,15 +608,24 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
         scenes, slots = at_rank[need], slot[need]
         if len(scenes):
             pairs_row, pairs_cand, owner, bounds = _candidate_pairs(b.available, b.current, scenes, slots, False)
+            n, pair_slot = len(pairs_row), slots[owner]
             sets = b.current[pairs_row].copy()
-            sets[np.arange(len(pairs_row)), slots[owner]] = pairs_cand
-            rb = rollouts_or_current(pairs_row, sets, pairs_cand == b.current[pairs_row, slots[owner]])
-            b_conflict = rb[5]
-            ego = cav_cols[pairs_row, slots[owner]]
-            margins = b.margins(pairs_row, ego, pairs_cand, rb[0], rb[2])
+            sets[np.arange(n), pair_slot] = pairs_cand
+            # a candidate that is its CAV's current action is its scene's current final roll-out (the same
+            # deterministic run): read from there, not simulated again
+            same = pairs_cand == b.current[pairs_row, pair_slot]
+            run, cur = np.flatnonzero(~same), np.flatnonzero(same)
+            ego = cav_cols[pairs_row, pair_slot]
+            margins, b_conflict, rb = np.empty(n), np.empty((n, c), dtype=bool), None
+            if len(run):
+                rb = b.rollouts(pairs_row[run], sets[run])
+                b_conflict[run] = rb[5]
+                margins[run] = b.margins(pairs_row[run], ego[run], pairs_cand[run], rb[0], rb[2])
+            if len(cur):
+                b_conflict[cur] = conflict[pairs_row[cur]]
+                margins[cur] = b.margins(pairs_row[cur], ego[cur], pairs_cand[cur], states, targets, pairs_row[cur])
             keep = decided & ~conflict  # (E, C) decided CAVs not in conflict now
-            acceptable = ~b_conflict[np.arange(len(pairs_row)), slots[owner]] & ~(
-                b_conflict & keep[pairs_row]).any(axis=1)
+            acceptable = ~b_conflict[np.arange(n), pair_slot] & ~(b_conflict & keep[pairs_row]).any(axis=1)
             picks = _first_best(acceptable, margins, owner, len(scenes))
             for j in np.flatnonzero(picks < 0).tolist():  # no acceptable candidate: the fallback
                 k, i = int(scenes[j]), int(slots[j])
@@ -651,7 +638,11 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
                 picks[j] = mine[pick]
             b.current[scenes, slots] = pairs_cand[picks]
             rollouts[scenes] += np.diff(bounds)  # one query per scene at a rank
-            adopt(scenes, picks, rb)
+            in_run = np.full(n, -1)  # a pair's row in rb (-1: a current roll-out, which its scene keeps)
+            in_run[run] = np.arange(len(run))
+            moved = in_run[picks] >= 0
+            if moved.any():
+                adopt(scenes[moved], in_run[picks[moved]], rb)
         decided[at_rank, slot] = True
         snapshots.append(b.current.copy())
 
