@@ -257,6 +257,32 @@ def test_a_run_records_what_it_is_asked_for_and_the_same_values(kernel, items):
         sim.run(state, 3, record=("states", "speed"))
 
 
+@pytest.mark.parametrize("kernel", ["c", "numpy"])
+def test_a_run_of_some_rows_is_the_run_of_those_scenes(kernel):
+    """``run(state, ..., rows=r)`` (repeats and any order) gives what a run of the state of those scenes gives:
+    every field of the end state and of the kept state, and the record; bad rows are refused."""
+    from shieldpis.bench import _decision_scenes
+
+    scenes = [pair[1] for pair in _decision_scenes(4, 13)]
+    sim = Simulator(scenes[0].road, scenes[0].cav_target_speeds, kernel=kernel)
+    state = TrafficState.from_scenes(scenes)
+    rows = np.array([3, 0, 3, 2])
+    gathered = TrafficState(**{name: getattr(state, name)[rows] for name in state.__dataclass_fields__})
+    schedule = np.full((len(rows), HORIZON, state.shape[1]), -1)
+    schedule[:, :, :2] = np.random.default_rng(2).integers(0, 5, (len(rows), HORIZON, 2))
+    want = sim.run(gathered, HORIZON * FRAMES, FRAMES, schedule, record=True, keep_at=FRAMES)
+    got = sim.run(state, HORIZON * FRAMES, FRAMES, schedule, record=True, keep_at=FRAMES, rows=rows)
+    for a, b in ((want[0], got[0]), (want[2], got[2])):
+        for name in state.__dataclass_fields__:
+            assert getattr(b, name).shape == getattr(a, name).shape
+            np.testing.assert_array_equal(getattr(b, name), getattr(a, name))
+    for a, b in zip(want[1], got[1]):
+        np.testing.assert_array_equal(b, a)
+    for bad in (np.array([4]), np.array([-1]), np.array([[0]]), np.array([0.5])):
+        with pytest.raises(ValueError, match="rows"):
+            sim.run(state, 3, rows=bad)
+
+
 def test_kernel_leaves_its_input_intact():
     from shieldpis.bench import _decision_scenes
 

@@ -687,7 +687,7 @@ def test_the_margins_in_c_equal_numpys_with_ties_absent_vehicles_and_any_targets
     from shieldpis.models import _ckernel
     from shieldpis.models.neighbours import Objects
     from shieldpis.models.state import obstacle_lanes
-    from shieldpis.shields.batch import _margins, _take
+    from shieldpis.shields.batch import _margins
 
     rng = np.random.default_rng(seed)
     env = FastMergeEnv(6, config={"mode": mode})
@@ -708,7 +708,7 @@ def test_the_margins_in_c_equal_numpys_with_ties_absent_vehicles_and_any_targets
     cands = rng.integers(0, 5, n)
     schedule = np.full((n, 8, v), -1)
     schedule[:, :, : env.max_cavs] = rng.integers(0, 5, (n, 8, env.max_cavs))
-    _, (states, _, _, targets, _) = env.sim.run(_take(state, rows), 24, 3, schedule, record=True)
+    _, (states, _, _, targets, _) = env.sim.run(state, 24, 3, schedule, record=True, rows=rows)
     states, targets = states.copy(), targets.copy()
     redirect = rng.random(n) < 0.5
     targets[np.flatnonzero(redirect), ego[redirect], -1] = rng.integers(0, env.road.n_lanes, int(redirect.sum()))

@@ -219,7 +219,8 @@ class RoadTables:
 
 
 def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, schedule: np.ndarray | None = None,
-        accelerations: np.ndarray | None = None, record: bool = False, keep_at: int | None = None):
+        accelerations: np.ndarray | None = None, record=False, keep_at: int | None = None,
+        rows: np.ndarray | None = None):
     """``n_frames`` frames of ``state`` (a TrafficState, left intact). ``schedule (E, H, V)``: meta-action codes
     per decision (-1: none), decisions at frames ``k % frames_per_decision == 0``; ``accelerations (E,
     n_frames, V)``: CAV overrides (NaN: none).
@@ -227,9 +228,15 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
     Returns ``(fields, recorded)``: the new state's fields as a dict, and with ``record`` the tuple (states
     ``(E, V, n_frames + 1, 4)``, crashed, lane, target_lane, target_speed ``(E, V, n_frames + 1)``), else
     None; ``record`` may instead be a collection of those names, the others then None. With ``keep_at`` (1 ..
-    n_frames), a third item: the fields of the state after that frame."""
+    n_frames), a third item: the fields of the state after that frame. With ``rows``, the run is of the scenes
+    ``rows`` of ``state`` (repeats allowed), gathered as the fields are copied."""
     lib = _load()
     e, v = state.shape
+    if rows is not None:
+        rows = np.asarray(rows, dtype=np.intp)
+        if rows.ndim != 1 or (rows.size and (rows.min() < 0 or rows.max() >= e)):
+            raise ValueError(f"rows: expected scene indices in 0 .. {e - 1}")
+        e = len(rows)
     if keep_at is not None and not 1 <= keep_at <= n_frames:
         raise ValueError(f"keep_at: must lie in 1 .. n_frames = {n_frames}, got {keep_at}")
     # the fields, copied into one block per dtype (one pointer each, the fields at fixed offsets)
@@ -237,7 +244,14 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
     for dtype, names in _BY_DTYPE.items():
         block = blocks[dtype]
         for k, name in enumerate(names):
-            block[k] = getattr(state, name)
+            values = getattr(state, name)
+            if rows is None:
+                block[k] = values
+            elif values.dtype == dtype or (values.dtype == bool and dtype is _U8):
+                np.take(values, rows, axis=0, out=block[k] if values.dtype == dtype else block[k].view(bool),
+                        mode="clip")  # rows are checked above; "clip" writes out directly (no buffer)
+            else:
+                block[k] = values[rows]
     st = _state_struct(blocks)
     kept_blocks, kept_ref = None, None
     if keep_at is not None:  # the kernel writes every written field of every scene there; _fields reads no other
@@ -272,9 +286,11 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
         raise MemoryError("shieldpis kernel: out of memory")
     if recorded is not None and recorded[1] is not None:
         recorded = (recorded[0], recorded[1].view(bool), *recorded[2:])
-    if kept_blocks is not None:
-        return _fields(state, blocks), recorded, _fields(state, kept_blocks)
-    return _fields(state, blocks), recorded
+    out = _fields(state if rows is None else None, blocks)  # gathered rows: every field from the blocks
+    if kept_blocks is not None:  # the fields a frame does not write are the run's
+        kept = _fields(None, kept_blocks)
+        return out, recorded, {name: kept[name] if name in WRITTEN else values for name, values in out.items()}
+    return out, recorded
 
 
 def _state_struct(blocks: dict) -> _State:
@@ -288,11 +304,11 @@ def _state_struct(blocks: dict) -> _State:
 
 def _fields(state, blocks: dict) -> dict:
     """The state fields of the kernel's blocks: the written ones from the blocks, the others the very arrays
-    of ``state`` (caches keyed on them stay valid)."""
+    of ``state`` (caches keyed on them stay valid), or from the blocks too where ``state`` is None."""
     out = {}
     for dtype, names in _BY_DTYPE.items():
         for k, name in enumerate(names):
-            if name not in WRITTEN:
+            if name not in WRITTEN and state is not None:
                 out[name] = getattr(state, name)
             else:
                 out[name] = blocks[dtype][k].view(bool) if dtype is _U8 else blocks[dtype][k]

@@ -90,7 +90,7 @@ class Simulator:
 
     def run(self, state: TrafficState, n_frames: int, frames_per_decision: int = 1,
             schedule: np.ndarray | None = None, accelerations: np.ndarray | None = None, record=False,
-            keep_at: int | None = None):
+            keep_at: int | None = None, rows: np.ndarray | None = None):
         """``n_frames`` frames in one go: decisions ``schedule (E, H, V)`` (-1: none) at the frames ``k`` with
         ``k % frames_per_decision == 0`` (row ``k // frames_per_decision``), CAV overrides ``accelerations (E,
         n_frames, V)`` (NaN: none).
@@ -99,19 +99,29 @@ class Simulator:
         heading, speed; crashed, lane, target_lane, target_speed ``(E, V, n_frames + 1)``), sample 0 the input;
         else None. ``record`` may also name the items to record (a subset of :data:`RECORDED`); the others are
         then None. With ``keep_at`` (1 .. n_frames), ``(state, recorded, kept)``: kept the state after frame
-        ``keep_at`` (what a run of ``keep_at`` frames gives, so that a roll-out need not stop there)."""
+        ``keep_at`` (what a run of ``keep_at`` frames gives, so that a roll-out need not stop there). With
+        ``rows``, it is the run of the scenes ``rows`` of ``state`` (repeats allowed; ``schedule`` and
+        ``accelerations`` then have one entry per row)."""
         if keep_at is not None and not 1 <= keep_at <= n_frames:
             raise ValueError(f"keep_at: must lie in 1 .. n_frames = {n_frames}, got {keep_at}")
         wanted = recorded_items(record)
+        if rows is not None:
+            rows = np.asarray(rows)
+            if rows.ndim != 1 or not np.issubdtype(rows.dtype, np.integer) or (
+                    rows.size and (rows.min() < 0 or rows.max() >= state.shape[0])):
+                raise ValueError(f"rows: expected a 1-d array of scene indices in 0 .. {state.shape[0] - 1}")
         if self.kernel == "c":
             out = _ckernel.run(self._tables, state, n_frames, frames_per_decision, schedule, accelerations, wanted,
-                               keep_at)
+                               keep_at, rows)
             states = []
             for fields in (out[0],) + out[2:]:
                 st = object.__new__(type(state))
                 st.__dict__.update(fields)
                 states.append(st)
             return (states[0], out[1], *states[1:])
+        if rows is not None:
+            rows = np.asarray(rows, dtype=np.intp)
+            state = TrafficState(**{name: getattr(state, name)[rows] for name in state.__dataclass_fields__})
         kept = None
         e, v = state.shape
         recorded = None

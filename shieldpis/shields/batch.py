@@ -183,24 +183,22 @@ def _simulator(shield, road: Road, grid) -> Simulator:
     return sim
 
 
-def _take(state: TrafficState, rows: np.ndarray) -> TrafficState:
-    """The scenes ``rows`` of a batch (repeats allowed)."""
-    return TrafficState(**{f.name: getattr(state, f.name)[rows] for f in fields(state)})
-
-
 _RECORD = ("states", "crashed", "target_lane")  # what the SEM reads of a roll-out
 
 
-def _rollout(sim: Simulator, state: TrafficState, schedule: np.ndarray, frames: int, keep_next: bool):
-    """``joint_rollout_state`` that also keeps the state after the first decision (``frames`` frames).
+def _rollout(sim: Simulator, state: TrafficState, schedule: np.ndarray, frames: int, keep_next: bool,
+             rows: np.ndarray | None = None):
+    """``joint_rollout_state`` (of the scenes ``rows`` of ``state``, or all) that also keeps the state after
+    the first decision (``frames`` frames).
 
     Returns states (K, V, T + 1, 4), crashed and target lanes (K, V, T + 1), the kept state (or None)."""
     horizon = schedule.shape[1]
     if not keep_next:
-        _, (states, crashed, _, targets, _) = sim.run(state, horizon * frames, frames, schedule, record=_RECORD)
+        _, (states, crashed, _, targets, _) = sim.run(state, horizon * frames, frames, schedule, record=_RECORD,
+                                                      rows=rows)
         return states, crashed, targets, None
     _, (states, crashed, _, targets, _), kept = sim.run(state, horizon * frames, frames, schedule, record=_RECORD,
-                                                        keep_at=frames)
+                                                        keep_at=frames, rows=rows)
     return states, crashed, targets, kept
 
 
@@ -454,8 +452,9 @@ class _Batch:
         sched = np.swapaxes(action_schedule(sets, self.shield.horizon, self.shield.intent_model), 1, 2)  # (K, H, C)
         kk, jj = np.nonzero(self.valid[rows])  # real CAV slots only: padded slots may alias a real column
         schedule[kk, :, self.cav_cols[rows][kk, jj]] = sched[kk, :, jj]
-        start = self.state if k == self.e and np.array_equal(rows, self.rows_all) else _take(self.state, rows)
-        states, crashed, targets, kept = _rollout(self.sim, start, schedule, self.frames, self.keep_next)
+        every = k == self.e and np.array_equal(rows, self.rows_all)
+        states, crashed, targets, kept = _rollout(self.sim, self.state, schedule, self.frames, self.keep_next,
+                                                  None if every else rows)
         if self.threshold is None:
             sep = _separation(self.road, self.state, rows, self.cav_cols, self.valid, states)
             conflict = _conflicts(self.shield, sep, crashed, self.cav_cols, rows, self.valid)
@@ -685,10 +684,11 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
     next_state = None
     if keep_next:
         next_state = kept
-        if next_rows:
-            arrays = {f.name: np.array(getattr(kept, f.name)) for f in fields(kept)}
-            _fill_rows(arrays, next_rows.items())  # the scenes whose final roll-out is in a candidate batch
-            next_state = TrafficState(**arrays)
+        if next_rows:  # the scenes whose final roll-out is in a candidate batch: their rows of the fields a
+            # frame writes (the others are the batch state's own, in every kept state)
+            written = {name: np.array(getattr(kept, name)) for name in _ckernel.WRITTEN}
+            _fill_rows(written, next_rows.items())
+            next_state = TrafficState(**{f.name: written.get(f.name, getattr(kept, f.name)) for f in fields(kept)})
     if full_separation:
         certified = _certified(shield, sep, crashed, cav_cols, valid)
     else:
