@@ -186,6 +186,10 @@ def resolve(kernel: str | None) -> str:
 
 
 def _ptr(arr: np.ndarray) -> int:
+    """The address of a (contiguous) array's data; through the buffer protocol where the array is writable and
+    not empty (half the cost of ``ndarray.ctypes``)."""
+    if arr.flags.writeable and arr.size:
+        return ctypes.addressof(ctypes.c_char.from_buffer(arr))
     return arr.ctypes.data
 
 
@@ -338,29 +342,31 @@ def near_flags(states: np.ndarray, length: np.ndarray, width: np.ndarray, active
 
 
 def margins(tables: RoadTables, state, rows: np.ndarray, ego: np.ndarray, cands: np.ndarray,
-            target_lane: np.ndarray, states: np.ndarray, cap: float, srows: np.ndarray | None = None) -> np.ndarray:
+            target_lane: np.ndarray, states: np.ndarray, cap: float, srows: np.ndarray | None = None,
+            check: bool = True) -> np.ndarray:
     """``shieldpis.shields.batch._margins`` in C, the neighbour search included: the safety margin ``(K,)`` of
     vehicle ``ego[k]`` of scene ``rows[k]`` of the batch ``state`` taking candidate ``cands[k]``, from its
     roll-out ``states[srows[k]]`` (``states (S, V, T, 4)``; srows None: row k) whose last target lane is
-    ``target_lane[k]``."""
+    ``target_lane[k]``. ``check=False`` skips the index checks, for callers whose indices are valid by
+    construction (the batched SEM: its own scenes, vehicles and the kernel's recorded lanes)."""
     lib = _load()
     k = len(rows)
     s_all, v, t, _ = states.shape
     lane = np.ascontiguousarray(state.lane, dtype=_I64)
     target_lane = np.ascontiguousarray(target_lane, dtype=_I64)
     rows, ego = np.ascontiguousarray(rows, dtype=_I64), np.ascontiguousarray(ego, dtype=_I64)
-    if srows is None:
-        if s_all != k:
-            raise ValueError(f"states: expected {k} roll-outs (one per query), got {s_all}")
-    else:
+    if srows is not None:
         srows = np.ascontiguousarray(srows, dtype=_I64)
-    for name, values, top in (("rows", rows, lane.shape[0]), ("ego", ego, v),
-                              ("target_lane", target_lane, tables.n_lanes), ("srows", srows, s_all)):
-        if values is not None and (values.shape != (k,) or (k and (values.min() < 0 or values.max() >= top))):
-            raise ValueError(f"{name}: expected {k} indices in 0 .. {top - 1}")
-    own = lane[rows, ego] if lane.shape[1] == v else None
-    if own is None or (k and (own.min() < 0 or own.max() >= tables.n_lanes)):
-        raise ValueError("state.lane: the egos' lanes must be lanes of the road")
+    if check:
+        if srows is None and s_all != k:
+            raise ValueError(f"states: expected {k} roll-outs (one per query), got {s_all}")
+        for name, values, top in (("rows", rows, lane.shape[0]), ("ego", ego, v),
+                                  ("target_lane", target_lane, tables.n_lanes), ("srows", srows, s_all)):
+            if values is not None and (values.shape != (k,) or (k and (values.min() < 0 or values.max() >= top))):
+                raise ValueError(f"{name}: expected {k} indices in 0 .. {top - 1}")
+        own = lane[rows, ego] if lane.shape[1] == v else None
+        if own is None or (k and (own.min() < 0 or own.max() >= tables.n_lanes)):
+            raise ValueError("state.lane: the egos' lanes must be lanes of the road")
     arrays = [np.ascontiguousarray(states, dtype=_F64), np.ascontiguousarray(state.x, dtype=_F64),
               np.ascontiguousarray(state.y, dtype=_F64), lane, np.ascontiguousarray(state.active, dtype=_U8), rows,
               ego, np.ascontiguousarray(cands, dtype=_I64), target_lane]

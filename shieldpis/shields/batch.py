@@ -379,7 +379,7 @@ def _margins(road: Road, objects: Objects | None, state: TrafficState, rows: np.
     k = len(rows)
     target_lane = targets[np.arange(k) if srows is None else srows, ego, -1]
     if tables is not None:
-        return _ckernel.margins(tables, state, rows, ego, cands, target_lane, states, MARGIN_CAP, srows)
+        return _ckernel.margins(tables, state, rows, ego, cands, target_lane, states, MARGIN_CAP, srows, check=False)
     if srows is not None:
         states = states[srows]
     lane0 = state.lane[rows, ego]  # (K,)
