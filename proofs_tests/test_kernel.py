@@ -283,6 +283,44 @@ def test_a_run_of_some_rows_is_the_run_of_those_scenes(kernel):
             sim.run(state, 3, rows=bad)
 
 
+@pytest.mark.parametrize("mode", ["easy", "hard"])
+def test_the_sems_tests_fused_into_a_run_are_those_on_its_record(mode):
+    """``_ckernel.run(..., near=...)`` (each scene's two SEM tests right after its frames) gives the flags that
+    ``near_flags`` gives on the run's recorded states, and the run itself is the same as without them."""
+    from shieldpis.envs.fast_merge import FastMergeEnv
+    from shieldpis.shields.batch import _RECORD
+
+    rng = np.random.default_rng(3)
+    env = FastMergeEnv(8, config={"mode": mode})
+    env.reset(seed=3)
+    for _ in range(12):
+        env.step(rng.integers(0, 5, (8, env.max_cavs)))
+    state, tables, c = env.state, env.sim._tables, env.max_cavs
+    rows = np.array([5, 1, 1, 7, 0, 2])
+    e, v = len(rows), state.shape[1]
+    schedule = np.full((e, HORIZON, v), -1)
+    schedule[:, :, :c] = rng.integers(0, 5, (e, HORIZON, c))
+    cols = np.array([rng.permutation(c) for _ in range(e)])  # each row its own slot-to-column map
+    valid = np.arange(c)[None, :] < env.n_cavs[rows][:, None]
+    for d in (0.5, 3.0, 12.0):  # from hardly any pair within reach to many
+        near = (cols, valid, d + 1e-6 + 1e-6, d + 1e-6, d, 1e-6)
+        fused = _ckernel.run(tables, state, HORIZON * FRAMES, FRAMES, schedule, None, _RECORD, FRAMES, rows, near)
+        plain = _ckernel.run(tables, state, HORIZON * FRAMES, FRAMES, schedule, None, _RECORD, FRAMES, rows)
+        states = fused[1][0]
+        want = _ckernel.near_flags(states, state.length[rows], state.width[rows], state.active[rows], cols, valid,
+                                   env.road.obstacle_boxes, *near[2:])
+        np.testing.assert_array_equal(fused[3][0], want[0])
+        np.testing.assert_array_equal(fused[3][1], want[1])
+        for a, b in zip(fused[1], plain[1]):
+            assert (a is None and b is None) or np.array_equal(a, b)
+        for got, ref in ((fused[0], plain[0]), (fused[2], plain[2])):
+            for name in ref:
+                np.testing.assert_array_equal(got[name], ref[name])
+    assert want[0].any() and not want[0].all()  # the largest distance finds some pairs, not all
+    with pytest.raises(ValueError, match="near"):
+        _ckernel.run(tables, state, 3, FRAMES, None, None, ("crashed",), None, rows, near)
+
+
 def test_kernel_leaves_its_input_intact():
     from shieldpis.bench import _decision_scenes
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from shieldpis.models.state import STYLE_THETA
 
-ABI_VERSION = 6
+ABI_VERSION = 7
 KERNELS = ("auto", "c", "numpy")
 
 _F64, _I64, _U8 = np.float64, np.int64, np.uint8
@@ -54,6 +54,12 @@ class _Road(ctypes.Structure):
 
 class _State(ctypes.Structure):
     _fields_ = [(name, _P) for name, _ in STATE_FIELDS]
+
+
+class _Near(ctypes.Structure):  # the SEM's tests fused into a run (NearT)
+    _fields_ = [("C", ctypes.c_int64), ("cols", _P), ("valid", _P), ("reach_extra", ctypes.c_double),
+                ("within_at", ctypes.c_double), ("d", ctypes.c_double), ("tol", ctypes.c_double), ("within", _P),
+                ("short_", _P)]
 
 
 _LIB = None
@@ -158,7 +164,7 @@ def _load():
             ctypes.c_double, _P, _P]
         lib.shieldpis_run.restype = ctypes.c_int64
         lib.shieldpis_run.argtypes = [ctypes.POINTER(_Road), ctypes.POINTER(_State)] + [ctypes.c_int64] * 4 + [
-            _P, ctypes.c_int64, _P, _P, _P, _P, _P, _P, ctypes.c_int64, _P]
+            _P, ctypes.c_int64, _P, _P, _P, _P, _P, _P, ctypes.c_int64, _P, _P]
         _LIB = lib
     except (ImportError, OSError, AttributeError) as exc:
         _LOAD_ERROR = str(exc) or type(exc).__name__
@@ -224,7 +230,7 @@ class RoadTables:
 
 def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, schedule: np.ndarray | None = None,
         accelerations: np.ndarray | None = None, record=False, keep_at: int | None = None,
-        rows: np.ndarray | None = None):
+        rows: np.ndarray | None = None, near: tuple | None = None):
     """``n_frames`` frames of ``state`` (a TrafficState, left intact). ``schedule (E, H, V)``: meta-action codes
     per decision (-1: none), decisions at frames ``k % frames_per_decision == 0``; ``accelerations (E,
     n_frames, V)``: CAV overrides (NaN: none).
@@ -233,7 +239,10 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
     ``(E, V, n_frames + 1, 4)``, crashed, lane, target_lane, target_speed ``(E, V, n_frames + 1)``), else
     None; ``record`` may instead be a collection of those names, the others then None. With ``keep_at`` (1 ..
     n_frames), a third item: the fields of the state after that frame. With ``rows``, the run is of the scenes
-    ``rows`` of ``state`` (repeats allowed), gathered as the fields are copied."""
+    ``rows`` of ``state`` (repeats allowed), gathered as the fields are copied. With ``near = (cols, valid,
+    reach_extra, within_at, d, tol)`` (cols, valid: (E, C) of the run's scenes; the states must be recorded), a
+    last item: :func:`near_flags` of the recorded roll-outs against the road's obstacles, each scene's computed
+    as soon as its frames are done."""
     lib = _load()
     e, v = state.shape
     if rows is not None:
@@ -282,8 +291,20 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
         recorded = tuple(np.empty((e, v, t) + tail, dtype=dtype) if name in wanted else None
                          for name, tail, dtype in _RECORD_LAYOUT)
         rec = tuple(None if a is None else _ptr(a) for a in recorded)
+    near_ref = flags = None
+    if near is not None:
+        if recorded is None or recorded[0] is None:
+            raise ValueError("near: the run must record the states")
+        cols, valid = np.ascontiguousarray(near[0], dtype=_I64), np.ascontiguousarray(near[1], dtype=_U8)
+        c = cols.shape[1] if cols.ndim == 2 else -1
+        if cols.shape != (e, c) or valid.shape != (e, c) or (cols.size and (cols.min() < 0 or cols.max() >= v)):
+            raise ValueError(f"near: cols and valid must be ({e}, C), cols vehicle columns in 0 .. {v - 1}")
+        flags = (np.empty((e, c), dtype=_U8), np.empty((e, c), dtype=_U8))
+        near_st = _Near(c, _ptr(cols), _ptr(valid), *(float(value) for value in near[2:6]), _ptr(flags[0]),
+                        _ptr(flags[1]))
+        near_ref = ctypes.byref(near_st)
     code = lib.shieldpis_run(ctypes.byref(tables.struct), ctypes.byref(st), e, v, n_frames, frames_per_decision,
-                             sched_ptr, horizon, acc_ptr, *rec, 0 if keep_at is None else keep_at, kept_ref)
+                             sched_ptr, horizon, acc_ptr, *rec, 0 if keep_at is None else keep_at, kept_ref, near_ref)
     if code == -2:
         raise ValueError("state.lane: lane indices must lie in 0 .. n_lanes - 1")
     if code != 0:
@@ -291,10 +312,13 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
     if recorded is not None and recorded[1] is not None:
         recorded = (recorded[0], recorded[1].view(bool), *recorded[2:])
     out = _fields(state if rows is None else None, blocks)  # gathered rows: every field from the blocks
+    result = (out, recorded)
     if kept_blocks is not None:  # the fields a frame does not write are the run's
         kept = _fields(None, kept_blocks)
-        return out, recorded, {name: kept[name] if name in WRITTEN else values for name, values in out.items()}
-    return out, recorded
+        result += ({name: kept[name] if name in WRITTEN else values for name, values in out.items()},)
+    if flags is not None:
+        result += ((flags[0].view(bool), flags[1].view(bool)),)
+    return result
 
 
 def _state_struct(blocks: dict) -> _State:

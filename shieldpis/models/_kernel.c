@@ -18,7 +18,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI_VERSION 6
+#define ABI_VERSION 7
 #define NONE (-1)
 
 /* highway-env 1.12.1 constants (names as in shieldpis.models) */
@@ -66,6 +66,14 @@ typedef struct { /* (E, V) arrays, C order */
     const int64_t *style;
     const uint8_t *active;
 } StateT;
+
+typedef struct { /* the SEM's tests fused into a run (shieldpis_run's near) */
+    int64_t C;
+    const int64_t *cols;  /* (E, C) the CAV slots' vehicle columns */
+    const uint8_t *valid; /* (E, C) */
+    double reach_extra, within_at, d, tol;
+    uint8_t *within, *short_; /* (E, C) outputs */
+} NearT;
 
 /* ------------------------------------------------------------------ numpy's elementwise semantics */
 
@@ -874,6 +882,107 @@ static inline int resting(const StateT *st, int64_t k) {
            !(y == 0 && signbit(y)) && !(h == 0 && signbit(h));
 }
 
+/* ------------------------------------------------------------------ separations of roll-outs (the SEM's tests) */
+
+/* geometry.sat.separation of boxes a and b, its operations in its order */
+static inline double sat_separation(double ax, double ay, double ah, double al, double aw, double bx, double by,
+                                    double bh, double bl, double bw) {
+    double ca = cos0(ah), sa = sin0(ah), cb = cos0(bh), sb = sin0(bh);
+    double la = al / 2, wa = aw / 2, lb = bl / 2, wb = bw / 2;
+    double dx = bx - ax, dy = by - ay;
+    double cos_d = fabs(ca * cb + sa * sb), sin_d = fabs(sa * cb - ca * sb);
+    double g0 = fabs(dx * ca + dy * sa) - la - (lb * cos_d + wb * sin_d);
+    double g1 = fabs(-dx * sa + dy * ca) - wa - (lb * sin_d + wb * cos_d);
+    double g2 = fabs(dx * cb + dy * sb) - lb - (la * cos_d + wa * sin_d);
+    double g3 = fabs(-dx * sb + dy * cb) - wb - (la * sin_d + wa * cos_d);
+    return np_max(np_max(g0, g1), np_max(g2, g3));
+}
+
+/* The SEM's two tests (shieldpis_near_flags) on one roll-out: sk (V, T, 4) as recorded, the vehicles' sizes and
+   presence (V), the CAV slots' columns and validity (C); the obstacles' bounds in slots V .. V + O - 1 of the
+   work arrays lo_x, hi_x, lo_y, hi_y, half (N = V + O), filled by the caller. */
+static void scene_near_flags(int64_t V, int64_t T, int64_t C, int64_t O, const double *sk, const double *length,
+                             const double *width, const uint8_t *active, const int64_t *cols, const uint8_t *valid,
+                             const double *obstacles, double reach_extra, double within_at, double d, double tol,
+                             double *buf, uint8_t *within, uint8_t *short_) {
+    int64_t N = V + O;
+    double *lo_x = buf, *hi_x = buf + N, *lo_y = buf + 2 * N, *hi_y = buf + 3 * N, *half = buf + 4 * N;
+    for (int64_t i = 0; i < V; i++) {
+        const double *p = sk + i * T * 4;
+        double ax = p[0], bx = p[0], ay = p[1], by = p[1];
+        for (int64_t t = 1; t < T; t++) {
+            double x = p[4 * t], y = p[4 * t + 1];
+            ax = np_min(ax, x), bx = np_max(bx, x), ay = np_min(ay, y), by = np_max(by, y);
+        }
+        lo_x[i] = ax, hi_x[i] = bx, lo_y[i] = ay, hi_y[i] = by;
+        half[i] = hypot(length[i], width[i]) / 2;
+    }
+    for (int64_t c = 0; c < C; c++) {
+        within[c] = short_[c] = 0;
+        if (!valid[c]) continue;
+        int64_t m = cols[c];
+        const double *pm = sk + m * T * 4;
+        double ml = length[m], mw = width[m];
+        for (int64_t j = 0; j < N && !(within[c] && short_[c]); j++) {
+            if (j == m || (j < V && !active[j])) continue;
+            double reach = half[m] + half[j] + reach_extra;
+            double gx = np_max(np_max(lo_x[j] - hi_x[m], lo_x[m] - hi_x[j]), 0.0);
+            double gy = np_max(np_max(lo_y[j] - hi_y[m], lo_y[m] - hi_y[j]), 0.0);
+            if (!(gx * gx + gy * gy <= 2 * reach * reach)) continue;
+            double reach2 = 2 * (reach * reach);
+            const double *pj = j < V ? sk + j * T * 4 : NULL, *box = j < V ? NULL : obstacles + 5 * (j - V);
+            double jl = j < V ? length[j] : box[3], jw = j < V ? width[j] : box[4];
+            for (int64_t t = 0; t < T; t++) {
+                double jx = pj ? pj[4 * t] : box[0], jy = pj ? pj[4 * t + 1] : box[1];
+                double jh = pj ? pj[4 * t + 2] : box[2];
+                double dx = jx - pm[4 * t], dy = jy - pm[4 * t + 1];
+                if (!(dx * dx + dy * dy <= reach2)) continue;
+                double sep = sat_separation(pm[4 * t], pm[4 * t + 1], pm[4 * t + 2], ml, mw, jx, jy, jh, jl, jw);
+                if (sep <= within_at) within[c] = 1;
+                if (sep - d <= tol) short_[c] = 1;
+                if (within[c] && short_[c]) break;
+            }
+        }
+    }
+}
+
+/* the obstacles' bounds in the work arrays of scene_near_flags (slots V .. V + O - 1); returns the buffer */
+static double *near_buffer(int64_t V, int64_t O, const double *obstacles) {
+    int64_t N = V + O;
+    double *buf = malloc((5 * N + 1) * sizeof(double));
+    if (!buf) return NULL;
+    for (int64_t o = 0; o < O; o++) {
+        const double *box = obstacles + 5 * o;
+        buf[V + o] = buf[N + V + o] = box[0];
+        buf[2 * N + V + o] = buf[3 * N + V + o] = box[1];
+        buf[4 * N + V + o] = hypot(box[3], box[4]) / 2;
+    }
+    return buf;
+}
+
+/*
+ * The SEM's two tests on K roll-outs, without the separation array: states (K, V, T, 4) as recorded, the
+ * vehicles' sizes length, width and presence active (K, V), the CAV slots' columns cols (K, C) and validity
+ * valid (K, C), the road's O obstacle boxes (x, y, heading, length, width). For every valid slot (k, c), over
+ * every sample and every other present object (vehicles and obstacles):
+ *   within[k, c] = some separation <= within_at,   short[k, c] = some (separation - d) <= tol.
+ * Pairs are skipped where batch._near_separations proves them beyond within_at (the same bound, reach =
+ * R_a + R_b + reach_extra); both tests can only hold within it. Returns 0, or -1 when out of memory.
+ */
+int64_t shieldpis_near_flags(int64_t K, int64_t V, int64_t T, int64_t C, int64_t O, const double *states,
+                             const double *length, const double *width, const uint8_t *active, const int64_t *cols,
+                             const uint8_t *valid, const double *obstacles, double reach_extra, double within_at,
+                             double d, double tol, uint8_t *within, uint8_t *short_) {
+    double *buf = near_buffer(V, O, obstacles);
+    if (!buf) return -1;
+    for (int64_t k = 0; k < K; k++)
+        scene_near_flags(V, T, C, O, states + k * V * T * 4, length + k * V, width + k * V, active + k * V,
+                         cols + k * C, valid + k * C, obstacles, reach_extra, within_at, d, tol, buf, within + k * C,
+                         short_ + k * C);
+    free(buf);
+    return 0;
+}
+
 /* ------------------------------------------------------------------ the entry point */
 
 int64_t shieldpis_abi(void) { return ABI_VERSION; }
@@ -885,12 +994,14 @@ int64_t shieldpis_abi(void) { return ABI_VERSION; }
  * or NULL. rec_* (E, V, n_frames + 1 [, 4]): the states (x, y, heading, speed), crashed, lane, target lane and
  * target speed of every sample, sample 0 the input; each NULL where not recorded. kept: NULL, or a state whose
  * written fields receive each scene's state after frame keep_frame (1 .. n_frames) of this run.
+ * near: NULL, or the SEM's two tests to run on each scene's recorded states as soon as its frames are done
+ * (shieldpis_near_flags, the road's obstacles; needs rec_states), into near->within and near->short_ (E, C).
  * Returns 0; -1 when out of memory; -2 when a lane or target lane index is not a lane of the road.
  */
 int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t n_frames, int64_t frames_per_decision,
                       const int64_t *schedule, int64_t H, const double *accelerations, double *rec_states,
                       uint8_t *rec_crashed, int64_t *rec_lane, int64_t *rec_target, double *rec_target_speed,
-                      int64_t keep_frame, StateT *kept) {
+                      int64_t keep_frame, StateT *kept, const NearT *near) {
     int64_t O = R->n_obstacles, N = V + O, L = R->n_lanes, T = n_frames + 1;
     int recording = rec_states || rec_crashed || rec_lane || rec_target || rec_target_speed;
     for (int64_t k = 0; k < E * V; k++)
@@ -901,12 +1012,14 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
     w.L = L;
     size_t nd = 12 * N + 2 * N * L + 8 * V + 2 * V * L, ni = N + 4 * V + L + N + N * N, nb = 3 * N + 2 * N * L + 2 * V;
     /* at least one element each: malloc(0) may return NULL, which would read as out of memory */
+    if (near && !rec_states) return -3;
     double *dbuf = malloc((nd + 1) * sizeof(double));
     int64_t *ibuf = malloc((ni + 1) * sizeof(int64_t));
     uint8_t *bbuf = malloc(nb + 1);
     const double **tbuf = malloc((V + 1) * sizeof(double *));
-    if (!dbuf || !ibuf || !bbuf || !tbuf) {
-        free(dbuf), free(ibuf), free(bbuf), free(tbuf);
+    double *nbuf = near ? near_buffer(V, O, R->obstacles) : NULL;
+    if (!dbuf || !ibuf || !bbuf || !tbuf || (near && !nbuf)) {
+        free(dbuf), free(ibuf), free(bbuf), free(tbuf), free(nbuf);
         return -1;
     }
     double *dp = dbuf;
@@ -1043,7 +1156,13 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
             }
         }
 #undef RECORD
+        if (near) /* while its record is in cache */
+            scene_near_flags(V, T, near->C, O, rec_states + row * T * 4, st->length + row, st->width + row,
+                             st->active + row, near->cols + e * near->C, near->valid + e * near->C, R->obstacles,
+                             near->reach_extra, near->within_at, near->d, near->tol, nbuf, near->within + e * near->C,
+                             near->short_ + e * near->C);
     }
+    free(nbuf);
     free(dbuf);
     free(ibuf);
     free(bbuf);
@@ -1051,21 +1170,7 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
     return 0;
 }
 
-/* ------------------------------------------------------------------ separations of roll-outs (the SEM's tests) */
 
-/* geometry.sat.separation of boxes a and b, its operations in its order */
-static inline double sat_separation(double ax, double ay, double ah, double al, double aw, double bx, double by,
-                                    double bh, double bl, double bw) {
-    double ca = cos0(ah), sa = sin0(ah), cb = cos0(bh), sb = sin0(bh);
-    double la = al / 2, wa = aw / 2, lb = bl / 2, wb = bw / 2;
-    double dx = bx - ax, dy = by - ay;
-    double cos_d = fabs(ca * cb + sa * sb), sin_d = fabs(sa * cb - ca * sb);
-    double g0 = fabs(dx * ca + dy * sa) - la - (lb * cos_d + wb * sin_d);
-    double g1 = fabs(-dx * sa + dy * ca) - wa - (lb * sin_d + wb * cos_d);
-    double g2 = fabs(dx * cb + dy * sb) - lb - (la * cos_d + wa * sin_d);
-    double g3 = fabs(-dx * sb + dy * cb) - wb - (la * sin_d + wa * cos_d);
-    return np_max(np_max(g0, g1), np_max(g2, g3));
-}
 
 /* neighbours.neighbours_of on a batch state, for one query: the leader (the last on ties) and follower (the
    first on ties) on lane l of vehicle ego of a scene whose V vehicles have positions x, y and presence active,
@@ -1149,73 +1254,6 @@ void shieldpis_margins(const RoadT *R, int64_t K, int64_t V, int64_t T, const do
     }
 }
 
-/*
- * The SEM's two tests on K roll-outs, without the separation array: states (K, V, T, 4) as recorded, the
- * vehicles' sizes length, width and presence active (K, V), the CAV slots' columns cols (K, C) and validity
- * valid (K, C), the road's O obstacle boxes (x, y, heading, length, width). For every valid slot (k, c), over
- * every sample and every other present object (vehicles and obstacles):
- *   within[k, c] = some separation <= within_at,   short[k, c] = some (separation - d) <= tol.
- * Pairs are skipped where batch._near_separations proves them beyond within_at (the same bound, reach =
- * R_a + R_b + reach_extra); both tests can only hold within it. Returns 0, or -1 when out of memory.
- */
-int64_t shieldpis_near_flags(int64_t K, int64_t V, int64_t T, int64_t C, int64_t O, const double *states,
-                             const double *length, const double *width, const uint8_t *active, const int64_t *cols,
-                             const uint8_t *valid, const double *obstacles, double reach_extra, double within_at,
-                             double d, double tol, uint8_t *within, uint8_t *short_) {
-    int64_t N = V + O;
-    double *buf = malloc((5 * N + 1) * sizeof(double));
-    if (!buf) return -1;
-    double *lo_x = buf, *hi_x = buf + N, *lo_y = buf + 2 * N, *hi_y = buf + 3 * N, *half = buf + 4 * N;
-    for (int64_t o = 0; o < O; o++) {
-        const double *box = obstacles + 5 * o;
-        lo_x[V + o] = hi_x[V + o] = box[0];
-        lo_y[V + o] = hi_y[V + o] = box[1];
-        half[V + o] = hypot(box[3], box[4]) / 2;
-    }
-    for (int64_t k = 0; k < K; k++) {
-        const double *sk = states + k * V * T * 4;
-        for (int64_t i = 0; i < V; i++) {
-            const double *p = sk + i * T * 4;
-            double ax = p[0], bx = p[0], ay = p[1], by = p[1];
-            for (int64_t t = 1; t < T; t++) {
-                double x = p[4 * t], y = p[4 * t + 1];
-                ax = np_min(ax, x), bx = np_max(bx, x), ay = np_min(ay, y), by = np_max(by, y);
-            }
-            lo_x[i] = ax, hi_x[i] = bx, lo_y[i] = ay, hi_y[i] = by;
-            half[i] = hypot(length[k * V + i], width[k * V + i]) / 2;
-        }
-        for (int64_t c = 0; c < C; c++) {
-            int64_t kc = k * C + c;
-            within[kc] = short_[kc] = 0;
-            if (!valid[kc]) continue;
-            int64_t m = cols[kc];
-            const double *pm = sk + m * T * 4;
-            double ml = length[k * V + m], mw = width[k * V + m];
-            for (int64_t j = 0; j < N && !(within[kc] && short_[kc]); j++) {
-                if (j == m || (j < V && !active[k * V + j])) continue;
-                double reach = half[m] + half[j] + reach_extra;
-                double gx = np_max(np_max(lo_x[j] - hi_x[m], lo_x[m] - hi_x[j]), 0.0);
-                double gy = np_max(np_max(lo_y[j] - hi_y[m], lo_y[m] - hi_y[j]), 0.0);
-                if (!(gx * gx + gy * gy <= 2 * reach * reach)) continue;
-                double reach2 = 2 * (reach * reach);
-                const double *pj = j < V ? sk + j * T * 4 : NULL, *box = j < V ? NULL : obstacles + 5 * (j - V);
-                double jl = j < V ? length[k * V + j] : box[3], jw = j < V ? width[k * V + j] : box[4];
-                for (int64_t t = 0; t < T; t++) {
-                    double jx = pj ? pj[4 * t] : box[0], jy = pj ? pj[4 * t + 1] : box[1];
-                    double jh = pj ? pj[4 * t + 2] : box[2];
-                    double dx = jx - pm[4 * t], dy = jy - pm[4 * t + 1];
-                    if (!(dx * dx + dy * dy <= reach2)) continue;
-                    double sep = sat_separation(pm[4 * t], pm[4 * t + 1], pm[4 * t + 2], ml, mw, jx, jy, jh, jl, jw);
-                    if (sep <= within_at) within[kc] = 1;
-                    if (sep - d <= tol) short_[kc] = 1;
-                    if (within[kc] && short_[kc]) break;
-                }
-            }
-        }
-    }
-    free(buf);
-    return 0;
-}
 
 /* ------------------------------------------------------------------ headway distances */
 

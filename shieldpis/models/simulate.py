@@ -30,6 +30,13 @@ _RECORD_LAYOUT = (("states", (4,), np.float64), ("crashed", (), bool), ("lane", 
 RECORDED = tuple(name for name, _, _ in _RECORD_LAYOUT)
 
 
+def state_of(fields: dict, cls=TrafficState):
+    """A state of class ``cls`` holding the kernel's output ``fields`` as they are (no checks, no copies)."""
+    st = object.__new__(cls)
+    st.__dict__.update(fields)
+    return st
+
+
 def recorded_items(record) -> frozenset:
     """The names a ``record`` argument asks for: all for True, none for False / None, else those named."""
     if record is True:
@@ -113,11 +120,7 @@ class Simulator:
         if self.kernel == "c":
             out = _ckernel.run(self._tables, state, n_frames, frames_per_decision, schedule, accelerations, wanted,
                                keep_at, rows)
-            states = []
-            for fields in (out[0],) + out[2:]:
-                st = object.__new__(type(state))
-                st.__dict__.update(fields)
-                states.append(st)
+            states = [state_of(fields, type(state)) for fields in (out[0],) + out[2:]]
             return (states[0], out[1], *states[1:])
         if rows is not None:
             rows = np.asarray(rows, dtype=np.intp)

@@ -28,6 +28,7 @@ from shieldpis.geometry.sat import TOUCH_TOL, separation
 from shieldpis.intent import action_schedule
 from shieldpis.models import Simulator, TrafficState, _ckernel, control
 from shieldpis.models.neighbours import NONE, Objects, neighbours_of
+from shieldpis.models.simulate import state_of
 from shieldpis.models.state import obstacle_lanes
 from shieldpis.predict import Trajectories, cav_actions
 from shieldpis.road import Road
@@ -187,12 +188,19 @@ _RECORD = ("states", "crashed", "target_lane")  # what the SEM reads of a roll-o
 
 
 def _rollout(sim: Simulator, state: TrafficState, schedule: np.ndarray, frames: int, keep_next: bool,
-             rows: np.ndarray | None = None):
+             rows: np.ndarray | None = None, near: tuple | None = None):
     """``joint_rollout_state`` (of the scenes ``rows`` of ``state``, or all) that also keeps the state after
-    the first decision (``frames`` frames).
+    the first decision (``frames`` frames). With ``near`` (the compiled kernel only), the SEM's two tests of
+    :func:`_ckernel.near_flags` are run in the same call, each scene's right after its frames.
 
-    Returns states (K, V, T + 1, 4), crashed and target lanes (K, V, T + 1), the kept state (or None)."""
+    Returns states (K, V, T + 1, 4), crashed and target lanes (K, V, T + 1), the kept state (or None), and with
+    ``near`` the flags (within, short) (K, C)."""
     horizon = schedule.shape[1]
+    if near is not None:
+        out = _ckernel.run(sim._tables, state, horizon * frames, frames, schedule, None, _RECORD,
+                           frames if keep_next else None, rows, near)
+        states, crashed, _, targets, _ = out[1]
+        return states, crashed, targets, state_of(out[2], type(state)) if keep_next else None, out[-1]
     if not keep_next:
         _, (states, crashed, _, targets, _) = sim.run(state, horizon * frames, frames, schedule, record=_RECORD,
                                                       rows=rows)
@@ -453,22 +461,22 @@ class _Batch:
         kk, jj = np.nonzero(self.valid[rows])  # real CAV slots only: padded slots may alias a real column
         schedule[kk, :, self.cav_cols[rows][kk, jj]] = sched[kk, :, jj]
         every = k == self.e and np.array_equal(rows, self.rows_all)
+        if self.threshold is not None and self.sim.exact_tables is not None:  # lean, in C: the tests in the run
+            d = self.shield.safety_distance
+            near = (self.cav_cols[rows], self.valid[rows], self.threshold + PRUNE_MARGIN, d + TOUCH_TOL, d, TOUCH_TOL)
+            states, crashed, targets, kept, (within, short) = _rollout(
+                self.sim, self.state, schedule, self.frames, self.keep_next, None if every else rows, near)
+            cav_crashed = crashed[np.arange(k)[:, None], self.cav_cols[rows]].any(axis=-1)  # (K, C)
+            return states, crashed, targets, kept, short | cav_crashed, (within | cav_crashed) & self.valid[rows]
         states, crashed, targets, kept = _rollout(self.sim, self.state, schedule, self.frames, self.keep_next,
                                                   None if every else rows)
         if self.threshold is None:
             sep = _separation(self.road, self.state, rows, self.cav_cols, self.valid, states)
             conflict = _conflicts(self.shield, sep, crashed, self.cav_cols, rows, self.valid)
             return states, crashed, targets, kept, sep, conflict
-        # lean: no separation array, its two tests per CAV slot (the certificate's in the slot of the array)
-        if self.sim.exact_tables is not None:  # in C, rounding as numpy
-            d = self.shield.safety_distance
-            within, short = _ckernel.near_flags(states, self.state.length[rows], self.state.width[rows],
-                                                self.state.active[rows], self.cav_cols[rows], self.valid[rows],
-                                                self.road.obstacle_boxes, self.threshold + PRUNE_MARGIN,
-                                                d + TOUCH_TOL, d, TOUCH_TOL)
-        else:
-            near = _near_separations(self.road, self.state, rows, self.cav_cols, self.valid, states, self.threshold)
-            within, short = _near_flags(self.shield, (k, self.c), near)
+        # lean, in numpy: no separation array, its two tests per CAV slot (the certificate's in the slot)
+        near = _near_separations(self.road, self.state, rows, self.cav_cols, self.valid, states, self.threshold)
+        within, short = _near_flags(self.shield, (k, self.c), near)
         cav_crashed = crashed[np.arange(k)[:, None], self.cav_cols[rows]].any(axis=-1)  # (K, C)
         return states, crashed, targets, kept, short | cav_crashed, (within | cav_crashed) & self.valid[rows]
 
