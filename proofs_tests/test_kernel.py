@@ -321,6 +321,29 @@ def test_the_sems_tests_fused_into_a_run_are_those_on_its_record(mode):
         _ckernel.run(tables, state, 3, FRAMES, None, None, ("crashed",), None, rows, near)
 
 
+def test_runs_read_the_state_as_it_is_now_whatever_its_layout():
+    """The kernel copies its input from the state's own arrays (kept per state object): a state whose fields are
+    strided views gives the run of its contiguous copy, and a state changed in place between two runs is read
+    as it is at the second one."""
+    from shieldpis.bench import _decision_scenes
+
+    scenes = [pair[1] for pair in _decision_scenes(3, 17)]
+    sim = Simulator(scenes[0].road, scenes[0].cav_target_speeds, kernel="c")
+    state = TrafficState.from_scenes(scenes)
+    wide = {name: np.repeat(getattr(state, name), 2, axis=0)[::2] for name in state.__dataclass_fields__}
+    strided = TrafficState(**wide)
+    assert not strided.x.flags.c_contiguous
+    for name in state.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(sim.run(strided, 9)[0], name), getattr(sim.run(state, 9)[0], name))
+    mutable = state.copy()
+    first = sim.run(mutable, 9)[0]
+    mutable.x[:] += 7.0
+    second = sim.run(mutable, 9)[0]
+    fresh = sim.run(mutable.copy(), 9)[0]
+    np.testing.assert_array_equal(second.x, fresh.x)
+    assert not np.array_equal(second.x, first.x)
+
+
 def test_kernel_leaves_its_input_intact():
     from shieldpis.bench import _decision_scenes
 

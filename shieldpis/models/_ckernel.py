@@ -17,7 +17,7 @@ import numpy as np
 
 from shieldpis.models.state import STYLE_THETA
 
-ABI_VERSION = 7
+ABI_VERSION = 8
 KERNELS = ("auto", "c", "numpy")
 
 _F64, _I64, _U8 = np.float64, np.int64, np.uint8
@@ -164,7 +164,7 @@ def _load():
             ctypes.c_double, _P, _P]
         lib.shieldpis_run.restype = ctypes.c_int64
         lib.shieldpis_run.argtypes = [ctypes.POINTER(_Road), ctypes.POINTER(_State)] + [ctypes.c_int64] * 4 + [
-            _P, ctypes.c_int64, _P, _P, _P, _P, _P, _P, ctypes.c_int64, _P, _P]
+            _P, ctypes.c_int64, _P, _P, _P, _P, _P, _P, ctypes.c_int64, _P, _P, _P, _P]
         _LIB = lib
     except (ImportError, OSError, AttributeError) as exc:
         _LOAD_ERROR = str(exc) or type(exc).__name__
@@ -252,20 +252,18 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
         e = len(rows)
     if keep_at is not None and not 1 <= keep_at <= n_frames:
         raise ValueError(f"keep_at: must lie in 1 .. n_frames = {n_frames}, got {keep_at}")
-    # the fields, copied into one block per dtype (one pointer each, the fields at fixed offsets)
+    # the fields, in one block per dtype (one pointer each, the fields at fixed offsets): the kernel copies them
+    # (the scenes rows) from the state's own arrays where those are contiguous and of the kernel's dtypes
     blocks = {dtype: np.empty((len(names), e, v), dtype=dtype) for dtype, names in _BY_DTYPE.items()}
-    for dtype, names in _BY_DTYPE.items():
-        block = blocks[dtype]
-        for k, name in enumerate(names):
-            values = getattr(state, name)
-            if rows is None:
-                block[k] = values
-            elif values.dtype == dtype or (values.dtype == bool and dtype is _U8):
-                np.take(values, rows, axis=0, out=block[k] if values.dtype == dtype else block[k].view(bool),
-                        mode="clip")  # rows are checked above; "clip" writes out directly (no buffer)
-            else:
-                block[k] = values[rows]
+    source = _source_struct(state)
+    if source is None:
+        for dtype, names in _BY_DTYPE.items():
+            block = blocks[dtype]
+            for k, name in enumerate(names):
+                values = getattr(state, name)
+                block[k] = values if rows is None else values[rows]
     st = _state_struct(blocks)
+    rows_arr = None if rows is None or source is None else np.ascontiguousarray(rows, dtype=_I64)
     kept_blocks, kept_ref = None, None
     if keep_at is not None:  # the kernel writes every written field of every scene there; _fields reads no other
         kept_blocks = {dtype: np.empty_like(block) for dtype, block in blocks.items()}
@@ -304,7 +302,9 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
                         _ptr(flags[1]))
         near_ref = ctypes.byref(near_st)
     code = lib.shieldpis_run(ctypes.byref(tables.struct), ctypes.byref(st), e, v, n_frames, frames_per_decision,
-                             sched_ptr, horizon, acc_ptr, *rec, 0 if keep_at is None else keep_at, kept_ref, near_ref)
+                             sched_ptr, horizon, acc_ptr, *rec, 0 if keep_at is None else keep_at, kept_ref, near_ref,
+                             None if source is None else ctypes.byref(source[1]),
+                             None if rows_arr is None else _ptr(rows_arr))
     if code == -2:
         raise ValueError("state.lane: lane indices must lie in 0 .. n_lanes - 1")
     if code != 0:
@@ -321,13 +321,42 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
     return result
 
 
+# the struct's fields as (block, k): field k of the block of that dtype
+_STRUCT_SLOTS = [(dtype, _BY_DTYPE[dtype].index(name)) for name, dtype in STATE_FIELDS]
+_SOURCES: dict = {}  # id(state) -> (weak reference, its field arrays, their _State) of the states runs start from
+
+
 def _state_struct(blocks: dict) -> _State:
     """The kernel's view of the fields in ``blocks`` (one block per dtype, the fields at fixed offsets)."""
-    pointers = []
-    for block in blocks.values():
-        base, stride = _ptr(block), block.strides[0]
-        pointers += [base + k * stride for k in range(block.shape[0])]
-    return _State(*[pointers[k] for k in _STRUCT_ORDER])
+    bases = {dtype: (_ptr(block), block.strides[0]) for dtype, block in blocks.items()}
+    return _State(*[bases[dtype][0] + k * bases[dtype][1] for dtype, k in _STRUCT_SLOTS])
+
+
+def _source_struct(state):
+    """``(arrays, _State)`` of a state's own field arrays for the kernel to copy from, or None where some field is
+    not C-contiguous of the kernel's dtype (bool for its uint8 fields). Kept per state object while it lives and
+    holds the same arrays, so the many runs that start from one state build it once."""
+    key = id(state)
+    hit = _SOURCES.get(key)
+    arrays = [getattr(state, name) for name, _ in STATE_FIELDS]
+    if hit is not None and hit[0]() is state and all(a is b for a, b in zip(arrays, hit[1])):
+        return hit[1:]
+    for arr, (_, dtype) in zip(arrays, STATE_FIELDS):
+        if not (arr.flags.c_contiguous and (arr.dtype == dtype or (dtype is _U8 and arr.dtype == bool))
+                and arr.shape == state.shape):
+            return None
+    import weakref
+
+    try:
+        ref = weakref.ref(state)
+    except TypeError:  # an object without weak references: not kept
+        return arrays, _State(*[_ptr(a) for a in arrays])
+    for dead in [k for k, hit in _SOURCES.items() if hit[0]() is None]:  # the arrays of states gone are let go
+        del _SOURCES[dead]
+    if len(_SOURCES) > 16:
+        _SOURCES.clear()
+    entry = _SOURCES[key] = (ref, arrays, _State(*[arr.ctypes.data for arr in arrays]))
+    return entry[1:]
 
 
 def _fields(state, blocks: dict) -> dict:
@@ -335,11 +364,9 @@ def _fields(state, blocks: dict) -> dict:
     of ``state`` (caches keyed on them stay valid), or from the blocks too where ``state`` is None."""
     out = {}
     for dtype, names in _BY_DTYPE.items():
-        for k, name in enumerate(names):
-            if name not in WRITTEN and state is not None:
-                out[name] = getattr(state, name)
-            else:
-                out[name] = blocks[dtype][k].view(bool) if dtype is _U8 else blocks[dtype][k]
+        views = list(blocks[dtype].view(bool) if dtype is _U8 else blocks[dtype])
+        for name, view in zip(names, views):
+            out[name] = getattr(state, name) if state is not None and name not in WRITTEN else view
     return out
 
 

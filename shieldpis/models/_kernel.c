@@ -18,7 +18,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI_VERSION 7
+#define ABI_VERSION 8
 #define NONE (-1)
 
 /* highway-env 1.12.1 constants (names as in shieldpis.models) */
@@ -996,13 +996,27 @@ int64_t shieldpis_abi(void) { return ABI_VERSION; }
  * written fields receive each scene's state after frame keep_frame (1 .. n_frames) of this run.
  * near: NULL, or the SEM's two tests to run on each scene's recorded states as soon as its frames are done
  * (shieldpis_near_flags, the road's obstacles; needs rec_states), into near->within and near->short_ (E, C).
+ * src: NULL, or the state to copy st from first, every field: scene e of st is scene rows[e] of src (rows NULL:
+ * scene e); st's own fields are then outputs only.
  * Returns 0; -1 when out of memory; -2 when a lane or target lane index is not a lane of the road.
  */
 int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t n_frames, int64_t frames_per_decision,
                       const int64_t *schedule, int64_t H, const double *accelerations, double *rec_states,
                       uint8_t *rec_crashed, int64_t *rec_lane, int64_t *rec_target, double *rec_target_speed,
-                      int64_t keep_frame, StateT *kept, const NearT *near) {
+                      int64_t keep_frame, StateT *kept, const NearT *near, const StateT *src, const int64_t *rows) {
     int64_t O = R->n_obstacles, N = V + O, L = R->n_lanes, T = n_frames + 1;
+    if (src) {
+        for (int64_t e = 0; e < E; e++) {
+            int64_t to = e * V, from = (rows ? rows[e] : e) * V;
+#define GATHER(f, type) memcpy((type *)st->f + to, src->f + from, V * sizeof(type))
+            GATHER(x, double), GATHER(y, double), GATHER(heading, double), GATHER(speed, double);
+            GATHER(length, double), GATHER(width, double), GATHER(lane, int64_t), GATHER(target_lane, int64_t);
+            GATHER(target_speed, double), GATHER(crashed, uint8_t), GATHER(timer, double), GATHER(delta, double);
+            GATHER(impact_x, double), GATHER(impact_y, double), GATHER(is_cav, uint8_t), GATHER(style, int64_t);
+            GATHER(active, uint8_t);
+#undef GATHER
+        }
+    }
     int recording = rec_states || rec_crashed || rec_lane || rec_target || rec_target_speed;
     for (int64_t k = 0; k < E * V; k++)
         if (st->lane[k] < 0 || st->lane[k] >= L || st->target_lane[k] < 0 || st->target_lane[k] >= L) return -2;
