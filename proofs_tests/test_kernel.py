@@ -344,6 +344,47 @@ def test_runs_read_the_state_as_it_is_now_whatever_its_layout():
     assert not np.array_equal(second.x, first.x)
 
 
+@settings(max_examples=at_least(30), deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from(["easy", "hard"]))
+def test_available_actions_on_the_kernel_equal_numpy(seed, mode):
+    """``_ckernel.available_actions`` against numpy's ``batch._available`` and ``fast_merge.action_masks`` (the
+    env's, padded slots IDLE only) on fast-env batches mid-episode, with CAVs moved to the edges of the side
+    lanes' reach (|r| = 2 width, s = 0, s = length + 5 m, a hair either side) and set-points at the ends of
+    the grid, between grid speeds, beyond it and NaN."""
+    from shieldpis.envs.fast_merge import FastMergeEnv, action_masks
+    from shieldpis.shields.batch import _available
+
+    rng = np.random.default_rng(seed)
+    env = FastMergeEnv(6, config={"mode": mode})
+    env.reset(seed=seed)
+    for _ in range(int(rng.integers(0, 20))):
+        env.step(rng.integers(0, 5, (6, env.max_cavs)))
+    tables, road, grid, c = env.sim._tables, env.road, env.grid, env.max_cavs
+    state = env.state.copy()
+    e = state.shape[0]
+    with_sides = np.flatnonzero((road.side_left >= 0) | (road.side_right >= 0))
+    for k in range(e):
+        for i in range(c):
+            if rng.random() < 0.6:  # onto a lane with a side lane (forbidden ones included)
+                state.lane[k, i] = rng.choice(with_sides)
+            side = road.side_left[state.lane[k, i]] if rng.random() < 0.5 else road.side_right[state.lane[k, i]]
+            if side >= 0 and rng.random() < 0.8:  # onto an edge of the side lane's reach
+                s = rng.choice([0.0, road.length[side] + 5.0, rng.uniform(0, road.length[side])])
+                r = rng.choice([2 * road.width[side], -2 * road.width[side], rng.uniform(-1, 1)])
+                x, y = road.position(np.array([side]), np.array([s]), np.array([r]))[0]
+                nudge = rng.choice([0.0, 1e-9, -1e-9])
+                state.x[k, i], state.y[k, i] = x + nudge, y + nudge
+            state.target_speed[k, i] = rng.choice([grid[0], grid[-1], grid[0] - 1, grid[-1] + 1,
+                                                   rng.uniform(grid[0], grid[-1]), np.nan, state.target_speed[k, i]])
+    cols = np.broadcast_to(np.arange(c), (e, c))
+    with np.errstate(invalid="ignore"):
+        want = _available(road, state, cols, grid)
+        want_env = action_masks(road, state, c, env.agents_mask, grid)
+    np.testing.assert_array_equal(_ckernel.available_actions(tables, state, cols), want)
+    np.testing.assert_array_equal(action_masks(road, state, c, env.agents_mask, grid, tables), want_env)
+    assert want[..., 1].all() and (want_env[~env.agents_mask] == [0, 1, 0, 0, 0]).all()
+
+
 def test_kernel_leaves_its_input_intact():
     from shieldpis.bench import _decision_scenes
 

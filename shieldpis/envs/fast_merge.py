@@ -480,7 +480,7 @@ class FastMergeEnv(VectorEnv):
 
     def action_masks(self) -> np.ndarray:
         """(E, C, 5) int8: the reference env's ``action_masks`` per env (padded slots: IDLE only)."""
-        return action_masks(self.road, self.state, self.max_cavs, self.agents_mask, self.grid)
+        return action_masks(self.road, self.state, self.max_cavs, self.agents_mask, self.grid, self.sim.exact_tables)
 
     def _info(self, codes, rows=None) -> dict:
         """The info arrays of the envs ``rows`` (all when None); ``codes``: the executed actions (None: a reset)."""
@@ -503,7 +503,7 @@ class FastMergeEnv(VectorEnv):
             "agents_terminated": crashed,
             "agents_crashed": crashed.copy(),
             "agents_speeds": speeds,
-            "action_mask": action_masks(self.road, st, c, mask, self.grid),
+            "action_mask": action_masks(self.road, st, c, mask, self.grid, self.sim.exact_tables),
             "average_speed": _row_mean(speeds, n),
             "n_cavs": n.copy(),
             "n_hvs": n_hvs.copy(),
@@ -654,10 +654,15 @@ def reward_terms(road: Road, st: TrafficState, c: int, cfg: dict, merge_lane: in
             "merging_lane_cost": merging, "headway_cost": headway}
 
 
-def action_masks(road: Road, st: TrafficState, c: int, agents_mask: np.ndarray, grid: np.ndarray) -> np.ndarray:
+def action_masks(road: Road, st: TrafficState, c: int, agents_mask: np.ndarray, grid: np.ndarray,
+                 tables=None) -> np.ndarray:
     """``DiscreteMetaAction.get_available_actions`` of every CAV slot as ``(E, C, 5)`` int8: IDLE; LANE_LEFT
     / LANE_RIGHT when the side lane of the current lane exists and ``is_reachable_from`` the position;
-    FASTER / SLOWER unless the set-point is the top / bottom grid speed. Padded slots: IDLE only."""
+    FASTER / SLOWER unless the set-point is the top / bottom grid speed. Padded slots: IDLE only. With
+    ``tables`` (``Simulator.exact_tables``, this grid) computed by the kernel, to the same values."""
+    if tables is not None and np.array_equal(tables.grid, grid):
+        cols = np.broadcast_to(np.arange(c), (st.x.shape[0], c))
+        return _ckernel.available_actions(tables, st, cols, agents_mask).view(np.int8)
     lane = st.lane[:, :c]
     e = lane.shape[0]
     mask = np.zeros((e, c, N_ACTIONS), dtype=np.int8)

@@ -17,7 +17,7 @@ import numpy as np
 
 from shieldpis.models.state import STYLE_THETA
 
-ABI_VERSION = 8
+ABI_VERSION = 9
 KERNELS = ("auto", "c", "numpy")
 
 _F64, _I64, _U8 = np.float64, np.int64, np.uint8
@@ -156,6 +156,8 @@ def _load():
         lib.shieldpis_margins.restype = None
         lib.shieldpis_margins.argtypes = [ctypes.POINTER(_Road)] + [ctypes.c_int64] * 3 + [_P] * 10 + [
             ctypes.c_double, _P]
+        lib.shieldpis_available.restype = None
+        lib.shieldpis_available.argtypes = [ctypes.POINTER(_Road)] + [ctypes.c_int64] * 3 + [_P] * 7
         lib.shieldpis_headways.restype = None
         lib.shieldpis_headways.argtypes = [ctypes.POINTER(_Road)] + [ctypes.c_int64] * 3 + [_P] * 5 + [
             ctypes.c_double, _P]
@@ -219,6 +221,7 @@ class RoadTables:
         keep["obstacle_lane"] = np.ascontiguousarray(obstacle_lane, dtype=_I64)
         self._keep = keep
         self.n_lanes = road.n_lanes
+        self.grid = keep["grid"]
         self.struct = _Road(n_lanes=road.n_lanes, n_candidates=road.next_candidates.shape[1],
                             n_obstacles=len(road.obstacle_boxes) if obstacles else 0, along_x=int(road._along_x),
                             n_grid=len(grid),
@@ -425,6 +428,29 @@ def margins(tables: RoadTables, state, rows: np.ndarray, ego: np.ndarray, cands:
     lib.shieldpis_margins(ctypes.byref(tables.struct), k, v, t, *[_ptr(a) for a in arrays],
                           None if srows is None else _ptr(srows), float(cap), _ptr(out))
     return out
+
+
+def available_actions(tables: RoadTables, state, cols: np.ndarray, agents: np.ndarray | None = None) -> np.ndarray:
+    """``intent.available_actions`` of the vehicles ``cols (E, C)`` of a batch ``state``, as ``(E, C, 5)`` bool
+    (``fast_merge.action_masks`` with ``agents (E, C)``: IDLE only where it is False), in C."""
+    lib = _load()
+    e, v = state.shape
+    cols = np.ascontiguousarray(cols, dtype=_I64)
+    lane = np.ascontiguousarray(state.lane, dtype=_I64)
+    if cols.ndim != 2 or cols.shape[0] != e or (cols.size and (cols.min() < 0 or cols.max() >= v)):
+        raise ValueError(f"cols: expected ({e}, C) vehicle columns in 0 .. {v - 1}")
+    own = lane[np.arange(e)[:, None], cols]
+    if own.size and (own.min() < 0 or own.max() >= tables.n_lanes):
+        raise ValueError("state.lane: lane indices must lie in 0 .. n_lanes - 1")
+    arrays = [np.ascontiguousarray(state.x, dtype=_F64), np.ascontiguousarray(state.y, dtype=_F64), lane,
+              np.ascontiguousarray(state.target_speed, dtype=_F64), cols]
+    mask = None if agents is None else np.ascontiguousarray(agents, dtype=_U8)
+    if mask is not None and mask.shape != cols.shape:
+        raise ValueError(f"agents: expected shape {cols.shape}, got {mask.shape}")
+    out = np.empty(cols.shape + (5,), dtype=_U8)
+    lib.shieldpis_available(ctypes.byref(tables.struct), e, v, cols.shape[1], *[_ptr(a) for a in arrays],
+                            None if mask is None else _ptr(mask), _ptr(out))
+    return out.view(bool)
 
 
 def headways(tables: RoadTables, x: np.ndarray, y: np.ndarray, lane: np.ndarray, active: np.ndarray,

@@ -18,7 +18,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI_VERSION 8
+#define ABI_VERSION 9
 #define NONE (-1)
 
 /* highway-env 1.12.1 constants (names as in shieldpis.models) */
@@ -1268,6 +1268,44 @@ void shieldpis_margins(const RoadT *R, int64_t K, int64_t V, int64_t T, const do
     }
 }
 
+
+/* ------------------------------------------------------------------ available actions */
+
+/*
+ * DiscreteMetaAction.get_available_actions (intent.available_actions, fast_merge.action_masks) of the vehicles
+ * cols (E, C) of E scenes of V vehicles (x, y, lane, target_speed: (E, V)), into out (E, C, 5): IDLE; LANE_LEFT /
+ * LANE_RIGHT where the side lane of the current lane exists and is reachable from the position (not forbidden,
+ * |r| <= 2 width, 0 <= s < length + 5 m); FASTER / SLOWER unless the set-point's grid index is the top / the
+ * bottom one. With agents (E, C), the slots where it is 0 get IDLE only.
+ */
+void shieldpis_available(const RoadT *R, int64_t E, int64_t V, int64_t C, const double *x, const double *y,
+                         const int64_t *lane, const double *target_speed, const int64_t *cols, const uint8_t *agents,
+                         uint8_t *out) {
+    int64_t n = R->n_grid;
+    for (int64_t e = 0; e < E; e++) {
+        for (int64_t c = 0; c < C; c++) {
+            int64_t at = e * C + c, i = e * V + cols[at], own = lane[i];
+            uint8_t *m = out + 5 * at, agent = agents ? agents[at] != 0 : 1;
+            m[1] = 1; /* IDLE */
+            for (int q = 0; q < 2; q++) {
+                int64_t side = q == 0 ? R->side_left[own] : R->side_right[own];
+                int reachable = 0;
+                if (side >= 0) {
+                    double s_, r_;
+                    lane_sr(R, side, x[i], y[i], &s_, &r_);
+                    reachable = (fabs(r_) <= 2 * R->width[side]) && (0 <= s_) &&
+                                (s_ < R->length[side] + VEHICLE_LENGTH) && !R->forbidden[side];
+                }
+                m[q == 0 ? 0 : 2] = (uint8_t)(reachable && agent);
+            }
+            double u = (target_speed[i] - R->grid[0]) / (R->grid[n - 1] - R->grid[0]);
+            double rounded = np_clip(nearbyint(u * (double)(n - 1)), 0, (double)(n - 1));
+            int64_t index = isnan(rounded) ? INT64_MIN : (int64_t)rounded; /* numpy's cast of a NaN on x86-64 */
+            m[3] = (uint8_t)(index < n - 1 && agent); /* FASTER */
+            m[4] = (uint8_t)(index > 0 && agent);     /* SLOWER */
+        }
+    }
+}
 
 /* ------------------------------------------------------------------ headway distances */
 

@@ -358,8 +358,11 @@ def _priorities(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, v
     return np.where(valid, a1 * p_m + a2 * p_e + a3 * p_h + noise, -np.inf)
 
 
-def _available(road: Road, state: TrafficState, cav_cols: np.ndarray, grid: np.ndarray) -> np.ndarray:
-    """``intent.available_actions`` of every CAV slot ``(E, C, 5)`` bool."""
+def _available(road: Road, state: TrafficState, cav_cols: np.ndarray, grid: np.ndarray, tables=None) -> np.ndarray:
+    """``intent.available_actions`` of every CAV slot ``(E, C, 5)`` bool; in C with the compiled ``tables`` of
+    this road and grid (``_ckernel.available``: the same values)."""
+    if tables is not None and np.array_equal(tables.grid, grid):
+        return _ckernel.available_actions(tables, state, cav_cols)
     rows = np.arange(state.shape[0])[:, None]
     lane = state.lane[rows, cav_cols]
     pts = np.stack([state.x[rows, cav_cols], state.y[rows, cav_cols]], axis=-1)
@@ -447,7 +450,8 @@ class _Batch:
     def available(self) -> np.ndarray:
         """``intent.available_actions`` of every CAV slot ``(E, C, 5)``, computed when first needed."""
         if self._available is None:
-            self._available = _available(self.road, self.state, self.cav_cols, self.grid)
+            tables = self.sim.exact_tables if self.sim.road is self.road else None
+            self._available = _available(self.road, self.state, self.cav_cols, self.grid, tables)
         return self._available
 
     def rollouts(self, rows: np.ndarray, sets: np.ndarray):
@@ -500,19 +504,6 @@ def _candidate_pairs(available: np.ndarray, current: np.ndarray, scenes: np.ndar
         avail = avail & (order[None, :] != current[scenes, slots][:, None])
     owner, which = np.nonzero(avail)  # row-major: query by query, candidates in order
     return scenes[owner], order[which], owner, np.searchsorted(owner, np.arange(len(scenes) + 1))
-
-
-def _fill_rows(arrays: dict[str, np.ndarray], places) -> None:
-    """``arrays[name][dest] = getattr(source, name)[row]`` for every ``(dest, (source, row))`` of
-    ``places`` and every field name: one fancy-index assignment per source state and field."""
-    groups: dict[int, tuple] = {}
-    for dest, (source, row) in places:
-        group = groups.setdefault(id(source), (source, [], []))
-        group[1].append(dest)
-        group[2].append(row)
-    for source, dests, rows in groups.values():
-        for name, arr in arrays.items():
-            arr[dests] = getattr(source, name)[rows]
 
 
 def _first_best(acceptable: np.ndarray, margins: np.ndarray, owner: np.ndarray, n: int) -> np.ndarray:
@@ -595,7 +586,7 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
     snapshots: list[np.ndarray] = []  # the actions of every scene after each rank
     repaired: list[list[int]] = [[] for _ in range(e)]
     decided = np.zeros((e, c), dtype=bool)  # CAVs of earlier ranks (the 'keep' rule reads them with conflict)
-    next_rows = {} if keep_next else None
+    next_written: dict[str, np.ndarray] = {}  # the next state's written fields, once some scene adopts a candidate
     grid = b.grid
 
     def adopt(rows_k, pick_rows, rb):
@@ -604,9 +595,12 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
         states[rows_k], crashed[rows_k], targets[rows_k] = b_states[pick_rows], b_crashed[pick_rows], b_targets[
             pick_rows]
         sep[rows_k], conflict[rows_k] = b_sep[pick_rows], b_conflict[pick_rows]
-        if keep_next:  # where the kept state lies: a row of a batch's kept states
-            for scene, p in zip(rows_k.tolist(), pick_rows.tolist()):
-                next_rows[scene] = (b_kept, p)
+        if keep_next:  # the rows of the next state: the kept rows of the adopted roll-outs (the fields a frame
+            # writes; the others are the batch state's in every kept state)
+            if not next_written:
+                next_written.update({name: np.array(getattr(kept, name)) for name in _ckernel.WRITTEN})
+            for name, values in next_written.items():
+                values[rows_k] = getattr(b_kept, name)[pick_rows]
 
     for r in range(c):
         at_rank = np.flatnonzero(counts > r)
@@ -692,11 +686,8 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
     next_state = None
     if keep_next:
         next_state = kept
-        if next_rows:  # the scenes whose final roll-out is in a candidate batch: their rows of the fields a
-            # frame writes (the others are the batch state's own, in every kept state)
-            written = {name: np.array(getattr(kept, name)) for name in _ckernel.WRITTEN}
-            _fill_rows(written, next_rows.items())
-            next_state = TrafficState(**{f.name: written.get(f.name, getattr(kept, f.name)) for f in fields(kept)})
+        if next_written:
+            next_state = TrafficState(**{f.name: next_written.get(f.name, getattr(kept, f.name)) for f in fields(kept)})
     if full_separation:
         certified = _certified(shield, sep, crashed, cav_cols, valid)
     else:
