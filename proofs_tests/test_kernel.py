@@ -286,7 +286,8 @@ def test_a_run_of_some_rows_is_the_run_of_those_scenes(kernel):
 @pytest.mark.parametrize("mode", ["easy", "hard"])
 def test_the_sems_tests_fused_into_a_run_are_those_on_its_record(mode):
     """``_ckernel.run(..., near=...)`` (each scene's two SEM tests right after its frames) gives the flags that
-    ``near_flags`` gives on the run's recorded states, and the run itself is the same as without them."""
+    ``near_flags`` gives on the run's recorded states, a slot's recorded crash counted in both (within only on
+    valid slots), and the run itself is the same as without them."""
     from shieldpis.envs.fast_merge import FastMergeEnv
     from shieldpis.shields.batch import _RECORD
 
@@ -295,7 +296,8 @@ def test_the_sems_tests_fused_into_a_run_are_those_on_its_record(mode):
     env.reset(seed=3)
     for _ in range(12):
         env.step(rng.integers(0, 5, (8, env.max_cavs)))
-    state, tables, c = env.state, env.sim._tables, env.max_cavs
+    state, tables, c = env.state.copy(), env.sim._tables, env.max_cavs
+    state.crashed[5, :2] = True  # crashed already, whatever the separations: both tests hold for their slots
     rows = np.array([5, 1, 1, 7, 0, 2])
     e, v = len(rows), state.shape[1]
     schedule = np.full((e, HORIZON, v), -1)
@@ -309,6 +311,9 @@ def test_the_sems_tests_fused_into_a_run_are_those_on_its_record(mode):
         states = fused[1][0]
         want = _ckernel.near_flags(states, state.length[rows], state.width[rows], state.active[rows], cols, valid,
                                    env.road.obstacle_boxes, *near[2:])
+        crashed = fused[1][1][np.arange(e)[:, None], cols].any(axis=-1)  # a slot's crash counts in both tests
+        assert crashed[0].sum() >= 2
+        want = ((want[0] | crashed) & valid, want[1] | crashed)
         np.testing.assert_array_equal(fused[3][0], want[0])
         np.testing.assert_array_equal(fused[3][1], want[1])
         for a, b in zip(fused[1], plain[1]):

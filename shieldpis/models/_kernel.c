@@ -995,7 +995,9 @@ int64_t shieldpis_abi(void) { return ABI_VERSION; }
  * target speed of every sample, sample 0 the input; each NULL where not recorded. kept: NULL, or a state whose
  * written fields receive each scene's state after frame keep_frame (1 .. n_frames) of this run.
  * near: NULL, or the SEM's two tests to run on each scene's recorded states as soon as its frames are done
- * (shieldpis_near_flags, the road's obstacles; needs rec_states), into near->within and near->short_ (E, C).
+ * (shieldpis_near_flags, the road's obstacles; needs rec_states), into near->within and near->short_ (E, C);
+ * where the crashes are recorded too, a crash of a slot's vehicle at any sample sets both (within only for
+ * valid slots), as the SEM's conflict and certificate rules read it.
  * src: NULL, or the state to copy st from first, every field: scene e of st is scene rows[e] of src (rows NULL:
  * scene e); st's own fields are then outputs only.
  * Returns 0; -1 when out of memory; -2 when a lane or target lane index is not a lane of the road.
@@ -1170,11 +1172,21 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
             }
         }
 #undef RECORD
-        if (near) /* while its record is in cache */
-            scene_near_flags(V, T, near->C, O, rec_states + row * T * 4, st->length + row, st->width + row,
-                             st->active + row, near->cols + e * near->C, near->valid + e * near->C, R->obstacles,
-                             near->reach_extra, near->within_at, near->d, near->tol, nbuf, near->within + e * near->C,
-                             near->short_ + e * near->C);
+        if (near) { /* while its record is in cache */
+            int64_t C = near->C;
+            const int64_t *cols = near->cols + e * C;
+            uint8_t *within = near->within + e * C, *short_ = near->short_ + e * C;
+            scene_near_flags(V, T, C, O, rec_states + row * T * 4, st->length + row, st->width + row,
+                             st->active + row, cols, near->valid + e * C, R->obstacles, near->reach_extra,
+                             near->within_at, near->d, near->tol, nbuf, within, short_);
+            for (int64_t c = 0; c < C && rec_crashed; c++) { /* a crash of the slot's vehicle in the roll-out: both */
+                const uint8_t *crash = rec_crashed + (row + cols[c]) * T;
+                uint8_t any = 0;
+                for (int64_t t = 0; t < T; t++) any |= crash[t];
+                short_[c] |= any;
+                within[c] = (uint8_t)((within[c] | any) & (near->valid[e * C + c] != 0));
+            }
+        }
     }
     free(nbuf);
     free(dbuf);

@@ -318,10 +318,19 @@ def _certified(shield, sep: np.ndarray, crashed: np.ndarray, cav_cols: np.ndarra
     return ~bad & valid
 
 
+_MERGE_LANES: dict = {}
+
+
 def _merge_lanes(road: Road) -> np.ndarray:
+    """``sem.merge_lanes``, kept per road (a few roads per process)."""
     from shieldpis.shields.sem import merge_lanes
 
-    return merge_lanes(road)
+    hit = _MERGE_LANES.get(id(road))
+    if hit is None or hit[0] is not road:
+        if len(_MERGE_LANES) > 64:
+            _MERGE_LANES.clear()
+        hit = _MERGE_LANES[id(road)] = (road, merge_lanes(road))
+    return hit[1]
 
 
 def _priorities(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, valid: np.ndarray,
@@ -468,10 +477,10 @@ class _Batch:
         if self.threshold is not None and self.sim.exact_tables is not None:  # lean, in C: the tests in the run
             d = self.shield.safety_distance
             near = (self.cav_cols[rows], self.valid[rows], self.threshold + PRUNE_MARGIN, d + TOUCH_TOL, d, TOUCH_TOL)
+            # (the kernel adds the CAVs' recorded crashes to both tests: short | crashed, (within | crashed) & valid)
             states, crashed, targets, kept, (within, short) = _rollout(
                 self.sim, self.state, schedule, self.frames, self.keep_next, None if every else rows, near)
-            cav_crashed = crashed[np.arange(k)[:, None], self.cav_cols[rows]].any(axis=-1)  # (K, C)
-            return states, crashed, targets, kept, short | cav_crashed, (within | cav_crashed) & self.valid[rows]
+            return states, crashed, targets, kept, short, within
         states, crashed, targets, kept = _rollout(self.sim, self.state, schedule, self.frames, self.keep_next,
                                                   None if every else rows)
         if self.threshold is None:
@@ -517,7 +526,9 @@ def _first_best(acceptable: np.ndarray, margins: np.ndarray, owner: np.ndarray, 
     top = best[owner]
     hit = acceptable & ((masked == top) | (np.isnan(masked) & np.isnan(top)))
     idx = np.flatnonzero(hit)
-    first = idx[np.r_[True, owner[idx][1:] != owner[idx][:-1]]] if len(idx) else idx
+    starts = np.ones(len(idx), dtype=bool)  # the first hit of each query
+    starts[1:] = owner[idx][1:] != owner[idx][:-1]
+    first = idx[starts]
     picks = np.full(n, -1, dtype=np.int64)
     picks[owner[first]] = first
     return picks
