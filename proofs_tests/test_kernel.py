@@ -347,6 +347,10 @@ def test_runs_read_the_state_as_it_is_now_whatever_its_layout():
     fresh = sim.run(mutable.copy(), 9)[0]
     np.testing.assert_array_equal(second.x, fresh.x)
     assert not np.array_equal(second.x, first.x)
+    key = id(mutable)
+    assert key in _ckernel._SOURCES
+    del mutable
+    assert key not in _ckernel._SOURCES  # the kept source (its arrays) goes with the state
 
 
 @settings(max_examples=at_least(30), deadline=None)

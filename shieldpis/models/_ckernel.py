@@ -351,15 +351,18 @@ def _source_struct(state):
     import weakref
 
     try:
-        ref = weakref.ref(state)
+        ref = weakref.ref(state, _forget_source)  # the entry (and its arrays) goes with the state
     except TypeError:  # an object without weak references: not kept
         return arrays, _State(*[_ptr(a) for a in arrays])
-    for dead in [k for k, hit in _SOURCES.items() if hit[0]() is None]:  # the arrays of states gone are let go
-        del _SOURCES[dead]
     if len(_SOURCES) > 16:
         _SOURCES.clear()
     entry = _SOURCES[key] = (ref, arrays, _State(*[arr.ctypes.data for arr in arrays]))
     return entry[1:]
+
+
+def _forget_source(ref) -> None:
+    for key in [key for key, hit in _SOURCES.items() if hit[0] is ref]:
+        del _SOURCES[key]
 
 
 def _fields(state, blocks: dict) -> dict:
