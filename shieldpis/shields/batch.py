@@ -452,6 +452,8 @@ class _Batch:
         self.grid = np.asarray(sim.grid)
         self.frames = shield.frames_per_decision
         self.rows_all = np.arange(self.e)
+        self.slots_are_columns = self.c <= state.shape[1] and bool(np.array_equal(cav_cols, np.broadcast_to(
+            np.arange(self.c), cav_cols.shape)))
         self.objects = None
         self._available = None
 
@@ -470,9 +472,15 @@ class _Batch:
         k = len(rows)
         v = self.state.shape[1]
         schedule = np.full((k, self.shield.horizon, v), control.NO_ACTION, dtype=np.int64)
-        sched = np.swapaxes(action_schedule(sets, self.shield.horizon, self.shield.intent_model), 1, 2)  # (K, H, C)
-        kk, jj = np.nonzero(self.valid[rows])  # real CAV slots only: padded slots may alias a real column
-        schedule[kk, :, self.cav_cols[rows][kk, jj]] = sched[kk, :, jj]
+        if self.slots_are_columns:  # CAV slot c is vehicle column c (the env's batches): padded slots act not
+            valid = self.valid[rows][:, None, :]
+            schedule[:, :1, : self.c] = np.where(valid, sets[:, None, :], control.NO_ACTION)
+            later = sets[:, None, :] if self.shield.intent_model == "repeat" else control.IDLE  # action_schedule
+            schedule[:, 1:, : self.c] = np.where(valid, later, control.NO_ACTION)
+        else:
+            sched = np.swapaxes(action_schedule(sets, self.shield.horizon, self.shield.intent_model), 1, 2)
+            kk, jj = np.nonzero(self.valid[rows])  # real CAV slots only: padded slots may alias a real column
+            schedule[kk, :, self.cav_cols[rows][kk, jj]] = sched[kk, :, jj]
         every = k == self.e and np.array_equal(rows, self.rows_all)
         if self.threshold is not None and self.sim.exact_tables is not None:  # lean, in C: the tests in the run
             d = self.shield.safety_distance
