@@ -571,6 +571,18 @@ class _Orders(_PerScene):
         return list(self._order[k, : self._counts[k]])
 
 
+class _Sparse(_PerScene):
+    """A per-scene list of the entries kept for some scenes, a fresh empty one (``empty()``) for the others."""
+
+    def __init__(self, counts: np.ndarray, entries: dict, empty) -> None:
+        super().__init__(counts)
+        self._entries, self._empty = entries, empty
+
+    def _entry(self, k: int):
+        hit = self._entries.get(k)
+        return self._empty() if hit is None else hit
+
+
 class _Traces(_PerScene):
     """``BatchDecision.trace``: per scene, its CAVs' actions after each of its ranks, read off the snapshots
     of all scenes' actions taken after each rank (one copy per rank, not one per scene and rank)."""
@@ -601,9 +613,9 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
         prio = _priorities(shield, road, state, cav_cols, valid, sim)
         order = np.argsort(np.where(valid, -prio, np.inf), axis=1, kind="stable")  # valid slots first
     orders = _Orders(order, counts)
-    fallbacks: list[dict[int, str]] = [{} for _ in range(e)]
+    fallbacks: dict[int, dict[int, str]] = {}  # by scene, only the scenes that have some
     snapshots: list[np.ndarray] = []  # the actions of every scene after each rank
-    repaired: list[list[int]] = [[] for _ in range(e)]
+    repaired: dict[int, list[int]] = {}
     decided = np.zeros((e, c), dtype=bool)  # CAVs of earlier ranks (the 'keep' rule reads them with conflict)
     next_written: dict[str, np.ndarray] = {}  # the next state's written fields, once some scene adopts a candidate
     grid = b.grid
@@ -654,7 +666,7 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
                     pick = int(np.argmax(margins[mine]))
                 else:
                     pick = int(np.argmin(_set_points(state, k, cav_cols[k, i], pairs_cand[mine], grid)))
-                fallbacks[k][i] = f"{shield.fallback}: {ACTIONS[pairs_cand[mine][pick]]}"
+                fallbacks.setdefault(k, {})[i] = f"{shield.fallback}: {ACTIONS[pairs_cand[mine][pick]]}"
                 picks[j] = mine[pick]
             b.current[scenes, slots] = pairs_cand[picks]
             rollouts[scenes] += np.diff(bounds)  # one query per scene at a rank
@@ -696,8 +708,8 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
             scenes, slots, picks = scenes[fixed], slots[fixed], picks[fixed]
             b.current[scenes, slots] = pairs_cand[picks]
             for k, i in zip(scenes.tolist(), slots.tolist()):
-                fallbacks[k].pop(i, None)
-                repaired[k].append(i)
+                fallbacks.get(k, {}).pop(i, None)
+                repaired.setdefault(k, []).append(i)
             repaired_now[scenes] = True
             adopt(scenes, picks, rb)
         sweeping = sweeping & repaired_now & conflict.any(axis=1)
@@ -712,7 +724,8 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
     else:
         certified, sep = ~sep & valid, None
     return BatchDecision(b.current, codes.copy(), certified, valid, next_state, states, crashed, targets, sep,
-                         orders, fallbacks, repaired, _Traces(counts, snapshots), rollouts)
+                         orders, _Sparse(counts, fallbacks, dict), _Sparse(counts, repaired, list),
+                         _Traces(counts, snapshots), rollouts)
 
 
 def _candidate_order() -> tuple[int, ...]:
