@@ -316,6 +316,23 @@ static void coordinates(const RoadT *R, Work *w, int64_t from, int64_t to) {
     }
 }
 
+/* One object at s in the neighbour search of an ego at s_ego: the leader is the last of the smallest s >= s_ego,
+   the follower the first of the largest s < s_ego (neighbours.neighbours_of's tie rules) */
+static inline void neighbour_step(double s_ego, double s, int64_t n, double *best_f, int64_t *f, double *best_r,
+                                  int64_t *b) {
+    if (s_ego <= s) {
+        if (s <= *best_f) {
+            *best_f = s;
+            *f = n;
+        }
+    } else if (s < s_ego) {
+        if (s > *best_r) {
+            *best_r = s;
+            *b = n;
+        }
+    }
+}
+
 /* neighbours.neighbours_of: the leader (last on ties) and follower (first on ties) of ego on lane l */
 static void neighbours(const Work *w, int64_t ego, int64_t l, int64_t *front, int64_t *rear) {
     double s_ego = S(w, ego, l), best_f = INFINITY, best_r = -INFINITY;
@@ -323,17 +340,7 @@ static void neighbours(const Work *w, int64_t ego, int64_t l, int64_t *front, in
     for (int64_t n = 0; n < w->N; n++) {
         if (n == ego || !ON(w, n, l)) continue;
         double s = S(w, n, l);
-        if (s_ego <= s) {
-            if (s <= best_f) {
-                best_f = s;
-                f = n;
-            }
-        } else if (s < s_ego) {
-            if (s > best_r) {
-                best_r = s;
-                b = n;
-            }
-        }
+        neighbour_step(s_ego, s, n, &best_f, &f, &best_r, &b);
     }
     *front = best_f < INFINITY ? f : NONE;
     if (rear) *rear = best_r > -INFINITY ? b : NONE;
@@ -1215,17 +1222,7 @@ static void neighbours_on(const RoadT *R, int64_t V, const double *x, const doub
         double s, r;
         lane_sr(R, l, box ? box[0] : x[n], box ? box[1] : y[n], &s, &r);
         if (!((fabs(r) <= half) && (lo <= s) && (s < hi))) continue;
-        if (s_ego <= s) {
-            if (s <= best_f) {
-                best_f = s;
-                f = n;
-            }
-        } else if (s < s_ego) {
-            if (s > best_r) {
-                best_r = s;
-                b = n;
-            }
-        }
+        neighbour_step(s_ego, s, n, &best_f, &f, &best_r, &b);
     }
     *front = best_f < INFINITY ? f : NONE;
     *rear = best_r > -INFINITY ? b : NONE;
