@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import weakref
 
 import numpy as np
 
@@ -37,15 +38,15 @@ STATE_FIELDS = (("x", _F64), ("y", _F64), ("heading", _F64), ("speed", _F64), ("
                 ("active", _U8))
 _BY_DTYPE = {dtype: [name for name, d in STATE_FIELDS if d is dtype] for dtype in (_F64, _I64, _U8)}
 # the struct's field order, as positions into the blocks' fields in _BY_DTYPE order
-_STRUCT_ORDER = [[name for names in _BY_DTYPE.values() for name in names].index(name) for name, _ in STATE_FIELDS]
 WRITTEN = frozenset(("x", "y", "heading", "speed", "lane", "target_lane", "target_speed", "crashed", "timer",
                      "impact_x", "impact_y"))
 
 
-# the recorded items of run, in order: (name, trailing shape, dtype)
-_RECORD_LAYOUT = (("states", (4,), _F64), ("crashed", (), _U8), ("lane", (), _I64), ("target_lane", (), _I64),
-                  ("target_speed", (), _F64))
-_RECORD_ALL = frozenset(name for name, _, _ in _RECORD_LAYOUT)
+# the items a run records, in the order of its recorded tuple: (name, trailing shape, dtype); the kernel writes
+# the crash flags as bytes 0 / 1, which are numpy bools
+RECORD_LAYOUT = (("states", (4,), _F64), ("crashed", (), bool), ("lane", (), _I64), ("target_lane", (), _I64),
+                 ("target_speed", (), _F64))
+_RECORD_ALL = frozenset(name for name, _, _ in RECORD_LAYOUT)
 
 
 class _Road(ctypes.Structure):
@@ -193,6 +194,16 @@ def resolve(kernel: str | None) -> str:
     return "numpy"
 
 
+def check_rows(rows, e: int) -> np.ndarray:
+    """``rows`` as scene indices into a batch of ``e`` scenes (a 1-d integer array, each in 0 .. e - 1), or a
+    ValueError naming the field."""
+    rows = np.asarray(rows)
+    if rows.ndim != 1 or not (np.issubdtype(rows.dtype, np.integer) or rows.size == 0) or (
+            rows.size and (rows.min() < 0 or rows.max() >= e)):
+        raise ValueError(f"rows: expected a 1-d array of scene indices in 0 .. {e - 1}")
+    return rows.astype(np.intp, copy=False)
+
+
 def _ptr(arr: np.ndarray) -> int:
     """The address of a (contiguous) array's data; through the buffer protocol where the array is writable and
     not empty (half the cost of ``ndarray.ctypes``)."""
@@ -249,9 +260,7 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
     lib = _load()
     e, v = state.shape
     if rows is not None:
-        rows = np.asarray(rows, dtype=np.intp)
-        if rows.ndim != 1 or (rows.size and (rows.min() < 0 or rows.max() >= e)):
-            raise ValueError(f"rows: expected scene indices in 0 .. {e - 1}")
+        rows = check_rows(rows, e)
         e = len(rows)
     if keep_at is not None and not 1 <= keep_at <= n_frames:
         raise ValueError(f"keep_at: must lie in 1 .. n_frames = {n_frames}, got {keep_at}")
@@ -290,7 +299,7 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
     if wanted:
         t = n_frames + 1
         recorded = tuple(np.empty((e, v, t) + tail, dtype=dtype) if name in wanted else None
-                         for name, tail, dtype in _RECORD_LAYOUT)
+                         for name, tail, dtype in RECORD_LAYOUT)
         rec = tuple(None if a is None else _ptr(a) for a in recorded)
     near_ref = flags = None
     if near is not None:
@@ -312,8 +321,6 @@ def run(tables: RoadTables, state, n_frames: int, frames_per_decision: int = 1, 
         raise ValueError("state.lane: lane indices must lie in 0 .. n_lanes - 1")
     if code != 0:
         raise MemoryError("shieldpis kernel: out of memory")
-    if recorded is not None and recorded[1] is not None:
-        recorded = (recorded[0], recorded[1].view(bool), *recorded[2:])
     out = _fields(state if rows is None else None, blocks)  # gathered rows: every field from the blocks
     result = (out, recorded)
     if kept_blocks is not None:  # the fields a frame does not write are the run's
@@ -348,16 +355,15 @@ def _source_struct(state):
         if not (arr.flags.c_contiguous and (arr.dtype == dtype or (dtype is _U8 and arr.dtype == bool))
                 and arr.shape == state.shape):
             return None
-    import weakref
-
+    struct = _State(*[_ptr(arr) for arr in arrays])
     try:
         ref = weakref.ref(state, _forget_source)  # the entry (and its arrays) goes with the state
     except TypeError:  # an object without weak references: not kept
-        return arrays, _State(*[_ptr(a) for a in arrays])
+        return arrays, struct
     if len(_SOURCES) > 16:
         _SOURCES.clear()
-    entry = _SOURCES[key] = (ref, arrays, _State(*[arr.ctypes.data for arr in arrays]))
-    return entry[1:]
+    _SOURCES[key] = (ref, arrays, struct)
+    return arrays, struct
 
 
 def _forget_source(ref) -> None:

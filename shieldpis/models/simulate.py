@@ -24,10 +24,7 @@ from shieldpis.models.state import ACC_MAX, Behaviour, TrafficState, obstacle_la
 from shieldpis.road import Road
 from shieldpis.scene import speed_grid_problem
 
-# what Simulator.run records, in the order of its recorded tuple: (name, trailing shape, dtype)
-_RECORD_LAYOUT = (("states", (4,), np.float64), ("crashed", (), bool), ("lane", (), np.int64),
-                  ("target_lane", (), np.int64), ("target_speed", (), np.float64))
-RECORDED = tuple(name for name, _, _ in _RECORD_LAYOUT)
+RECORDED = tuple(name for name, _, _ in _ckernel.RECORD_LAYOUT)  # what Simulator.run records, in its order
 
 
 def state_of(fields: dict, cls=TrafficState):
@@ -112,18 +109,13 @@ class Simulator:
         if keep_at is not None and not 1 <= keep_at <= n_frames:
             raise ValueError(f"keep_at: must lie in 1 .. n_frames = {n_frames}, got {keep_at}")
         wanted = recorded_items(record)
-        if rows is not None:
-            rows = np.asarray(rows)
-            if rows.ndim != 1 or not np.issubdtype(rows.dtype, np.integer) or (
-                    rows.size and (rows.min() < 0 or rows.max() >= state.shape[0])):
-                raise ValueError(f"rows: expected a 1-d array of scene indices in 0 .. {state.shape[0] - 1}")
-        if self.kernel == "c":
+        if self.kernel == "c":  # (the kernel checks rows)
             out = _ckernel.run(self._tables, state, n_frames, frames_per_decision, schedule, accelerations, wanted,
                                keep_at, rows)
             states = [state_of(fields, type(state)) for fields in (out[0],) + out[2:]]
             return (states[0], out[1], *states[1:])
         if rows is not None:
-            rows = np.asarray(rows, dtype=np.intp)
+            rows = _ckernel.check_rows(rows, state.shape[0])
             state = TrafficState(**{name: getattr(state, name)[rows] for name in state.__dataclass_fields__})
         kept = None
         e, v = state.shape
@@ -131,7 +123,7 @@ class Simulator:
         if wanted:
             t = n_frames + 1
             recorded = tuple(np.empty((e, v, t) + tail, dtype=dtype) if name in wanted else None
-                             for name, tail, dtype in _RECORD_LAYOUT)
+                             for name, tail, dtype in _ckernel.RECORD_LAYOUT)
         for k in range(n_frames + 1):
             if k:
                 row = k - 1

@@ -318,19 +318,10 @@ def _certified(shield, sep: np.ndarray, crashed: np.ndarray, cav_cols: np.ndarra
     return ~bad & valid
 
 
-_MERGE_LANES: dict = {}
-
-
 def _merge_lanes(road: Road) -> np.ndarray:
-    """``sem.merge_lanes``, kept per road (a few roads per process)."""
     from shieldpis.shields.sem import merge_lanes
 
-    hit = _MERGE_LANES.get(id(road))
-    if hit is None or hit[0] is not road:
-        if len(_MERGE_LANES) > 64:
-            _MERGE_LANES.clear()
-        hit = _MERGE_LANES[id(road)] = (road, merge_lanes(road))
-    return hit[1]
+    return merge_lanes(road)
 
 
 def _priorities(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, valid: np.ndarray,
@@ -369,7 +360,7 @@ def _priorities(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, v
 
 def _available(road: Road, state: TrafficState, cav_cols: np.ndarray, grid: np.ndarray, tables=None) -> np.ndarray:
     """``intent.available_actions`` of every CAV slot ``(E, C, 5)`` bool; in C with the compiled ``tables`` of
-    this road and grid (``_ckernel.available``: the same values)."""
+    this road and grid (``_ckernel.available_actions``: the same values)."""
     if tables is not None and np.array_equal(tables.grid, grid):
         return _ckernel.available_actions(tables, state, cav_cols)
     rows = np.arange(state.shape[0])[:, None]

@@ -268,14 +268,27 @@ def set_points(scene: Scene, c: int, cands: np.ndarray) -> np.ndarray:
     return np.array([up if a == FASTER else down if a == SLOWER else scene.target_speed[i] for a in cands])
 
 
+_MERGE_LANES: dict = {}  # id(road) -> (road, its merge lanes): computed once per road object
+
+
 def merge_lanes(road) -> np.ndarray:
-    """``(L,)`` True for lanes whose end carries an obstacle (the end of a merge lane)."""
+    """``(L,)`` True for lanes whose end carries an obstacle (the end of a merge lane); read-only, computed once
+    per road object (the priorities ask for it at every step)."""
+    hit = _MERGE_LANES.get(id(road))
+    if hit is not None and hit[0] is road:
+        return hit[1]
     boxes = road.obstacle_boxes
     if len(boxes) == 0:
-        return np.zeros(road.n_lanes, dtype=bool)
-    ends = road.position(np.arange(road.n_lanes), road.length, 0.0)  # (L, 2)
-    d = np.linalg.norm(ends[:, None, :] - boxes[None, :, :2], axis=-1)
-    return (d <= MERGE_END_TOLERANCE).any(axis=1)
+        merge = np.zeros(road.n_lanes, dtype=bool)
+    else:
+        ends = road.position(np.arange(road.n_lanes), road.length, 0.0)  # (L, 2)
+        d = np.linalg.norm(ends[:, None, :] - boxes[None, :, :2], axis=-1)
+        merge = (d <= MERGE_END_TOLERANCE).any(axis=1)
+    merge.setflags(write=False)
+    if len(_MERGE_LANES) > 64:
+        _MERGE_LANES.clear()
+    _MERGE_LANES[id(road)] = (road, merge)
+    return merge
 
 
 def headway_distances(scene: Scene) -> np.ndarray:
