@@ -331,7 +331,7 @@ def test_the_batched_sem_equals_the_sem_on_dense_and_random_scenes(batch, data):
 
 
 @pytest.mark.parametrize("config", [{}, {"safety_distance": 1.5}, {"safety_distance": 0.4, "fallback": "max-margin"},
-                                    {"dt": 0.1, "frames_per_decision": 2}])
+                                    {"dt": 0.1, "frames_per_decision": 2}, {"intent_model": "once", "horizon": 5}])
 @settings(max_examples=at_least(25), deadline=None)
 @given(st.lists(st.one_of(dense_scenes(max_cavs=3, max_hvs=4), scenes(min_cavs=1, max_cavs=3, max_hvs=4)),
                 min_size=1, max_size=3), st.data())
@@ -1432,3 +1432,83 @@ def test_the_continuous_check_of_each_cav_runs_up_to_its_own_first_conflict():
     assert result.certificates["cav0"].first_conflict == (0, "hv0")
     cert = result.certificates["cav1"]
     assert cert.first_conflict == (0, "hv1") and cert.reason.startswith("between samples 0 and 1")
+
+
+def _env_decisions(config, loop, steps, e=64, seed=3):
+    """The batched SEM's decisions of ``steps`` fast-env steps (hard mode, seeded random actions), the decision
+    loop in C (``loop="auto"``) or in Python, each step decided from the same state and noise."""
+    from shieldpis.envs.fast_merge import FastMergeEnv
+    from shieldpis.models import control
+    from shieldpis.shields import batch
+
+    shield = make_shield("sem", seed=seed, **config)
+    env = FastMergeEnv(e, config={"mode": "hard"}, shield=shield)
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(steps):
+        codes = rng.integers(0, 5, size=(e, env.max_cavs))
+        valid = np.arange(env.max_cavs)[None, :] < env.n_cavs[:, None]
+        noise = shield.rng.bit_generator.state
+        out.append(batch._sem_batch(shield, env.road, env.state, np.broadcast_to(np.arange(env.max_cavs), codes.shape),
+                                    valid, np.where(valid, codes, control.IDLE), env.sim, True, False, loop=loop))
+        shield.rng.bit_generator.state = noise
+        env.step(codes)  # the env's own step: its shield draws that noise again
+    return out
+
+
+def _assert_same_decisions(got, want):
+    for a, b in zip(got, want, strict=True):
+        for name in ("actions", "certified", "rollouts", "states", "crashed", "targets"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        for name in a.next_state.__dataclass_fields__:
+            np.testing.assert_array_equal(getattr(a.next_state, name), getattr(b.next_state, name), err_msg=name)
+        for k in range(len(a.actions)):
+            assert list(a.fallbacks[k].items()) == list(b.fallbacks[k].items())
+            assert a.repaired[k] == b.repaired[k] and a.order[k] == b.order[k]
+            assert [t.tolist() for t in a.trace[k]] == [t.tolist() for t in b.trace[k]]
+
+
+@pytest.mark.parametrize("config", [{}, {"safety_distance": 2.0, "fallback": "max-margin"},
+                                    {"intent_model": "once", "horizon": 4}])
+def test_the_compiled_decision_loop_equals_the_python_loop_on_the_fast_env(config):
+    """The env's path runs the SEM's ranks and repair passes in C (``_ckernel.sem_loop``), scene by scene; on
+    hard-mode env steps it decides, certifies, records and reports (fallbacks, repairs, traces, roll-out
+    counts, the next state) exactly as the batched Python loop, fallbacks and repairs among them."""
+    from shieldpis.models import _ckernel
+
+    if not _ckernel.available():
+        pytest.skip("the compiled kernel is not built")
+    got, want = _env_decisions(config, "auto", 80), _env_decisions(config, "python", 80)
+    _assert_same_decisions(got, want)
+    assert sum(len(d.fallbacks[k]) for d in want for k in range(len(d.actions))) > 0
+    assert sum(len(d.repaired[k]) for d in want for k in range(len(d.actions))) > 0
+
+
+def test_a_compiled_loop_that_gives_up_midway_leaves_the_python_loop_fresh_roll_outs(monkeypatch):
+    """Where the compiled loop returns None after it has begun (a full repair log, a NaN set-point index), the
+    Python loop decides from roll-outs run again, not from the ones the compiled loop had updated."""
+    from shieldpis.models import _ckernel
+
+    if not _ckernel.available():
+        pytest.skip("the compiled kernel is not built")
+    real = _ckernel.sem_loop
+
+    def gives_up(*args, **kwargs):
+        real(*args, **kwargs)  # updates the roll-outs and actions in place
+        current, (states, _, _), (within, short) = args[7], args[8], args[9]
+        current[:] = 4
+        states[:] = np.nan
+        within[:], short[:] = True, True
+        return None
+
+    want = _env_decisions({"safety_distance": 2.0}, "python", 4)
+    monkeypatch.setattr(_ckernel, "sem_loop", gives_up)
+    _assert_same_decisions(_env_decisions({"safety_distance": 2.0}, "auto", 4), want)
+
+
+def test_the_decision_loop_is_named():
+    from shieldpis.shields import batch
+
+    with pytest.raises(ValueError, match="loop"):
+        batch._sem_batch(make_shield("sem"), None, None, None, None, None, None, True, False, loop="c")

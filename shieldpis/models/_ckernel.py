@@ -18,7 +18,7 @@ import numpy as np
 
 from shieldpis.models.state import STYLE_THETA
 
-ABI_VERSION = 9
+ABI_VERSION = 10
 KERNELS = ("auto", "c", "numpy")
 
 _F64, _I64, _U8 = np.float64, np.int64, np.uint8
@@ -61,6 +61,15 @@ class _Near(ctypes.Structure):  # the SEM's tests fused into a run (NearT)
     _fields_ = [("C", ctypes.c_int64), ("cols", _P), ("valid", _P), ("reach_extra", ctypes.c_double),
                 ("within_at", ctypes.c_double), ("d", ctypes.c_double), ("tol", ctypes.c_double), ("within", _P),
                 ("short_", _P)]
+
+
+class _Sem(ctypes.Structure):  # the batched SEM's decision loop (SemT)
+    _fields_ = ([(name, ctypes.c_int64) for name in ("C", "H", "frames_per_decision", "repeat", "fallback_brake",
+                                                     "log_cap")]
+                + [(name, ctypes.c_double) for name in ("reach_extra", "within_at", "d", "tol", "margin_cap")]
+                + [(name, _P) for name in ("cav_cols", "order", "counts", "cand_order", "valid", "available",
+                                           "current", "states", "crashed", "targets", "conflict", "short_", "next",
+                                           "rollouts", "snapshots", "fallback", "repaired", "n_repaired")])
 
 
 _LIB = None
@@ -168,6 +177,9 @@ def _load():
         lib.shieldpis_run.restype = ctypes.c_int64
         lib.shieldpis_run.argtypes = [ctypes.POINTER(_Road), ctypes.POINTER(_State)] + [ctypes.c_int64] * 4 + [
             _P, ctypes.c_int64, _P, _P, _P, _P, _P, _P, ctypes.c_int64, _P, _P, _P, _P]
+        lib.shieldpis_sem.restype = ctypes.c_int64
+        lib.shieldpis_sem.argtypes = [ctypes.POINTER(_Road), ctypes.POINTER(_State)] + [ctypes.c_int64] * 3 + [
+            ctypes.POINTER(_Sem)]
         _LIB = lib
     except (ImportError, OSError, AttributeError) as exc:
         _LOAD_ERROR = str(exc) or type(exc).__name__
@@ -437,6 +449,64 @@ def margins(tables: RoadTables, state, rows: np.ndarray, ego: np.ndarray, cands:
     lib.shieldpis_margins(ctypes.byref(tables.struct), k, v, t, *[_ptr(a) for a in arrays],
                           None if srows is None else _ptr(srows), float(cap), _ptr(out))
     return out
+
+
+def sem_loop(tables: RoadTables, state, cav_cols: np.ndarray, valid: np.ndarray, order: np.ndarray,
+             available: np.ndarray, cand_order, current: np.ndarray, recorded: tuple, flags: tuple, kept,
+             horizon: int, frames_per_decision: int, repeat: bool, fallback_brake: bool, near: tuple,
+             margin_cap: float):
+    """``shieldpis.shields.batch._sem_batch``'s decision loop in C (``shieldpis_sem``), scene by scene: the
+    ranks in priority order ``order (E, C)``, then the repair passes; each candidate roll-out one scene's run.
+
+    Updated in place: ``current (E, C)`` (the actions), ``recorded = (states, crashed, target_lane)`` and
+    ``flags = (within, short)`` of the current final roll-outs (as a run with ``near`` records them), and the
+    written fields of ``kept`` (the next state, or None). ``near = (reach_extra, within_at, d, tol)``.
+
+    Returns None where the loop cannot run here (a state or an array the kernel does not take as it is, a
+    full repair log, a NaN set-point index): the caller then runs its Python loop on fresh roll-outs. Else
+    ``(rollouts (E,), snapshots (C, E, C), fallback (E, C) (-1: none, else the fallback's action), repaired:
+    per scene the repaired CAV slots in order)``."""
+    lib = _load()
+    e, v = state.shape
+    c = current.shape[1]
+    source = _source_struct(state)
+    if source is None or c == 0:
+        return None
+    states, crashed, targets = recorded
+    within, short = flags
+    inplace = (current, states, crashed, targets, within, short)
+    if not all(a.flags.c_contiguous and a.flags.writeable for a in inplace) or current.dtype != _I64 or (
+            targets.dtype != _I64 or states.dtype != _F64):
+        return None
+    next_ptr = next_st = None
+    if kept is not None:
+        arrays = [getattr(kept, name) for name, _ in STATE_FIELDS]
+        for arr, (name, dtype) in zip(arrays, STATE_FIELDS):
+            if name in WRITTEN and not (arr.flags.c_contiguous and arr.flags.writeable and arr.shape == (e, v) and (
+                    arr.dtype == dtype or (dtype is _U8 and arr.dtype == bool))):
+                return None
+        next_st = _State(*[_ptr(arr) for arr in arrays])
+        next_ptr = ctypes.addressof(next_st)
+    t = states.shape[2]
+    log_cap = 16 * c
+    ins = [np.ascontiguousarray(cav_cols, dtype=_I64), np.ascontiguousarray(order, dtype=_I64),
+           np.ascontiguousarray(np.asarray(valid).sum(axis=1), dtype=_I64),
+           np.ascontiguousarray(cand_order, dtype=_I64), np.ascontiguousarray(valid).view(_U8),
+           np.ascontiguousarray(available).view(_U8)]
+    rollouts, snapshots = np.empty(e, dtype=_I64), np.empty((c, e, c), dtype=_I64)
+    fallback, repaired, n_repaired = np.empty((e, c), dtype=_I64), np.empty((e, log_cap), dtype=_I64), np.empty(
+        e, dtype=_I64)
+    q = _Sem(c, int(horizon), int(frames_per_decision), int(bool(repeat)), int(bool(fallback_brake)), log_cap,
+             *(float(x) for x in near), float(margin_cap), *[_ptr(a) for a in ins], *[_ptr(a) for a in inplace[:4]],
+             _ptr(within), _ptr(short), next_ptr, *[_ptr(a) for a in (rollouts, snapshots, fallback, repaired,
+                                                                    n_repaired)])
+    code = lib.shieldpis_sem(ctypes.byref(tables.struct), ctypes.byref(source[1]), e, v, t, ctypes.byref(q))
+    if code == -1:
+        raise MemoryError("shieldpis kernel: out of memory")
+    if code != 0:
+        return None
+    repaired_lists = {int(k): repaired[k, : n_repaired[k]].tolist() for k in np.flatnonzero(n_repaired)}
+    return rollouts, snapshots, fallback, repaired_lists
 
 
 def available_actions(tables: RoadTables, state, cols: np.ndarray, agents: np.ndarray | None = None) -> np.ndarray:

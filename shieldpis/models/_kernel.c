@@ -18,7 +18,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI_VERSION 9
+#define ABI_VERSION 10
 #define NONE (-1)
 
 /* highway-env 1.12.1 constants (names as in shieldpis.models) */
@@ -1413,3 +1413,302 @@ static struct PyModuleDef kernel_module = {PyModuleDef_HEAD_INIT, "_kernel",
                                            "The compiled simulation frame (used through ctypes).", -1, NULL};
 
 PyMODINIT_FUNC PyInit__kernel(void) { return PyModule_Create(&kernel_module); }
+
+/* ------------------------------------------------------------------ the SEM's rank loop */
+
+typedef struct { /* the batched SEM's decision loop (shieldpis_sem): inputs, and the arrays it updates */
+    int64_t C, H, frames_per_decision, repeat, fallback_brake, log_cap;
+    double reach_extra, within_at, d, tol, margin_cap;
+    const int64_t *cav_cols, *order, *counts, *cand_order; /* (E, C), (E, C), (E,), (5,) */
+    const uint8_t *valid, *available;                       /* (E, C), (E, C, 5) */
+    int64_t *current;                                       /* (E, C) the actions, updated */
+    double *states;                                         /* (E, V, T, 4) the current final roll-outs */
+    uint8_t *crashed;                                       /* (E, V, T) */
+    int64_t *targets;                                       /* (E, V, T) target lanes */
+    uint8_t *conflict, *short_;                             /* (E, C) the roll-outs' two tests */
+    StateT *next;                                           /* NULL, or the next state: its written fields */
+    int64_t *rollouts, *snapshots, *fallback, *repaired, *n_repaired; /* (E,), (C, E, C), (E, C), (E, log_cap), (E,) */
+} SemT;
+
+/* one roll-out of scene k with the actions sets (C) into slot j of the scratch */
+typedef struct {
+    int64_t V, T, C;
+    StateT st, kept[5];
+    double *states[5];
+    uint8_t *crashed[5], *within[5], *short_[5];
+    int64_t *targets[5], *schedule;
+    void *block;
+} Scratch;
+
+static void *scratch_state(StateT *s, int64_t V, char *p) { /* the 17 fields of one scene, from p; returns the end */
+    double *d = (double *)p;
+    s->x = d, s->y = d + V, s->heading = d + 2 * V, s->speed = d + 3 * V, s->length = d + 4 * V, s->width = d + 5 * V;
+    s->target_speed = d + 6 * V, s->timer = d + 7 * V, s->delta = d + 8 * V, s->impact_x = d + 9 * V;
+    s->impact_y = d + 10 * V;
+    int64_t *i = (int64_t *)(d + 11 * V);
+    s->lane = i, s->target_lane = i + V, s->style = i + 2 * V;
+    uint8_t *b = (uint8_t *)(i + 3 * V);
+    s->crashed = b, s->is_cav = b + V, s->active = b + 2 * V;
+    return b + 3 * V + 8; /* (8-byte aligned: 3 V bytes rounded up below) */
+}
+
+static int scratch_init(Scratch *s, int64_t V, int64_t T, int64_t C, int64_t H) {
+    size_t state_bytes = (size_t)V * (11 * 8 + 3 * 8 + 3) + 16;
+    state_bytes = (state_bytes + 7) / 8 * 8;
+    size_t per = (size_t)V * T * 4 * 8 + (size_t)V * T * 8 + (size_t)V * T + 2 * (size_t)C + 16;
+    per = (per + 7) / 8 * 8;
+    size_t total = 6 * state_bytes + 5 * per + (size_t)H * V * 8 + 64;
+    char *p = malloc(total);
+    if (!p) return -1;
+    s->block = p, s->V = V, s->T = T, s->C = C;
+    scratch_state(&s->st, V, p);
+    p += state_bytes;
+    for (int j = 0; j < 5; j++) {
+        scratch_state(&s->kept[j], V, p);
+        p += state_bytes;
+    }
+    for (int j = 0; j < 5; j++) {
+        char *q = p;
+        s->states[j] = (double *)q, q += (size_t)V * T * 4 * 8;
+        s->targets[j] = (int64_t *)q, q += (size_t)V * T * 8;
+        s->crashed[j] = (uint8_t *)q, q += (size_t)V * T;
+        s->within[j] = (uint8_t *)q, q += C;
+        s->short_[j] = (uint8_t *)q;
+        p += per;
+    }
+    s->schedule = (int64_t *)p;
+    return 0;
+}
+
+/* the roll-out of scene k (of the batch state src) with CAV actions sets (C), into scratch slot j */
+static int64_t sem_rollout(const RoadT *R, const SemT *q, const StateT *src, Scratch *s, int64_t k,
+                           const int64_t *sets, int j) {
+    int64_t V = s->V, C = q->C, H = q->H, fpd = q->frames_per_decision;
+    const int64_t *cols = q->cav_cols + k * C;
+    const uint8_t *valid = q->valid + k * C;
+    for (int64_t n = 0; n < H * V; n++) s->schedule[n] = NONE;
+    for (int64_t c = 0; c < C; c++) {
+        if (!valid[c]) continue;
+        for (int64_t h = 0; h < H; h++) s->schedule[h * V + cols[c]] = (h == 0 || q->repeat) ? sets[c] : 1; /* IDLE */
+    }
+    NearT near = {C, cols, valid, q->reach_extra, q->within_at, q->d, q->tol, s->within[j], s->short_[j]};
+    int64_t row = k;
+    return shieldpis_run(R, &s->st, 1, V, H * fpd, fpd, s->schedule, H, NULL, s->states[j], s->crashed[j], NULL,
+                         s->targets[j], NULL, q->next ? fpd : 0, q->next ? &s->kept[j] : NULL, &near, src, &row);
+}
+
+/* the margin of vehicle ego of scene k taking cand, its roll-out states (one scene, or the batch's row k) */
+static double sem_margin(const RoadT *R, const StateT *src, int64_t V, int64_t T, int64_t k, int64_t ego,
+                         int64_t cand, const double *states, const int64_t *targets, int batch, double cap) {
+    int64_t tl = targets[((batch ? k * V : 0) + ego) * T + T - 1], srow = k;
+    double out;
+    shieldpis_margins(R, 1, V, T, states, src->x, src->y, src->lane, src->active, &k, &ego, &cand, &tl,
+                      batch ? &srow : NULL, cap, &out);
+    return out;
+}
+
+/* batch._first_best on one query's n candidates: the first acceptable of largest margin (NaN the largest) */
+static int first_best(int n, const uint8_t *acceptable, const double *m) {
+    double best = -INFINITY;
+    int nan = 0;
+    for (int j = 0; j < n; j++)
+        if (acceptable[j]) {
+            if (isnan(m[j])) nan = 1;
+            else if (m[j] > best) best = m[j];
+        }
+    for (int j = 0; j < n; j++)
+        if (acceptable[j] && (nan ? isnan(m[j]) : m[j] == best)) return j;
+    return -1;
+}
+
+/* make scratch slot j the current final roll-out of scene k */
+static void sem_adopt(const SemT *q, Scratch *s, int64_t k, int j) {
+    int64_t V = s->V, T = s->T, C = q->C;
+    memcpy(q->states + k * V * T * 4, s->states[j], (size_t)V * T * 4 * sizeof(double));
+    memcpy(q->crashed + k * V * T, s->crashed[j], (size_t)V * T);
+    memcpy(q->targets + k * V * T, s->targets[j], (size_t)V * T * sizeof(int64_t));
+    memcpy(q->conflict + k * C, s->within[j], (size_t)C);
+    memcpy(q->short_ + k * C, s->short_[j], (size_t)C);
+    if (q->next) {
+        const StateT *a = &s->kept[j];
+        StateT *b = q->next;
+        int64_t o = k * V;
+#define KEEP(f, type) memcpy((type *)b->f + o, a->f, V * sizeof(type))
+        KEEP(x, double), KEEP(y, double), KEEP(heading, double), KEEP(speed, double), KEEP(lane, int64_t);
+        KEEP(target_lane, int64_t), KEEP(target_speed, double), KEEP(crashed, uint8_t), KEEP(timer, double);
+        KEEP(impact_x, double), KEEP(impact_y, double);
+#undef KEEP
+    }
+}
+
+/* sem._set_points' value of candidate a of vehicle i (its speed's grid index), or NAN with *bad on a NaN index */
+static double set_point(const RoadT *R, const StateT *src, int64_t i, int64_t a, int *bad) {
+    int64_t n = R->n_grid;
+    double u = (src->speed[i] - R->grid[0]) / (R->grid[n - 1] - R->grid[0]);
+    double rounded = np_clip(nearbyint(u * (double)(n - 1)), 0, (double)(n - 1));
+    if (isnan(rounded)) {
+        *bad = 1;
+        return NAN;
+    }
+    int64_t index = (int64_t)rounded;
+    if (a == 3) return R->grid[index + 1 < n - 1 ? index + 1 : n - 1]; /* FASTER */
+    if (a == 4) return R->grid[index - 1 > 0 ? index - 1 : 0];         /* SLOWER */
+    return src->target_speed[i];
+}
+
+/* np.argmin / np.argmax of n values: the first extreme one, the first NaN where there is one */
+static int arg_extreme(int n, const double *v, int largest) {
+    int best = 0;
+    for (int j = 0; j < n; j++) {
+        if (isnan(v[j])) return j;
+        if (largest ? v[j] > v[best] : v[j] < v[best]) best = j;
+    }
+    return best;
+}
+
+/*
+ * batch._sem_batch's decision loop, scene by scene (the scenes are independent): the ranks in priority order
+ * (q->order), then the repair passes, with the current final roll-outs given (the joint roll-outs of the
+ * proposed actions, as recorded by shieldpis_run with near) and updated in place. Each candidate roll-out is a
+ * shieldpis_run of one scene. Returns 0; -1 out of memory; -2 a lane index out of range; -4 a scene's repair log
+ * is full; -5 a NaN set-point index (the Python loop then runs instead, as it does for every nonzero return).
+ */
+int64_t shieldpis_sem(const RoadT *R, const StateT *src, int64_t E, int64_t V, int64_t T, const SemT *q) {
+    int64_t C = q->C;
+    Scratch s;
+    if (scratch_init(&s, V, T, C, q->H)) return -1;
+    uint8_t *decided = malloc(C + 1), *flags = malloc(5 * C + 1);
+    int64_t *sets = malloc((C + 1) * sizeof(int64_t));
+    if (!decided || !sets || !flags) {
+        free(s.block), free(decided), free(sets), free(flags);
+        return -1;
+    }
+    int64_t code = 0;
+    for (int64_t k = 0; k < E && code == 0; k++) {
+        int64_t *cur = q->current + k * C;
+        const int64_t *cols = q->cav_cols + k * C, *order = q->order + k * C, count = q->counts[k];
+        const uint8_t *valid = q->valid + k * C;
+        uint8_t *conflict = q->conflict + k * C;
+        memset(decided, 0, C);
+        q->rollouts[k] = 1;
+        q->n_repaired[k] = 0;
+        for (int64_t c = 0; c < C; c++) q->fallback[k * C + c] = NONE;
+        for (int64_t r = 0; r < C && code == 0; r++) {
+            if (r < count) {
+                int64_t slot = order[r];
+                if (conflict[slot]) {
+                    int64_t cands[5], ego = cols[slot];
+                    int ran[5], n = 0, any = 0;
+                    uint8_t acceptable[5];
+                    double m[5];
+                    const uint8_t *avail = q->available + (k * C + slot) * 5;
+                    for (int a = 0; a < 5; a++) {
+                        int64_t cand = q->cand_order[a];
+                        if (!avail[cand]) continue;
+                        cands[n] = cand;
+                        ran[n] = cand != cur[slot];
+                        uint8_t *f = flags + n * C;
+                        if (ran[n]) { /* (a candidate that is the current action: the current final roll-out) */
+                            memcpy(sets, cur, C * sizeof(int64_t));
+                            sets[slot] = cand;
+                            if ((code = sem_rollout(R, q, src, &s, k, sets, n))) break;
+                            memcpy(f, s.within[n], C);
+                        } else {
+                            memcpy(f, conflict, C);
+                        }
+                        int ok = !f[slot];
+                        for (int64_t c = 0; c < C && ok; c++)
+                            if (f[c] && decided[c] && !conflict[c]) ok = 0;
+                        acceptable[n] = (uint8_t)ok;
+                        any |= ok;
+                        n++;
+                    }
+                    if (code) break;
+                    q->rollouts[k] += n;
+                    /* the margins first_best reads (the acceptable candidates'), or every one for the max-margin
+                       fallback */
+                    for (int j = 0; j < n; j++)
+                        m[j] = acceptable[j] || (!any && !q->fallback_brake)
+                                   ? (ran[j] ? sem_margin(R, src, V, T, k, ego, cands[j], s.states[j], s.targets[j], 0,
+                                                          q->margin_cap)
+                                             : sem_margin(R, src, V, T, k, ego, cands[j], q->states, q->targets, 1,
+                                                          q->margin_cap))
+                                   : -INFINITY;
+                    int pick = first_best(n, acceptable, m);
+                    if (pick < 0 && n > 0) { /* no acceptable candidate: the fallback */
+                        if (q->fallback_brake) {
+                            double sp[5];
+                            int bad = 0;
+                            for (int j = 0; j < n; j++) sp[j] = set_point(R, src, k * V + ego, cands[j], &bad);
+                            if (bad) {
+                                code = -5;
+                                break;
+                            }
+                            pick = arg_extreme(n, sp, 0);
+                        } else {
+                            pick = arg_extreme(n, m, 1);
+                        }
+                        q->fallback[k * C + slot] = cands[pick];
+                    }
+                    if (pick >= 0) {
+                        cur[slot] = cands[pick];
+                        if (ran[pick]) sem_adopt(q, &s, k, pick);
+                    }
+                }
+                decided[slot] = 1;
+            }
+            memcpy(q->snapshots + (r * E + k) * C, cur, C * sizeof(int64_t));
+        }
+        /* the repair passes: while the last pass repaired a CAV and some CAV is still in conflict */
+        int sweeping = 0;
+        for (int64_t c = 0; c < C; c++) sweeping |= conflict[c];
+        while (sweeping && code == 0) {
+            int repaired_now = 0;
+            for (int64_t r = 0; r < count && code == 0; r++) {
+                int64_t slot = order[r];
+                if (!conflict[slot]) continue;
+                int64_t cands[5], ego = cols[slot];
+                int n = 0;
+                uint8_t acceptable[5], any = 0;
+                const uint8_t *avail = q->available + (k * C + slot) * 5;
+                for (int a = 0; a < 5; a++) {
+                    int64_t cand = q->cand_order[a];
+                    if (!avail[cand] || cand == cur[slot]) continue;
+                    cands[n] = cand;
+                    memcpy(sets, cur, C * sizeof(int64_t));
+                    sets[slot] = cand;
+                    if ((code = sem_rollout(R, q, src, &s, k, sets, n))) break;
+                    int ok = !s.within[n][slot];
+                    for (int64_t c = 0; c < C && ok; c++)
+                        if (s.within[n][c] && !conflict[c] && valid[c]) ok = 0;
+                    acceptable[n] = (uint8_t)ok;
+                    any |= acceptable[n];
+                    n++;
+                }
+                if (code) break;
+                q->rollouts[k] += n;
+                if (!any) continue;
+                double m[5];
+                for (int j = 0; j < n; j++)
+                    m[j] = acceptable[j] ? sem_margin(R, src, V, T, k, ego, cands[j], s.states[j], s.targets[j], 0,
+                                                      q->margin_cap)
+                                         : -INFINITY; /* (unread: first_best reads the acceptable ones) */
+                int pick = first_best(n, acceptable, m);
+                cur[slot] = cands[pick];
+                q->fallback[k * C + slot] = NONE;
+                if (q->n_repaired[k] >= q->log_cap) {
+                    code = -4;
+                    break;
+                }
+                q->repaired[k * q->log_cap + q->n_repaired[k]++] = slot;
+                repaired_now = 1;
+                sem_adopt(q, &s, k, pick);
+            }
+            int still = 0;
+            for (int64_t c = 0; c < C; c++) still |= conflict[c];
+            sweeping = repaired_now && still;
+        }
+    }
+    free(s.block), free(decided), free(sets), free(flags);
+    return code;
+}

@@ -587,11 +587,16 @@ class _Traces(_PerScene):
 
 
 def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, valid: np.ndarray,
-               codes: np.ndarray, sim: Simulator, keep_next: bool, full_separation: bool = True) -> BatchDecision:
+               codes: np.ndarray, sim: Simulator, keep_next: bool, full_separation: bool = True,
+               loop: str = "auto") -> BatchDecision:
     """``SEMShield._correct`` for every scene of a batch (see the module docstring). Without
     ``full_separation`` (the env's path) only the separations that may be within the safety distance are
     computed, and the decision keeps no separation array (``separation`` None; the decisions and
-    certificates are the same)."""
+    certificates are the same). There, with the compiled kernel, the decision loop (ranks and repair passes)
+    runs in C, scene by scene (``_ckernel.sem_loop``: the same decisions, roll-outs and records); ``loop =
+    "python"`` runs the loop below instead."""
+    if loop not in ("auto", "python"):
+        raise ValueError(f"loop: must be 'auto' or 'python', got {loop!r}")
     b = _Batch(shield, road, state, cav_cols, valid, codes, sim, keep_next, full_separation)
     e, c = codes.shape
     rows_all = np.arange(e)
@@ -607,6 +612,25 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
     fallbacks: dict[int, dict[int, str]] = {}  # by scene, only the scenes that have some
     snapshots: list[np.ndarray] = []  # the actions of every scene after each rank
     repaired: dict[int, list[int]] = {}
+    compiled = None
+    if loop == "auto" and b.threshold is not None and sim.exact_tables is not None and sim.road is road:
+        d = shield.safety_distance
+        compiled = _ckernel.sem_loop(sim.exact_tables, state, cav_cols, valid, order, b.available, _CANDIDATE_ORDER,
+                                     b.current, (states, crashed, targets), (conflict, sep),
+                                     kept if keep_next else None, shield.horizon, b.frames,
+                                     shield.intent_model == "repeat", shield.fallback == "brake",
+                                     (b.threshold + PRUNE_MARGIN, d + TOUCH_TOL, d, TOUCH_TOL), _margin_cap())
+        if compiled is None:  # the loop below instead, on fresh roll-outs (the compiled one may have begun)
+            b.current = codes.copy()
+            states, crashed, targets, kept, sep, conflict = b.rollouts(rows_all, b.current)
+    if compiled is not None:
+        rollouts, snaps, fallback, repaired = compiled
+        snapshots = list(snaps)
+        for k in np.flatnonzero((fallback >= 0).any(axis=1)).tolist():  # slots in rank order, as the loop below
+            fallbacks[k] = {i: f"{shield.fallback}: {ACTIONS[int(fallback[k, i])]}"
+                            for i in order[k, : counts[k]].tolist() if fallback[k, i] >= 0}
+        return _decision(shield, b, codes, valid, cav_cols, kept if keep_next else None, states, crashed, targets,
+                         sep, orders, counts, fallbacks, repaired, snapshots, rollouts, full_separation)
     decided = np.zeros((e, c), dtype=bool)  # CAVs of earlier ranks (the 'keep' rule reads them with conflict)
     next_written: dict[str, np.ndarray] = {}  # the next state's written fields, once some scene adopts a candidate
     grid = b.grid
@@ -710,6 +734,14 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
         next_state = kept
         if next_written:
             next_state = TrafficState(**{f.name: next_written.get(f.name, getattr(kept, f.name)) for f in fields(kept)})
+    return _decision(shield, b, codes, valid, cav_cols, next_state, states, crashed, targets, sep, orders, counts,
+                     fallbacks, repaired, snapshots, rollouts, full_separation)
+
+
+def _decision(shield, b: _Batch, codes, valid, cav_cols, next_state, states, crashed, targets, sep, orders, counts,
+              fallbacks, repaired, snapshots, rollouts, full_separation: bool) -> BatchDecision:
+    """The BatchDecision of a finished loop (``sep``: the separations, or without ``full_separation`` the
+    certificate rule's failures per CAV slot)."""
     if full_separation:
         certified = _certified(shield, sep, crashed, cav_cols, valid)
     else:
@@ -717,6 +749,12 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
     return BatchDecision(b.current, codes.copy(), certified, valid, next_state, states, crashed, targets, sep,
                          orders, _Sparse(counts, fallbacks, dict), _Sparse(counts, repaired, list),
                          _Traces(counts, snapshots), rollouts)
+
+
+def _margin_cap() -> float:
+    from shieldpis.shields.sem import MARGIN_CAP
+
+    return MARGIN_CAP
 
 
 def _candidate_order() -> tuple[int, ...]:
