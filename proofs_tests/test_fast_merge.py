@@ -393,3 +393,24 @@ def test_any_other_shield_goes_scene_by_scene_in_the_env():
         assert np.array_equal(np.stack(r_obs), obs[0, :n]) and r_reward == reward[0]
         for key in ("executed", "intervened", "certified"):
             assert tuple(info["shield"][key][0, :n]) == r_info["shield"][key]
+
+
+def test_bench_sim_reports_the_issues_json_layout_and_both_long_runs():
+    """``shieldpis bench sim --json``: ``{"reference": {"none", "sem"}, "fast": {E: {"none", "sem"}}}`` in
+    env-steps/s, the speed-ups as their ratios, and the long runs (without a shield and with the SEM) with
+    their resident-set samples; the table names every row."""
+    from shieldpis.envs.fast_bench import bench_sim, format_sim
+
+    figures = bench_sim(sizes=(1, 4), seconds=0.02, rounds=1, steps=64)
+    assert set(figures["reference"]) == {"none", "sem"} and set(figures["fast"]) == {"1", "4"}
+    for e, row in figures["fast"].items():
+        for shield in ("none", "sem"):
+            assert row[shield] > 0
+            assert figures["speedup"][e][shield] == row[shield] / figures["reference"][shield]
+    for key in ("long_run", "long_run_sem"):
+        run = figures[key]
+        assert run["env_steps"] >= 64 and len(run["rss_bytes"]) >= 10 and run["num_envs"] == 4
+    lines = format_sim(figures)
+    assert any(line.startswith("fast, E = 4") for line in lines)
+    assert any(line.startswith("long run, SEM:") for line in lines)
+    assert any(line.startswith("long run:") for line in lines)

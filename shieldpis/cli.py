@@ -90,7 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--episodes", type=_positive, default=100,
                        help="parity / parity-sim: episodes (per mode and traffic mix for parity-sim; default: 100)")
     bench.add_argument("--steps", type=_positive, default=None,
-                       help="sim: also a long run of the fast simulator (E = 256) for this many env-steps")
+                       help="sim: also long runs of the fast simulator (E = 256, without a shield and with the SEM) "
+                            "for this many env-steps")
     bench.add_argument("--seconds", type=_positive, default=3, help="sim: timing per figure [s] (default: 3)")
     bench.add_argument("--seed", type=_seed, default=0, help="first seed (default: 0)")
 

@@ -11,8 +11,8 @@ episodes with seeded random actions (resets included, as training sees them):
   (E scene-steps per ``step`` call);
 - the memory of the fast simulator per scene: the state arrays, and the process's resident-set growth
   when building and running E = 256;
-- with ``steps``: a long run of E = 256 scenes for that many env-steps, the resident set sampled ten
-  times (after a warm-up), to show that it does not grow.
+- with ``steps``: long runs of E = 256 scenes for that many env-steps, without a shield and with the SEM,
+  the resident set sampled ten times (after a warm-up), to show that it does not grow.
 """
 
 from __future__ import annotations
@@ -188,8 +188,9 @@ def bench_sim(sizes=SIZES, seconds: float = 3.0, seed: int = 0, mode: str = "har
                               for e in sizes}
         figures["memory"] = memory
         if steps:
-            say(f"long run, {steps} env-steps")
+            say(f"long runs, {steps} env-steps, without a shield and with the SEM")
             figures["long_run"] = long_run(steps, max(sizes), seed, mode)
+            figures["long_run_sem"] = long_run(steps, max(sizes), seed, mode, shield="sem")
     figures["mode"], figures["seconds_per_measurement"], figures["rounds"] = mode, seconds, rounds
     return figures
 
@@ -208,13 +209,14 @@ def format_sim(figures: dict) -> list[str]:
     lines.append(f"memory per scene (E = {mem['num_envs']}): state {mem['state_bytes_per_env'] / 1024:.2f} KiB, "
                  f"held by the env {mem['held_bytes_per_env'] / 1024:.1f} KiB, peak while stepping "
                  f"{mem['peak_bytes_per_env'] / 1024:.1f} KiB")
-    run = figures.get("long_run")
-    if run:
-        lines.append(f"long run: {run['env_steps']} env-steps ({run['episodes']} episodes) of E = {run['num_envs']} "
-                     f"in {run['seconds']:.0f} s ({run['steps_per_s']:.0f} steps/s); resident set "
-                     f"{run['rss_bytes'][0] / 2**20:.1f} -> {run['rss_bytes'][-1] / 2**20:.1f} MiB "
-                     f"(growth {run['rss_growth_bytes'] / 2**20:+.2f} MiB; samples "
-                     f"{', '.join(f'{b / 2**20:.1f}' for b in run['rss_bytes'])})")
+    for key, label in (("long_run", "long run"), ("long_run_sem", "long run, SEM")):
+        run = figures.get(key)
+        if run:
+            lines.append(f"{label}: {run['env_steps']} env-steps ({run['episodes']} episodes) of E = "
+                         f"{run['num_envs']} in {run['seconds']:.0f} s ({run['steps_per_s']:.0f} steps/s); resident "
+                         f"set {run['rss_bytes'][0] / 2**20:.1f} -> {run['rss_bytes'][-1] / 2**20:.1f} MiB "
+                         f"(growth {run['rss_growth_bytes'] / 2**20:+.2f} MiB; samples "
+                         f"{', '.join(f'{b / 2**20:.1f}' for b in run['rss_bytes'])})")
     return lines
 
 
