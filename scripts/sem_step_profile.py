@@ -5,7 +5,8 @@ the rest (Python and numpy), per scene and step, in steady state.
 
 Hard mode, seeded random actions, resets included, the process pinned to one CPU (as ``shieldpis bench
 sim``). Every call into the library is timed by a thin wrapper (a few hundred calls per step, so the
-wrapper's own cost is small). Also prints the frames simulated per scene and step and the time per frame.
+wrapper's own cost is small). Also prints the frames simulated per scene and step by ``shieldpis_run`` calls
+(the env step and the proposals' roll-outs) and the time per frame.
 """
 
 from __future__ import annotations
@@ -81,8 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     for name, seconds in spent.most_common():
         print(f"  {name:26s} {seconds * per:8.2f}")
     print(f"  {'python and numpy':26s} {(total - sum(spent.values())) * per:8.2f}")
-    print(f"frames per scene and step {frames / (args.steps * e):.2f}; "
-          f"{spent['shieldpis_run'] / max(frames, 1) * 1e6:.3f} us per scene-frame")
+    print(f"frames per scene and step in shieldpis_run {frames / (args.steps * e):.2f}; "
+          f"{spent['shieldpis_run'] / max(frames, 1) * 1e6:.3f} us per scene-frame (the candidates' roll-outs run "
+          f"inside shieldpis_sem, the SEM's decision loop)")
     return 0
 
 

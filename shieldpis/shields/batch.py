@@ -15,6 +15,9 @@ for each, in one call.
 Scene or ShieldResult objects (what :class:`~shieldpis.envs.fast_merge.FastMergeEnv` calls at every step);
 it also returns the state after the first decision of the final roll-out, which *is* the next env state
 when the roll-out starts at that state (the simulator is deterministic), so the env does not step twice.
+With the compiled kernel, its decision loop (the ranks, their candidates and the repair passes) runs in C
+scene by scene after the batched initial roll-outs (``_ckernel.sem_loop``; the same decisions and records as
+the array loop here, which stays the reference and the fallback).
 """
 
 from __future__ import annotations
