@@ -395,22 +395,25 @@ def test_any_other_shield_goes_scene_by_scene_in_the_env():
             assert tuple(info["shield"][key][0, :n]) == r_info["shield"][key]
 
 
-def test_bench_sim_reports_the_issues_json_layout_and_both_long_runs():
+@pytest.mark.parametrize("shield", ["sem", "fcl"])
+def test_bench_sim_reports_the_issues_json_layout_and_both_long_runs(shield):
     """``shieldpis bench sim --json``: ``{"reference": {"none", "sem"}, "fast": {E: {"none", "sem"}}}`` in
-    env-steps/s, the speed-ups as their ratios, and the long runs (without a shield and with the SEM) with
-    their resident-set samples; the table names every row."""
+    env-steps/s (another shield's name in the SEM's place with ``--shield``), the speed-ups as their ratios,
+    and the long runs (without a shield and with it) with their resident-set samples; the table names every
+    row."""
     from shieldpis.envs.fast_bench import bench_sim, format_sim
 
-    figures = bench_sim(sizes=(1, 4), seconds=0.02, rounds=1, steps=64)
-    assert set(figures["reference"]) == {"none", "sem"} and set(figures["fast"]) == {"1", "4"}
+    figures = bench_sim(sizes=(1, 4), seconds=0.02, rounds=1, steps=64 if shield == "sem" else None, shield=shield)
+    assert set(figures["reference"]) == {"none", shield} and set(figures["fast"]) == {"1", "4"}
     for e, row in figures["fast"].items():
-        for shield in ("none", "sem"):
-            assert row[shield] > 0
-            assert figures["speedup"][e][shield] == row[shield] / figures["reference"][shield]
-    for key in ("long_run", "long_run_sem"):
-        run = figures[key]
-        assert run["env_steps"] >= 64 and len(run["rss_bytes"]) >= 10 and run["num_envs"] == 4
+        for kind in ("none", shield):
+            assert row[kind] > 0
+            assert figures["speedup"][e][kind] == row[kind] / figures["reference"][kind]
     lines = format_sim(figures)
-    assert any(line.startswith("fast, E = 4") for line in lines)
-    assert any(line.startswith("long run, SEM:") for line in lines)
-    assert any(line.startswith("long run:") for line in lines)
+    assert any(line.startswith("fast, E = 4") for line in lines) and shield.upper() in lines[1]
+    if shield == "sem":
+        for key in ("long_run", "long_run_sem"):
+            run = figures[key]
+            assert run["env_steps"] >= 64 and len(run["rss_bytes"]) >= 10 and run["num_envs"] == 4
+        assert any(line.startswith("long run, SEM:") for line in lines)
+        assert any(line.startswith("long run:") for line in lines)

@@ -306,13 +306,14 @@ def format_shield(figures: dict) -> list[str]:
     return lines
 
 
-def bench_sim(seconds: float = 3.0, seed: int = 0, steps: int | None = None, progress=None) -> dict:
+def bench_sim(seconds: float = 3.0, seed: int = 0, steps: int | None = None, progress=None,
+              shield: str = "sem") -> dict:
     """``shieldpis bench sim``: env-steps/s of the reference env and of the fast simulator (E = 1, 16, 64,
-    256), without and with the SEM, hard mode, one core; memory per scene; optionally a long run
-    (:mod:`shieldpis.envs.fast_bench`)."""
+    256), without and with the SEM (or ``shield``), hard mode, one core; memory per scene; optionally long
+    runs (:mod:`shieldpis.envs.fast_bench`)."""
     from shieldpis.envs import fast_bench
 
-    return fast_bench.bench_sim(seconds=seconds, seed=seed, steps=steps, progress=progress)
+    return fast_bench.bench_sim(seconds=seconds, seed=seed, steps=steps, progress=progress, shield=shield)
 
 
 def format_sim(figures: dict) -> list[str]:

@@ -81,7 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="rerunnable benchmarks: models, parity, shield, episodes, sim, parity-sim")
     bench.add_argument("what", choices=("models", "parity", "shield", "episodes", "sim", "parity-sim"),
                        help="which benchmark")
-    bench.add_argument("--shield", action="append", help="episodes: shields to compare (default: none and sem)")
+    bench.add_argument("--shield", action="append",
+                       help="episodes: shields to compare (default: none and sem); sim: the shield (default: sem)")
     bench.add_argument("--json", action="store_true", help="shield / episodes: print one JSON object")
     bench.add_argument("--no-progress", action="store_true", help="no progress bar")
     bench.add_argument("--scenes", type=_positive, default=None,
@@ -204,7 +205,13 @@ def _cmd_bench(args) -> int:
     elif args.what == "parity":
         lines = bench.bench_parity(args.episodes, args.seed)
     elif args.what == "sim":
-        figures = bench.bench_sim(args.seconds, args.seed, args.steps)
+        from shieldpis.shields import registered_shields
+
+        shields = args.shield or ["sem"]
+        if len(shields) > 1 or shields[0] == "none" or shields[0] not in registered_shields():
+            raise BadInput(f"shield: sim takes one registered shield other than none (known: "
+                           f"{[name for name in registered_shields() if name != 'none']}), got {shields}")
+        figures = bench.bench_sim(args.seconds, args.seed, args.steps, shield=shields[0])
         lines = [json.dumps(figures)] if args.json else bench.format_sim(figures)
     elif args.what == "parity-sim":
         reports = bench.bench_parity_sim(args.episodes, args.seed)

@@ -12,7 +12,8 @@ episodes with seeded random actions (resets included, as training sees them):
 - the memory of the fast simulator per scene: the state arrays, and the process's resident-set growth
   when building and running E = 256;
 - with ``steps``: long runs of E = 256 scenes for that many env-steps, without a shield and with the SEM,
-  the resident set sampled ten times (after a warm-up), to show that it does not grow.
+  the resident set sampled ten times (after a warm-up), to show that it does not grow;
+- with ``shield``: another registered shield in the SEM's place (its name the key of the shielded figures).
 """
 
 from __future__ import annotations
@@ -168,51 +169,55 @@ def long_run(steps: int, e: int = 256, seed: int = 0, mode: str = "hard", shield
 
 
 def bench_sim(sizes=SIZES, seconds: float = 3.0, seed: int = 0, mode: str = "hard", steps: int | None = None,
-              progress=None, rounds: int = 10) -> dict:
+              progress=None, rounds: int = 10, shield: str = "sem") -> dict:
     """The ``shieldpis bench sim`` figures (module docstring): ``seconds`` of timing per simulator, in
-    ``rounds`` interleaved slices."""
+    ``rounds`` interleaved slices; the shielded columns with ``shield`` (a registered name; its key in the
+    figures)."""
     say = progress or (lambda text: None)
     memory = memory_per_env(max(sizes), seed, mode)
+    kinds = ("none", shield)
     with _one_core() as core:
         say("setting up")
-        runners = {("reference", "none"): _Reference(None, seed, mode),
-                   ("reference", "sem"): _Reference("sem", seed, mode)}
+        runners = {("reference", k): _Reference(None if k == "none" else k, seed, mode) for k in kinds}
         for e in sizes:
-            for shield in ("none", "sem"):
-                runners[(str(e), shield)] = _Fast(e, None if shield == "none" else shield, seed, mode)
+            for k in kinds:
+                runners[(str(e), k)] = _Fast(e, None if k == "none" else k, seed, mode)
         say(f"timing {len(runners)} simulators, interleaved")
         rates = _rates(runners, seconds, rounds)
-        figures = {"reference": {k: rates[("reference", k)] for k in ("none", "sem")},
-                   "fast": {str(e): {k: rates[(str(e), k)] for k in ("none", "sem")} for e in sizes}, "core": core}
-        figures["speedup"] = {str(e): {k: figures["fast"][str(e)][k] / figures["reference"][k] for k in ("none", "sem")}
+        figures = {"reference": {k: rates[("reference", k)] for k in kinds},
+                   "fast": {str(e): {k: rates[(str(e), k)] for k in kinds} for e in sizes}, "core": core}
+        figures["speedup"] = {str(e): {k: figures["fast"][str(e)][k] / figures["reference"][k] for k in kinds}
                               for e in sizes}
         figures["memory"] = memory
         if steps:
-            say(f"long runs, {steps} env-steps, without a shield and with the SEM")
+            say(f"long runs, {steps} env-steps, without a shield and with {shield}")
             figures["long_run"] = long_run(steps, max(sizes), seed, mode)
-            figures["long_run_sem"] = long_run(steps, max(sizes), seed, mode, shield="sem")
+            figures[f"long_run_{shield}"] = long_run(steps, max(sizes), seed, mode, shield=shield)
     figures["mode"], figures["seconds_per_measurement"], figures["rounds"] = mode, seconds, rounds
+    figures["shield"] = shield
     return figures
 
 
 def format_sim(figures: dict) -> list[str]:
     ref = figures["reference"]
+    shield = figures.get("shield", "sem")
+    label = shield.upper() if shield in ("sem", "fcl", "qp") else shield
     lines = [f"shieldpis bench sim: env-steps/s, {figures['mode']} mode, random actions, one core "
              f"({figures['seconds_per_measurement']:.0f} s per figure in {figures['rounds']} interleaved slices)",
-             f"{'simulator':<28}{'no shield':>12}{'x ref':>8}{'SEM':>12}{'x ref+SEM':>11}",
-             f"{'reference env (highway-env)':<28}{ref['none']:>12.0f}{1:>8.1f}{ref['sem']:>12.1f}{1:>11.1f}"]
+             f"{'simulator':<28}{'no shield':>12}{'x ref':>8}{label:>12}{'x ref+' + label:>11}",
+             f"{'reference env (highway-env)':<28}{ref['none']:>12.0f}{1:>8.1f}{ref[shield]:>12.1f}{1:>11.1f}"]
     for e, row in figures["fast"].items():
         up = figures["speedup"][e]
-        lines.append(f"{'fast, E = ' + e:<28}{row['none']:>12.0f}{up['none']:>8.1f}{row['sem']:>12.1f}"
-                     f"{up['sem']:>11.1f}")
+        lines.append(f"{'fast, E = ' + e:<28}{row['none']:>12.0f}{up['none']:>8.1f}{row[shield]:>12.1f}"
+                     f"{up[shield]:>11.1f}")
     mem = figures["memory"]
     lines.append(f"memory per scene (E = {mem['num_envs']}): state {mem['state_bytes_per_env'] / 1024:.2f} KiB, "
                  f"held by the env {mem['held_bytes_per_env'] / 1024:.1f} KiB, peak while stepping "
                  f"{mem['peak_bytes_per_env'] / 1024:.1f} KiB")
-    for key, label in (("long_run", "long run"), ("long_run_sem", "long run, SEM")):
+    for key, name in (("long_run", "long run"), (f"long_run_{shield}", f"long run, {label}")):
         run = figures.get(key)
         if run:
-            lines.append(f"{label}: {run['env_steps']} env-steps ({run['episodes']} episodes) of E = "
+            lines.append(f"{name}: {run['env_steps']} env-steps ({run['episodes']} episodes) of E = "
                          f"{run['num_envs']} in {run['seconds']:.0f} s ({run['steps_per_s']:.0f} steps/s); resident "
                          f"set {run['rss_bytes'][0] / 2**20:.1f} -> {run['rss_bytes'][-1] / 2**20:.1f} MiB "
                          f"(growth {run['rss_growth_bytes'] / 2**20:+.2f} MiB; samples "
