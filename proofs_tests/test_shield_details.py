@@ -1434,7 +1434,7 @@ def test_the_continuous_check_of_each_cav_runs_up_to_its_own_first_conflict():
     assert cert.first_conflict == (0, "hv1") and cert.reason.startswith("between samples 0 and 1")
 
 
-def _env_decisions(config, loop, steps, e=64, seed=3):
+def _env_decisions(config, loop, steps, e=64, seed=3, keep_next=True):
     """The batched SEM's decisions of ``steps`` fast-env steps (hard mode, seeded random actions), the decision
     loop in C (``loop="auto"``) or in Python, each step decided from the same state and noise."""
     from shieldpis.envs.fast_merge import FastMergeEnv
@@ -1451,7 +1451,8 @@ def _env_decisions(config, loop, steps, e=64, seed=3):
         valid = np.arange(env.max_cavs)[None, :] < env.n_cavs[:, None]
         noise = shield.rng.bit_generator.state
         out.append(batch._sem_batch(shield, env.road, env.state, np.broadcast_to(np.arange(env.max_cavs), codes.shape),
-                                    valid, np.where(valid, codes, control.IDLE), env.sim, True, False, loop=loop))
+                                    valid, np.where(valid, codes, control.IDLE), env.sim, keep_next, False,
+                                    loop=loop))
         shield.rng.bit_generator.state = noise
         env.step(codes)  # the env's own step: its shield draws that noise again
     return out
@@ -1461,7 +1462,8 @@ def _assert_same_decisions(got, want):
     for a, b in zip(got, want, strict=True):
         for name in ("actions", "certified", "rollouts", "states", "crashed", "targets"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
-        for name in a.next_state.__dataclass_fields__:
+        assert (a.next_state is None) == (b.next_state is None)
+        for name in a.next_state.__dataclass_fields__ if a.next_state is not None else ():
             np.testing.assert_array_equal(getattr(a.next_state, name), getattr(b.next_state, name), err_msg=name)
         for k in range(len(a.actions)):
             assert list(a.fallbacks[k].items()) == list(b.fallbacks[k].items())
@@ -1470,7 +1472,7 @@ def _assert_same_decisions(got, want):
 
 
 @pytest.mark.parametrize("config", [{}, {"safety_distance": 2.0, "fallback": "max-margin"},
-                                    {"intent_model": "once", "horizon": 4}])
+                                    {"intent_model": "once", "horizon": 4}, {"keep_next": False}])
 def test_the_compiled_decision_loop_equals_the_python_loop_on_the_fast_env(config):
     """The env's path runs the SEM's ranks and repair passes in C (``_ckernel.sem_loop``), scene by scene; on
     hard-mode env steps it decides, certifies, records and reports (fallbacks, repairs, traces, roll-out
@@ -1479,7 +1481,9 @@ def test_the_compiled_decision_loop_equals_the_python_loop_on_the_fast_env(confi
 
     if not _ckernel.available():
         pytest.skip("the compiled kernel is not built")
-    got, want = _env_decisions(config, "auto", 80), _env_decisions(config, "python", 80)
+    config = dict(config)
+    keep_next = config.pop("keep_next", True)  # False: no next state (the env's path with caller accelerations)
+    got, want = (_env_decisions(config, loop, 80, keep_next=keep_next) for loop in ("auto", "python"))
     _assert_same_decisions(got, want)
     assert sum(len(d.fallbacks[k]) for d in want for k in range(len(d.actions))) > 0
     assert sum(len(d.repaired[k]) for d in want for k in range(len(d.actions))) > 0
