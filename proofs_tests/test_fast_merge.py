@@ -417,3 +417,25 @@ def test_bench_sim_reports_the_issues_json_layout_and_both_long_runs(shield):
             assert run["env_steps"] >= 64 and len(run["rss_bytes"]) >= 10 and run["num_envs"] == 4
         assert any(line.startswith("long run, SEM:") for line in lines)
         assert any(line.startswith("long run:") for line in lines)
+
+
+def test_shielded_parity_compares_the_shields_decisions_and_names_a_divergence(monkeypatch):
+    """``run_shielded_parity`` (``bench parity-sim --shield sem``): ShieldWrapper on the reference env and the
+    shielded fast env agree at every decision, interventions among them; a fast env whose shield keeps the
+    proposals is reported divergent, the shield's decisions named."""
+    from shieldpis.envs.fast_parity import run_shielded_parity
+    from shieldpis.shields import batch
+
+    report = run_shielded_parity("hard", "homogeneous", episodes=2, seed=4, steps=30)
+    assert report.identical_fraction == 1.0 and report.decisions > 0 and report.interventions > 0
+    real = batch.correct_state
+
+    def proposals_kept(shield, road, state, n_cavs, codes, *args, **kwargs):
+        out = real(shield, road, state, n_cavs, codes, *args, **kwargs)
+        out.actions[:] = out.proposed
+        return out
+
+    monkeypatch.setattr(batch, "correct_state", proposals_kept)
+    broken = run_shielded_parity("hard", "homogeneous", episodes=2, seed=4, steps=30)
+    assert broken.divergent and all("shield" in d.quantities for d in broken.divergent)
+    assert broken.to_dict()["divergent"][0].startswith("episode ")

@@ -322,12 +322,13 @@ def format_sim(figures: dict) -> list[str]:
     return fast_bench.format_sim(figures)
 
 
-def bench_parity_sim(episodes: int = 1000, seed: int = 0) -> list[dict]:
+def bench_parity_sim(episodes: int = 1000, seed: int = 0, shield: str | None = None) -> list[dict]:
     """``shieldpis bench parity-sim``: reference env vs fast simulator, episode by episode, every mode and
-    traffic mix (:func:`shieldpis.envs.fast_parity.run_parity`)."""
+    traffic mix (:func:`shieldpis.envs.fast_parity.run_parity`); with ``shield``, the reference env in
+    ShieldWrapper vs the shielded fast simulator (:func:`shieldpis.envs.fast_parity.run_shielded_parity`)."""
     from shieldpis.envs import fast_bench
 
-    return fast_bench.bench_parity_sim(episodes, seed)
+    return fast_bench.bench_parity_sim(episodes, seed, shield=shield)
 
 
 def format_parity_sim(reports: list[dict]) -> list[str]:

@@ -82,7 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("what", choices=("models", "parity", "shield", "episodes", "sim", "parity-sim"),
                        help="which benchmark")
     bench.add_argument("--shield", action="append",
-                       help="episodes: shields to compare (default: none and sem); sim: the shield (default: sem)")
+                       help="episodes: shields to compare (default: none and sem); sim: the shield (default: sem); "
+                            "parity-sim: compare with this shield on both sides (default: none)")
     bench.add_argument("--json", action="store_true", help="shield / episodes: print one JSON object")
     bench.add_argument("--no-progress", action="store_true", help="no progress bar")
     bench.add_argument("--scenes", type=_positive, default=None,
@@ -214,7 +215,15 @@ def _cmd_bench(args) -> int:
         figures = bench.bench_sim(args.seconds, args.seed, args.steps, shield=shields[0])
         lines = [json.dumps(figures)] if args.json else bench.format_sim(figures)
     elif args.what == "parity-sim":
-        reports = bench.bench_parity_sim(args.episodes, args.seed)
+        shield = None
+        if args.shield:
+            from shieldpis.shields import registered_shields
+
+            if len(args.shield) > 1 or args.shield[0] not in registered_shields():
+                raise BadInput(f"shield: parity-sim takes one registered shield (known: {registered_shields()}), "
+                               f"got {args.shield}")
+            shield = args.shield[0]
+        reports = bench.bench_parity_sim(args.episodes, args.seed, shield=shield)
         lines = [json.dumps(reports)] if args.json else bench.format_parity_sim(reports)
     elif args.what == "shield":
         figures = bench.bench_shield(args.scenes or 50, args.seed)

@@ -225,22 +225,34 @@ def format_sim(figures: dict) -> list[str]:
     return lines
 
 
-def bench_parity_sim(episodes: int = 1000, seed: int = 0, configs=None, steps: int = 100) -> list[dict]:
-    """``shieldpis bench parity-sim``: :func:`~shieldpis.envs.fast_parity.run_parity` per (mode, traffic)."""
-    from shieldpis.envs.fast_parity import run_parity
+def bench_parity_sim(episodes: int = 1000, seed: int = 0, configs=None, steps: int = 100,
+                     shield: str | None = None) -> list[dict]:
+    """``shieldpis bench parity-sim``: :func:`~shieldpis.envs.fast_parity.run_parity` per (mode, traffic), or
+    with ``shield`` :func:`~shieldpis.envs.fast_parity.run_shielded_parity`."""
+    from shieldpis.envs.fast_parity import run_parity, run_shielded_parity
 
     configs = configs or [("easy", "homogeneous"), ("hard", "homogeneous"), ("easy", "heterogeneous"),
                           ("hard", "heterogeneous"), ("easy", "released"), ("hard", "released")]
+    if shield is not None:
+        return [run_shielded_parity(mode, traffic, episodes, seed, steps, shield).to_dict()
+                for mode, traffic in configs]
     return [run_parity(mode, traffic, episodes, seed, steps).to_dict() for mode, traffic in configs]
 
 
 def format_parity_sim(reports: list[dict]) -> list[str]:
-    lines = ["shieldpis bench parity-sim: reference env vs fast simulator, same seeds and random actions, exact ==",
-             f"{'mode':<6}{'traffic':<15}{'episodes':>9}{'decisions':>10}{'crashed':>9}{'identical':>10}{'share':>8}"]
+    shield = reports[0].get("shield") if reports else None
+    what = f"ShieldWrapper({shield}) on the reference env vs the fast simulator with {shield}, one scene per " \
+        f"episode" if shield else "reference env vs fast simulator"
+    lines = [f"shieldpis bench parity-sim: {what}, same seeds and random actions, exact ==",
+             f"{'mode':<6}{'traffic':<15}{'episodes':>9}{'decisions':>10}{'crashed':>9}{'identical':>10}{'share':>8}"
+             + (f"{'changed':>9}" if shield else "")]
     for r in reports:
         lines.append(f"{r['mode']:<6}{r['traffic']:<15}{r['episodes']:>9}{r['decisions']:>10}"
-                     f"{r['crashed_episodes']:>9}{r['identical']:>10}{r['identical_fraction']:>8.1%}")
+                     f"{r['crashed_episodes']:>9}{r['identical']:>10}{r['identical_fraction']:>8.1%}"
+                     + (f"{r['interventions']:>9}" if shield else ""))
         lines += [f"  divergent: {d}" for d in r["divergent"]]
+    if shield:
+        lines.append("changed: CAV decisions the shield changed (interventions), all episodes")
     return lines
 
 
