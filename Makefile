@@ -55,7 +55,7 @@ plants: $(STAMP)
 	$(BIN)/python scripts/planted_bugs.py --workers $(PYTEST_WORKERS)
 
 lint: $(STAMP)
-	$(BIN)/ruff check shieldpis trainers proofs_tests examples
+	$(BIN)/ruff check shieldpis trainers proofs_tests examples scripts
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis .ruff_cache *.egg-info mutants .mutation-tree build shieldpis/models/_kernel*.so
