@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _step_options import add_step_options, parse_step_options
 
 _IMPORT_NAME = re.compile(r"\bshieldpis\b(?=[^/])")  # the package's name, not the env ids ("shieldpis/...")
 
@@ -44,14 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("base", type=Path, help="source tree of the base build")
     parser.add_argument("new", type=Path, nargs="?", default=Path(__file__).resolve().parents[1],
                         help="source tree of the new build (default: this checkout)")
-    parser.add_argument("--scenes", type=int, default=256, help="E, scenes per step (default: 256)")
-    parser.add_argument("--steps", type=int, default=150, help="timed steps of each build (default: 150)")
-    parser.add_argument("--warmup", type=int, default=20, help="steps before timing (default: 20)")
-    parser.add_argument("--shield", default="sem", help="shield name, or none (default: sem)")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
-    if args.scenes < 1 or args.steps < 1 or args.warmup < 0:
-        parser.error("--scenes and --steps must be >= 1, --warmup >= 0")
+    add_step_options(parser, steps=150, warmup=20)
+    args = parse_step_options(parser, argv)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     folder = Path(tempfile.mkdtemp(prefix="shieldpis-ab-"))

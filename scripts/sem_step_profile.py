@@ -17,6 +17,7 @@ import os
 import time
 
 import numpy as np
+from _step_options import add_step_options, parse_step_options
 
 
 class _Timed:
@@ -41,14 +42,8 @@ class _Timed:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenes", type=int, default=256, help="E, scenes per step (default: 256)")
-    parser.add_argument("--steps", type=int, default=60, help="timed steps (default: 60)")
-    parser.add_argument("--warmup", type=int, default=60, help="steps before timing (default: 60)")
-    parser.add_argument("--shield", default="sem", help="shield name, or none (default: sem)")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
-    if args.scenes < 1 or args.steps < 1 or args.warmup < 0:
-        parser.error("--scenes and --steps must be >= 1, --warmup >= 0")
+    add_step_options(parser, steps=60, warmup=60)
+    args = parse_step_options(parser, argv)
 
     from shieldpis import make_shield
     from shieldpis.envs.fast_merge import FastMergeEnv

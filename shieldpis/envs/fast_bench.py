@@ -201,7 +201,7 @@ def bench_sim(sizes=SIZES, seconds: float = 3.0, seed: int = 0, mode: str = "har
 def format_sim(figures: dict) -> list[str]:
     ref = figures["reference"]
     shield = figures.get("shield", "sem")
-    label = shield.upper() if shield in ("sem", "fcl", "qp") else shield
+    label = shield.upper()
     lines = [f"shieldpis bench sim: env-steps/s, {figures['mode']} mode, random actions, one core "
              f"({figures['seconds_per_measurement']:.0f} s per figure in {figures['rounds']} interleaved slices)",
              f"{'simulator':<28}{'no shield':>12}{'x ref':>8}{label:>12}{'x ref+' + label:>11}",

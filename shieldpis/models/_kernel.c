@@ -1440,7 +1440,7 @@ typedef struct {
     void *block;
 } Scratch;
 
-static void *scratch_state(StateT *s, int64_t V, char *p) { /* the 17 fields of one scene, from p; returns the end */
+static void scratch_state(StateT *s, int64_t V, char *p) { /* the 17 fields of one scene, laid out from p */
     double *d = (double *)p;
     s->x = d, s->y = d + V, s->heading = d + 2 * V, s->speed = d + 3 * V, s->length = d + 4 * V, s->width = d + 5 * V;
     s->target_speed = d + 6 * V, s->timer = d + 7 * V, s->delta = d + 8 * V, s->impact_x = d + 9 * V;
@@ -1449,7 +1449,6 @@ static void *scratch_state(StateT *s, int64_t V, char *p) { /* the 17 fields of 
     s->lane = i, s->target_lane = i + V, s->style = i + 2 * V;
     uint8_t *b = (uint8_t *)(i + 3 * V);
     s->crashed = b, s->is_cav = b + V, s->active = b + 2 * V;
-    return b + 3 * V + 8; /* (8-byte aligned: 3 V bytes rounded up below) */
 }
 
 static int scratch_init(Scratch *s, int64_t V, int64_t T, int64_t C, int64_t H) {
@@ -1566,6 +1565,51 @@ static int arg_extreme(int n, const double *v, int largest) {
     return best;
 }
 
+typedef struct { /* one conflicted CAV's candidates (sem_query) */
+    int n, any, ran[5];
+    int64_t cands[5];
+    uint8_t acceptable[5];
+    double m[5];
+} Query;
+
+/* The candidates of CAV slot of scene k in candidate order (not its current action with skip_current), each
+   roll-out run into scratch slot j, except the current action's: the current final roll-out. A candidate is
+   acceptable when neither the slot nor any slot of keep (C) is in conflict in its roll-out. Margins of the
+   acceptable ones (first_best reads no other), of every one where none is and all_if_none is set (the
+   max-margin fallback). Returns shieldpis_run's code. */
+static int64_t sem_query(const RoadT *R, const SemT *q, const StateT *src, Scratch *s, int64_t k, int64_t slot,
+                         int skip_current, const uint8_t *keep, int all_if_none, int64_t *sets, Query *out) {
+    int64_t C = q->C, V = s->V, T = s->T, *cur = q->current + k * C, ego = q->cav_cols[k * C + slot];
+    const uint8_t *avail = q->available + (k * C + slot) * 5, *conflict = q->conflict + k * C;
+    out->n = out->any = 0;
+    for (int a = 0; a < 5; a++) {
+        int64_t cand = q->cand_order[a];
+        int n = out->n, ran = cand != cur[slot];
+        if (!avail[cand] || (skip_current && !ran)) continue;
+        if (ran) {
+            memcpy(sets, cur, C * sizeof(int64_t));
+            sets[slot] = cand;
+            int64_t code = sem_rollout(R, q, src, s, k, sets, n);
+            if (code) return code;
+        }
+        const uint8_t *f = ran ? s->within[n] : conflict;
+        int ok = !f[slot];
+        for (int64_t c = 0; c < C && ok; c++)
+            if (f[c] && keep[c]) ok = 0;
+        out->cands[n] = cand, out->ran[n] = ran, out->acceptable[n] = (uint8_t)ok;
+        out->any |= ok;
+        out->n++;
+    }
+    for (int j = 0; j < out->n; j++) {
+        int ran = out->ran[j];
+        out->m[j] = out->acceptable[j] || (!out->any && all_if_none)
+                        ? sem_margin(R, src, V, T, k, ego, out->cands[j], ran ? s->states[j] : q->states,
+                                     ran ? s->targets[j] : q->targets, !ran, q->margin_cap)
+                        : -INFINITY;
+    }
+    return 0;
+}
+
 /*
  * batch._sem_batch's decision loop, scene by scene (the scenes are independent): the ranks in priority order
  * (q->order), then the repair passes, with the current final roll-outs given (the joint roll-outs of the
@@ -1577,16 +1621,17 @@ int64_t shieldpis_sem(const RoadT *R, const StateT *src, int64_t E, int64_t V, i
     int64_t C = q->C;
     Scratch s;
     if (scratch_init(&s, V, T, C, q->H)) return -1;
-    uint8_t *decided = malloc(C + 1), *flags = malloc(5 * C + 1);
+    uint8_t *decided = malloc(C + 1), *keep = malloc(C + 1);
     int64_t *sets = malloc((C + 1) * sizeof(int64_t));
-    if (!decided || !sets || !flags) {
-        free(s.block), free(decided), free(sets), free(flags);
+    if (!decided || !sets || !keep) {
+        free(s.block), free(decided), free(sets), free(keep);
         return -1;
     }
     int64_t code = 0;
+    Query qu;
     for (int64_t k = 0; k < E && code == 0; k++) {
         int64_t *cur = q->current + k * C;
-        const int64_t *cols = q->cav_cols + k * C, *order = q->order + k * C, count = q->counts[k];
+        const int64_t *order = q->order + k * C, count = q->counts[k];
         const uint8_t *valid = q->valid + k * C;
         uint8_t *conflict = q->conflict + k * C;
         memset(decided, 0, C);
@@ -1597,62 +1642,29 @@ int64_t shieldpis_sem(const RoadT *R, const StateT *src, int64_t E, int64_t V, i
             if (r < count) {
                 int64_t slot = order[r];
                 if (conflict[slot]) {
-                    int64_t cands[5], ego = cols[slot];
-                    int ran[5], n = 0, any = 0;
-                    uint8_t acceptable[5];
-                    double m[5];
-                    const uint8_t *avail = q->available + (k * C + slot) * 5;
-                    for (int a = 0; a < 5; a++) {
-                        int64_t cand = q->cand_order[a];
-                        if (!avail[cand]) continue;
-                        cands[n] = cand;
-                        ran[n] = cand != cur[slot];
-                        uint8_t *f = flags + n * C;
-                        if (ran[n]) { /* (a candidate that is the current action: the current final roll-out) */
-                            memcpy(sets, cur, C * sizeof(int64_t));
-                            sets[slot] = cand;
-                            if ((code = sem_rollout(R, q, src, &s, k, sets, n))) break;
-                            memcpy(f, s.within[n], C);
-                        } else {
-                            memcpy(f, conflict, C);
-                        }
-                        int ok = !f[slot];
-                        for (int64_t c = 0; c < C && ok; c++)
-                            if (f[c] && decided[c] && !conflict[c]) ok = 0;
-                        acceptable[n] = (uint8_t)ok;
-                        any |= ok;
-                        n++;
-                    }
-                    if (code) break;
-                    q->rollouts[k] += n;
-                    /* the margins first_best reads (the acceptable candidates'), or every one for the max-margin
-                       fallback */
-                    for (int j = 0; j < n; j++)
-                        m[j] = acceptable[j] || (!any && !q->fallback_brake)
-                                   ? (ran[j] ? sem_margin(R, src, V, T, k, ego, cands[j], s.states[j], s.targets[j], 0,
-                                                          q->margin_cap)
-                                             : sem_margin(R, src, V, T, k, ego, cands[j], q->states, q->targets, 1,
-                                                          q->margin_cap))
-                                   : -INFINITY;
-                    int pick = first_best(n, acceptable, m);
-                    if (pick < 0 && n > 0) { /* no acceptable candidate: the fallback */
+                    for (int64_t c = 0; c < C; c++) keep[c] = decided[c] && !conflict[c];
+                    if ((code = sem_query(R, q, src, &s, k, slot, 0, keep, !q->fallback_brake, sets, &qu))) break;
+                    q->rollouts[k] += qu.n;
+                    int pick = first_best(qu.n, qu.acceptable, qu.m);
+                    if (pick < 0 && qu.n > 0) { /* no acceptable candidate: the fallback */
                         if (q->fallback_brake) {
                             double sp[5];
                             int bad = 0;
-                            for (int j = 0; j < n; j++) sp[j] = set_point(R, src, k * V + ego, cands[j], &bad);
+                            for (int j = 0; j < qu.n; j++)
+                                sp[j] = set_point(R, src, k * V + q->cav_cols[k * C + slot], qu.cands[j], &bad);
                             if (bad) {
                                 code = -5;
                                 break;
                             }
-                            pick = arg_extreme(n, sp, 0);
+                            pick = arg_extreme(qu.n, sp, 0);
                         } else {
-                            pick = arg_extreme(n, m, 1);
+                            pick = arg_extreme(qu.n, qu.m, 1);
                         }
-                        q->fallback[k * C + slot] = cands[pick];
+                        q->fallback[k * C + slot] = qu.cands[pick];
                     }
                     if (pick >= 0) {
-                        cur[slot] = cands[pick];
-                        if (ran[pick]) sem_adopt(q, &s, k, pick);
+                        cur[slot] = qu.cands[pick];
+                        if (qu.ran[pick]) sem_adopt(q, &s, k, pick);
                     }
                 }
                 decided[slot] = 1;
@@ -1667,34 +1679,12 @@ int64_t shieldpis_sem(const RoadT *R, const StateT *src, int64_t E, int64_t V, i
             for (int64_t r = 0; r < count && code == 0; r++) {
                 int64_t slot = order[r];
                 if (!conflict[slot]) continue;
-                int64_t cands[5], ego = cols[slot];
-                int n = 0;
-                uint8_t acceptable[5], any = 0;
-                const uint8_t *avail = q->available + (k * C + slot) * 5;
-                for (int a = 0; a < 5; a++) {
-                    int64_t cand = q->cand_order[a];
-                    if (!avail[cand] || cand == cur[slot]) continue;
-                    cands[n] = cand;
-                    memcpy(sets, cur, C * sizeof(int64_t));
-                    sets[slot] = cand;
-                    if ((code = sem_rollout(R, q, src, &s, k, sets, n))) break;
-                    int ok = !s.within[n][slot];
-                    for (int64_t c = 0; c < C && ok; c++)
-                        if (s.within[n][c] && !conflict[c] && valid[c]) ok = 0;
-                    acceptable[n] = (uint8_t)ok;
-                    any |= acceptable[n];
-                    n++;
-                }
-                if (code) break;
-                q->rollouts[k] += n;
-                if (!any) continue;
-                double m[5];
-                for (int j = 0; j < n; j++)
-                    m[j] = acceptable[j] ? sem_margin(R, src, V, T, k, ego, cands[j], s.states[j], s.targets[j], 0,
-                                                      q->margin_cap)
-                                         : -INFINITY; /* (unread: first_best reads the acceptable ones) */
-                int pick = first_best(n, acceptable, m);
-                cur[slot] = cands[pick];
+                for (int64_t c = 0; c < C; c++) keep[c] = valid[c] && !conflict[c];
+                if ((code = sem_query(R, q, src, &s, k, slot, 1, keep, 0, sets, &qu))) break;
+                q->rollouts[k] += qu.n;
+                if (!qu.any) continue;
+                int pick = first_best(qu.n, qu.acceptable, qu.m);
+                cur[slot] = qu.cands[pick];
                 q->fallback[k * C + slot] = NONE;
                 if (q->n_repaired[k] >= q->log_cap) {
                     code = -4;
@@ -1709,6 +1699,6 @@ int64_t shieldpis_sem(const RoadT *R, const StateT *src, int64_t E, int64_t V, i
             sweeping = repaired_now && still;
         }
     }
-    free(s.block), free(decided), free(sets), free(flags);
+    free(s.block), free(decided), free(sets), free(keep);
     return code;
 }

@@ -388,12 +388,10 @@ def _margins(road: Road, objects: Objects | None, state: TrafficState, rows: np.
     ``objects`` gathered from the batch's initial state. With the compiled ``tables`` of this road, it is
     computed in C, the neighbour search included (``_ckernel.margins``: the same values; ``objects`` may then
     be None)."""
-    from shieldpis.shields.sem import MARGIN_CAP
-
     k = len(rows)
     target_lane = targets[np.arange(k) if srows is None else srows, ego, -1]
     if tables is not None:
-        return _ckernel.margins(tables, state, rows, ego, cands, target_lane, states, MARGIN_CAP, srows, check=False)
+        return _ckernel.margins(tables, state, rows, ego, cands, target_lane, states, _MARGIN_CAP, srows, check=False)
     if srows is not None:
         states = states[srows]
     lane0 = state.lane[rows, ego]  # (K,)
@@ -423,7 +421,7 @@ def _margins(road: Road, objects: Objects | None, state: TrafficState, rows: np.
     lane_change = np.minimum.reduce([gap(1, False), gap(2, False), gap(3, False), gap(4, False)])
     keep = gap(1, True)
     d = np.where(change[:, None], lane_change, keep)
-    return np.minimum(d, MARGIN_CAP).min(axis=1)
+    return np.minimum(d, _MARGIN_CAP).min(axis=1)
 
 
 def _set_points(state: TrafficState, e: int, i: int, cands: np.ndarray, grid: np.ndarray) -> np.ndarray:
@@ -620,9 +618,9 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
         d = shield.safety_distance
         compiled = _ckernel.sem_loop(sim.exact_tables, state, cav_cols, valid, order, b.available, _CANDIDATE_ORDER,
                                      b.current, (states, crashed, targets), (conflict, sep),
-                                     kept if keep_next else None, shield.horizon, b.frames,
+                                     kept, shield.horizon, b.frames,
                                      shield.intent_model == "repeat", shield.fallback == "brake",
-                                     (b.threshold + PRUNE_MARGIN, d + TOUCH_TOL, d, TOUCH_TOL), _margin_cap())
+                                     (b.threshold + PRUNE_MARGIN, d + TOUCH_TOL, d, TOUCH_TOL), _MARGIN_CAP)
         if compiled is None:  # the loop below instead, on fresh roll-outs (the compiled one may have begun)
             b.current = codes.copy()
             states, crashed, targets, kept, sep, conflict = b.rollouts(rows_all, b.current)
@@ -632,7 +630,7 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
         for k in np.flatnonzero((fallback >= 0).any(axis=1)).tolist():  # slots in rank order, as the loop below
             fallbacks[k] = {i: f"{shield.fallback}: {ACTIONS[int(fallback[k, i])]}"
                             for i in order[k, : counts[k]].tolist() if fallback[k, i] >= 0}
-        return _decision(shield, b, codes, valid, cav_cols, kept if keep_next else None, states, crashed, targets,
+        return _decision(shield, b, codes, valid, cav_cols, kept, states, crashed, targets,
                          sep, orders, counts, fallbacks, repaired, snapshots, rollouts, full_separation)
     decided = np.zeros((e, c), dtype=bool)  # CAVs of earlier ranks (the 'keep' rule reads them with conflict)
     next_written: dict[str, np.ndarray] = {}  # the next state's written fields, once some scene adopts a candidate
@@ -754,19 +752,13 @@ def _decision(shield, b: _Batch, codes, valid, cav_cols, next_state, states, cra
                          _Traces(counts, snapshots), rollouts)
 
 
-def _margin_cap() -> float:
-    from shieldpis.shields.sem import MARGIN_CAP
+def _sem_constants() -> tuple[tuple[int, ...], float]:
+    from shieldpis.shields.sem import CANDIDATE_ORDER, MARGIN_CAP
 
-    return MARGIN_CAP
-
-
-def _candidate_order() -> tuple[int, ...]:
-    from shieldpis.shields.sem import CANDIDATE_ORDER
-
-    return CANDIDATE_ORDER
+    return CANDIDATE_ORDER, MARGIN_CAP
 
 
-_CANDIDATE_ORDER = _candidate_order()
+_CANDIDATE_ORDER, _MARGIN_CAP = _sem_constants()
 
 
 __all__ = ["BatchDecision", "batchable", "correct_batch", "correct_state"]
