@@ -114,6 +114,10 @@ class TrainConfig:
     """continue from this run's last checkpoint (networks, optimisers, normaliser), e.g. easy -> hard"""
     resume: bool = False
     """resume this run (out) from its last checkpoint"""
+    eval_every: int = 0
+    """training episodes between evaluations of the deterministic policy on fixed seeded episodes (0: none)"""
+    eval_episodes: int = 3
+    """episodes per periodic evaluation (fast simulator, seeds EVAL_SEED, EVAL_SEED + 1, ...)"""
     progress: bool = True
     """tqdm progress bar"""
     torch_threads: int = 1
@@ -139,6 +143,10 @@ class TrainConfig:
                 raise ValueError(f"{name}: must be one of {list(allowed)}, got {getattr(self, name)!r}")
         if self.shield != "off" and self.shield not in registered_shields():
             raise ValueError(f"shield: must be off or one of {registered_shields()}, got {self.shield!r}")
+        for name, v in (("eval_every", self.eval_every), ("eval_episodes", self.eval_episodes - 1)):
+            if v < 0:
+                raise ValueError(f"{name}: must be {'non-negative' if name == 'eval_every' else 'positive'}, "
+                                 f"got {getattr(self, name)}")
         for name in ("steps", "n_envs", "n_steps", "ppo_epochs", "num_minibatch", "ray_workers",
                      "checkpoint_every", "keep_checkpoints", "torch_threads"):
             if getattr(self, name) < 1:

@@ -29,6 +29,9 @@ from trainers.config import TrainConfig, parse_args
 from trainers.rollouts import EnvSpec, make_rollouts
 
 CHECKPOINT_DIR = "checkpoints"
+CURVE_FILE = "curve.jsonl"  # one line per periodic evaluation
+METRICS_FILE = "metrics.jsonl"  # one line per update: the training episodes' statistics
+EVAL_SEED = 1_000_000  # the periodic evaluations' episodes: seeds EVAL_SEED + i (disjoint from test seeds)
 
 
 def env_spec(cfg: TrainConfig) -> EnvSpec:
@@ -50,8 +53,14 @@ def load_run_config(run: str | Path) -> TrainConfig:
     return TrainConfig.from_dict(json.loads(path.read_text()))
 
 
+LEARNER_FILE = "learner.pt"  # a finished run's learner state alone (what a curriculum run starts from)
+
+
 def load_checkpoint(run: str | Path) -> dict:
+    """The run's last checkpoint; for a results folder without checkpoints, its ``learner.pt``."""
     found = checkpoints(run)
+    if not found and (Path(run) / LEARNER_FILE).is_file():
+        return torch.load(Path(run) / LEARNER_FILE, map_location="cpu", weights_only=False)
     if not found:
         raise ValueError(f"run: no checkpoint in {Path(run) / CHECKPOINT_DIR}")
     return torch.load(found[-1], map_location="cpu", weights_only=False)
@@ -78,6 +87,8 @@ class Trainer:
         if resume_state is not None:
             self._restore(resume_state)
         self.out.mkdir(parents=True, exist_ok=True)
+        for name in (CURVE_FILE, METRICS_FILE):  # lines past the checkpoint are redone on resume
+            _truncate_jsonl(self.out / name, self.global_step)
         (self.out / "config.json").write_text(dataclasses.replace(cfg, resume=False).to_json())
         self.writer = None
 
@@ -159,6 +170,10 @@ class Trainer:
                 metrics.update({"fps": per_update / (t2 - t0), "rollout_fps": per_update / (t1 - t0),
                                 "update_s": t2 - t1, "global_step": self.global_step, "episodes": self.episodes})
                 self._log(metrics)
+                _append_jsonl(self.out / METRICS_FILE, {k: metrics[k] for k in _METRIC_KEYS if k in metrics})
+                if cfg.eval_every and self.episodes // cfg.eval_every > (self.episodes - len(batch["episodes"])) \
+                        // cfg.eval_every:
+                    metrics.update(self.periodic_eval())
                 history.append(metrics)
                 if bar is not None:
                     bar.update(min(per_update, cfg.steps - bar.n))
@@ -171,6 +186,29 @@ class Trainer:
                 bar.close()
             self.writer.close()
         return history
+
+    def periodic_eval(self) -> dict:
+        """The deterministic policy on ``eval_episodes`` fixed seeded episodes of the fast simulator (the run's
+        shield and intents); one line appended to ``curve.jsonl``, logged under ``eval/``."""
+        from trainers.rollouts import FastWorker
+
+        cfg = self.cfg
+        # a fresh worker each time (its shield's tie noise from its seed), so a resumed run evaluates alike
+        evaluator = FastWorker(dataclasses.replace(self.spec, sim="fast"), list(range(cfg.eval_episodes)))
+        seeds = [EVAL_SEED + i for i in range(cfg.eval_episodes)]
+        eps = evaluator.play(self.learner.actor.state_dict(), seeds)
+        row = {"global_step": self.global_step, "episodes": self.episodes,
+               "reward": float(np.mean([e["reward"] for e in eps])),
+               "reward_std": float(np.std([e["reward"] for e in eps])),
+               "crash_episodes": float(np.mean([e["crashed"] for e in eps])),
+               "speed": float(np.mean([e["speed"] for e in eps])),
+               "length": float(np.mean([e["length"] for e in eps])),
+               "intervention_rate": float(sum(e["interventions"] for e in eps) / max(1, sum(e["decisions"]
+                                                                                          for e in eps)))}
+        _append_jsonl(self.out / CURVE_FILE, row)
+        for k in ("reward", "crash_episodes", "speed", "intervention_rate"):
+            self.writer.add_scalar(f"eval/{k}", row[k], self.global_step)
+        return {f"eval_{k}": v for k, v in row.items() if k not in ("global_step", "episodes")}
 
     @staticmethod
     def _batch_metrics(b: dict) -> dict:
@@ -202,6 +240,29 @@ class Trainer:
 
     def close(self) -> None:
         self.rollouts.close()
+
+
+_METRIC_KEYS = ("global_step", "episodes", "episode_reward", "collision_rate", "speed", "episode_length",
+                "intervention_rate", "uncertified_rate", "fps", "approx_kl", "entropy", "explained_variance")
+
+
+def _append_jsonl(path: Path, row: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
+def _truncate_jsonl(path: Path, global_step: int) -> None:
+    """Keep the lines of ``path`` up to ``global_step`` (a resumed run redoes the updates after its checkpoint)."""
+    if not path.is_file():
+        return
+    keep = [line for line in path.read_text().splitlines()
+            if line.strip() and json.loads(line)["global_step"] <= global_step]
+    path.write_text("".join(line + "\n" for line in keep))
+
+
+def read_jsonl(path: str | Path) -> list[dict]:
+    path = Path(path)
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
 
 
 def main(argv: list[str] | None = None) -> int:
