@@ -35,16 +35,18 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+# the actor's input layout, shared with the shipped policies that play it
+from shieldpis.policy import (
+    INTENT_DIM,
+    INTENT_NEIGHBOURS,
+    INTENT_SAMPLES,
+    INTENT_SCALE,
+    KIN_DIM,
+    N_ACTIONS,
+    neighbour_intents,
+)
 from trainers.buffer import BATCH_KEYS_T, concat_batches
 from trainers.nets import Actor, sample_masked
-
-N_ACTIONS = 5
-KIN_ROWS, KIN_FEATURES = 5, 5  # the env's Kinematics observation: 5 vehicles x (presence, x, y, vx, vy)
-KIN_DIM = KIN_ROWS * KIN_FEATURES
-INTENT_NEIGHBOURS = 2  # [-] neighbours whose intents a CAV observes
-INTENT_SAMPLES = (6, 15, 24)  # [samples] of the shared intent (3 samples per decision)
-INTENT_SCALE = (150.0, 12.0)  # [m] x and y scaling, the observation's features_range
-INTENT_DIM = INTENT_NEIGHBOURS * (1 + 2 * len(INTENT_SAMPLES))
 
 
 @dataclass(frozen=True)
@@ -146,17 +148,7 @@ class Encoder:
         rows = [traj.ids.index(f"cav{j}") for j in range(n)]
         samples = [min(k, traj.n_samples - 1) for k in INTENT_SAMPLES]
         intent_xy = traj.states[rows][:, samples, :2]  # (n, S, 2)
-        scale = np.array(INTENT_SCALE)
-        dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)  # (n, n)
-        np.fill_diagonal(dist, np.inf)
-        for i in range(n):
-            nearest = np.argsort(dist[i], kind="stable")[: min(INTENT_NEIGHBOURS, n - 1)]
-            for m, j in enumerate(nearest):
-                rel = (intent_xy[j] - pos[i]) / scale  # (S, 2)
-                w = 1 + 2 * len(INTENT_SAMPLES)
-                out[i, m * w] = 1.0
-                out[i, m * w + 1: (m + 1) * w] = rel.reshape(-1)
-        return out
+        return neighbour_intents(self.spec.n_slots, pos, intent_xy)
 
 
 def _empty_batch(spec: EnvSpec, n_steps: int, n_envs: int) -> dict:
