@@ -8,18 +8,42 @@ TORCH  := torch==2.13.0
 EXTRAS := train,ray,dev
 PYTEST_WORKERS ?= 2
 
-.PHONY: demo test proofs mutation mutation-sample plants lint install clean
+.PHONY: demo test test-latest lock proofs mutation mutation-sample plants lint install clean
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml setup.py shieldpis/models/_kernel.c
+# every package from the lock (exact versions, what the suite was run against), then the project itself
+$(STAMP): requirements.lock pyproject.toml setup.py shieldpis/models/_kernel.c
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet $(TORCH)
-	$(BIN)/python -m pip install --quiet -e ".[$(EXTRAS)]"
+	$(BIN)/python -m pip install --quiet -r requirements.lock
+	$(BIN)/python -m pip install --quiet --no-deps -e .
 	touch $(STAMP)
 
+# regenerate the lock: a fresh environment with the newest versions the package metadata allows
+LOCK_VENV := .venv-lock
+lock:
+	rm -rf $(LOCK_VENV)
+	$(PYTHON) -m venv $(LOCK_VENV)
+	$(LOCK_VENV)/bin/python -m pip install --quiet $(TORCH)
+	$(LOCK_VENV)/bin/python -m pip install --quiet -e ".[$(EXTRAS)]"
+	$(LOCK_VENV)/bin/python scripts/write_lock.py $(LOCK_VENV)/bin/python requirements.lock
+	rm -rf $(LOCK_VENV)
+
+# the suite against the newest versions the metadata allows (the lock ignored), in its own environment, so
+# that a new release of a dependency shows up as a named failure here
+LATEST_VENV := .venv-latest
+test-latest:
+	rm -rf $(LATEST_VENV)
+	$(PYTHON) -m venv $(LATEST_VENV)
+	$(LATEST_VENV)/bin/python -m pip install --quiet $(TORCH)
+	$(LATEST_VENV)/bin/python -m pip install --quiet --upgrade -e ".[$(EXTRAS)]"
+	$(LATEST_VENV)/bin/python -m pip freeze --exclude-editable | grep -iE '^(numpy|hypothesis|highway|gymnasium|cvxpy|osqp|python-fcl|scipy)=' || true
+	$(LATEST_VENV)/bin/shieldpis doctor || true
+	$(LATEST_VENV)/bin/python -m pytest -n $(PYTEST_WORKERS) proofs_tests
+
 demo: $(STAMP)
-	$(BIN)/shieldpis demo
+	$(BIN)/shieldpis demo --out demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) proofs_tests
@@ -58,4 +82,4 @@ lint: $(STAMP)
 	$(BIN)/ruff check shieldpis trainers proofs_tests examples scripts
 
 clean:
-	rm -rf $(VENV) .pytest_cache .hypothesis .ruff_cache *.egg-info mutants .mutation-tree build shieldpis/models/_kernel*.so
+	rm -rf $(VENV) $(LATEST_VENV) $(LOCK_VENV) .pytest_cache .hypothesis .ruff_cache *.egg-info mutants .mutation-tree build shieldpis/models/_kernel*.so

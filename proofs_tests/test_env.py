@@ -319,6 +319,8 @@ def test_info_has_the_per_agent_keys():
     assert reward == pytest.approx(np.mean(info["agents_rewards"]))
     assert info["action_mask"].shape == (n, 5) and info["action_mask"].dtype == np.int8
     assert {"speed", "crashed", "action", "rewards", "n_cavs", "n_hvs"} <= set(info)
+    positions = [tuple(float(c) for c in v.position) for v in env.controlled_vehicles]
+    assert info["agents_positions"] == tuple(positions)
     assert env.decisions == 1 and env.steps == 3 and env.time == pytest.approx(0.2)
 
 

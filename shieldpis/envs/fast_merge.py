@@ -27,7 +27,7 @@ Shapes, with C = the largest CAV count of the configured episodes (3 easy, 6 har
 - ``terminated (E,)``: some CAV crashed; ``truncated (E,)``: ``duration`` decisions taken;
 - ``info``: per env (leading axis E) the reference env's keys ``speed``, ``crashed``, ``action``,
   ``rewards`` (dict of the mean reward terms), ``agents_rewards``, ``agents_terminated``,
-  ``agents_crashed``, ``agents_speeds``, ``action_mask (E, C, 5)`` int8, ``average_speed``, ``n_cavs``,
+  ``agents_crashed``, ``agents_speeds``, ``agents_positions (E, C, 2)``, ``action_mask (E, C, 5)`` int8, ``average_speed``, ``n_cavs``,
   ``n_hvs``; plus ``agents_mask (E, C)`` (True for the slots of real CAVs; padded slots have only IDLE
   available in ``action_mask``), ``decisions (E,)`` and, with a shield, ``shield`` (``proposed``,
   ``executed``, ``intervened``, ``certified`` ``(E, C)``, ``all_certified (E,)``, ``time_ms``).
@@ -503,6 +503,7 @@ class FastMergeEnv(VectorEnv):
             "agents_terminated": crashed,
             "agents_crashed": crashed.copy(),
             "agents_speeds": speeds,
+            "agents_positions": np.where(mask[..., None], np.stack([st.x[:, :c], st.y[:, :c]], -1), 0.0),
             "action_mask": action_masks(self.road, st, c, mask, self.grid, self.sim.exact_tables),
             "average_speed": _row_mean(speeds, n),
             "n_cavs": n.copy(),

@@ -668,6 +668,7 @@ class PaperMergeEnv(MergeEnv):
                 "agents_terminated": crashed,
                 "agents_crashed": crashed,
                 "agents_speeds": speeds,
+                "agents_positions": tuple((float(v.position[0]), float(v.position[1])) for v in cavs),
                 "action_mask": self.action_masks(),
                 "average_speed": float(np.mean(speeds)) if speeds else 0.0,
                 "n_cavs": len(cavs),
