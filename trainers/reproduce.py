@@ -60,9 +60,9 @@ class Run:
     options: dict = field(default_factory=dict)  # further TrainConfig fields (ablations)
     label: str = ""  # the row name in the tables
 
-    def train_args(self, steps: int, out: Path, init_dir: Path | None) -> list[str]:
-        args = {**COMMON, **self.options, "algo": self.algo, "mode": self.mode, "traffic": self.traffic,
-                "seed": self.seed, "steps": steps, "out": str(out), "eval_every": EVAL_EVERY,
+    def train_args(self, steps: int, out: Path, init_dir: Path | None, overrides: dict | None = None) -> list[str]:
+        args = {**COMMON, **(overrides or {}), **self.options, "algo": self.algo, "mode": self.mode,
+                "traffic": self.traffic, "seed": self.seed, "steps": steps, "out": str(out), "eval_every": EVAL_EVERY,
                 "eval_episodes": EVAL_EPISODES}
         if init_dir is not None:
             args["init_from"] = str(init_dir)
@@ -190,7 +190,7 @@ def status(layout: Layout, runs: list[Run], steps: int) -> str:
     return "\n".join(lines)
 
 
-def _train(layout: Layout, run: Run, steps: int, log) -> float:
+def _train(layout: Layout, run: Run, steps: int, log, overrides: dict | None = None) -> float:
     """Train (or resume) ``run`` in a subprocess; returns the wall time [s] of this call."""
     from trainers.train import checkpoints
 
@@ -207,7 +207,7 @@ def _train(layout: Layout, run: Run, steps: int, log) -> float:
             return 0.0
         argv = ["--out", str(out), "--resume", "--steps", str(steps), "--no-progress"]
     else:
-        argv = run.train_args(steps, out, init_dir) + ["--no-progress"]
+        argv = run.train_args(steps, out, init_dir, overrides) + ["--no-progress"]
     out.mkdir(parents=True, exist_ok=True)
     (out / "reproduce.pid").write_text(str(os.getpid()))
     t0 = time.perf_counter()
@@ -280,7 +280,10 @@ def _commit(layout: Layout, run: Run, info: dict) -> None:
     sys.stderr.write(f"reproduce: could not commit {run.name}; its results are in {paths}\n")
 
 
-def reproduce(runs: list[Run], layout: Layout, steps: int, test_episodes: int, commit: bool, log=sys.stdout) -> None:
+def reproduce(runs: list[Run], layout: Layout, steps: int, test_episodes: int, commit: bool, log=sys.stdout,
+              overrides: dict | None = None) -> None:
+    """Train, test and store every run of ``runs`` that is not done, in order (``overrides``: TrainConfig fields
+    set for every run, e.g. a smaller batch for a smoke test)."""
     for run in runs:
         if is_done(layout, run):
             continue
@@ -290,7 +293,7 @@ def reproduce(runs: list[Run], layout: Layout, steps: int, test_episodes: int, c
         prev = layout.runs / run.name / "wall.json"
         if prev.is_file():
             prior = json.loads(prev.read_text())["train_s"]
-        train_s = prior + _train(layout, run, steps, log)
+        train_s = prior + _train(layout, run, steps, log, overrides)
         (layout.runs / run.name / "wall.json").write_text(json.dumps({"train_s": train_s}))
         info = finish(layout, run, steps, train_s, test_episodes)
         log.write(f"reproduce: {run.name} done in {train_s / 60:.1f} min, test reward "
@@ -315,18 +318,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--status", action="store_true", help="show the grid's progress and exit")
     p.add_argument("--list", action="store_true", help="list the runs with their training command lines")
     p.add_argument("--commit", action="store_true", help="git-commit each finished run's results")
+    p.add_argument("--n-envs", type=int, help=f"envs per run (default {COMMON['n_envs']}; smaller for a smoke test)")
+    p.add_argument("--n-steps", type=int, help=f"decisions per env per update (default {COMMON['n_steps']})")
     args = p.parse_args(argv)
     try:
         if args.steps < 1:
             raise ValueError(f"steps: must be a positive integer, got {args.steps}")
         if args.test_episodes < 1:
             raise ValueError(f"test-episodes: must be a positive integer, got {args.test_episodes}")
+        overrides = {}
+        for name in ("n_envs", "n_steps"):
+            value = getattr(args, name)
+            if value is not None:
+                if value < 1:
+                    raise ValueError(f"{name.replace('_', '-')}: must be a positive integer, got {value}")
+                overrides[name] = value
         runs = select(manifest(), args.only)
         layout = Layout.at(args.root)
         if args.list:
             for r in runs:
                 init = layout.results / r.init_from if r.init_from else None
-                cmd = " ".join(r.train_args(args.steps, layout.runs / r.name, init))
+                cmd = " ".join(r.train_args(args.steps, layout.runs / r.name, init, overrides))
                 print(f"{r.name:34s} {r.group:10s} python -m trainers.train {cmd}")
             return 0
         if args.status:
@@ -337,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
         if missing:
             raise ValueError(f"only: {missing[0].name} continues from {missing[0].init_from}, which is neither "
                              "done nor selected")
-        reproduce(runs, layout, args.steps, args.test_episodes, args.commit)
+        reproduce(runs, layout, args.steps, args.test_episodes, args.commit, overrides=overrides)
     except ValueError as err:
         sys.stderr.write(f"reproduce: error: {err}\n")
         return 2
