@@ -359,8 +359,14 @@ def test_a_proposed_profile_in_conflict_is_the_qps_reference():
     ([1.0] * N, "accelerations: must be a mapping"),
     ({"cav9": [0.0] * N}, "accelerations.cav9: no CAV has this id"),
     ({"cav0": [0.0] * (N - 1)}, "accelerations.cav0: must be 24 finite numbers"),
-    ({"cav0": [float("nan")] * N}, "accelerations.cav0: must be 24 finite numbers"),
-    ({"cav0": ["fast"] * N}, "accelerations.cav0: must be 24 numbers"),
+    ({"cav0": [float("nan")] * N}, "accelerations.cav0[0]: must be a finite number"),
+    ({"cav0": [0.0] * 5 + [float("inf")] * (N - 5)}, "accelerations.cav0[5]: must be a finite number"),
+    ({"cav0": ["fast"] * N}, "accelerations.cav0[0]: must be a number"),
+    ({"cav0": "fast"}, "accelerations.cav0: must be a list of 24 finite numbers"),
+    ({"cav0": [0.0] * 3 + [-50.0] * (N - 3)}, "accelerations.cav0[3]: -50.0 m/s2 is outside the shield's limits"),
+    ({"cav0": [-9.0 - 1e-9] * N}, "accelerations.cav0[0]: -9.000000001 m/s2 is outside the shield's limits"),
+    ({"cav0": [6.5] * N}, "accelerations.cav0[0]: 6.5 m/s2 is outside the shield's limits"),
+    ({"cav0": [0] * 7 + [10 ** 400] + [0] * (N - 8)}, "accelerations.cav0[7]: must be a finite number"),
 ])
 def test_proposed_profile_errors_name_the_field(accelerations, message):
     scene = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0])], {"cav0": 1})

@@ -36,6 +36,11 @@ class Plant:
     tests: tuple[str, ...] = tuple(SUITE)
 
 
+# where the SEM builds its result from the final roll-out (the three reporting plants edit just before it)
+_SEM_REPORT = ("            traj = Trajectories(scene.ids, states, crashed, lanes, targets, self.dt, self.prediction_model)\n"
+               "            result = base_result(")
+_HELPERS = ("proofs_tests/test_soundness_helpers.py",)
+
 PLANTS = [
     Plant("skip-last-sample", "certificates ignore the last sample of the horizon",
           "shieldpis/shields/base.py",
@@ -91,6 +96,28 @@ PLANTS = [
           "        present = np.concatenate([state.active[rows], np.ones((k, o), dtype=bool)], axis=1)  # (K, V + O)",
           "        present = np.concatenate([state.active[rows], np.zeros((k, o), dtype=bool)], axis=1)  # (K, V + O)",
           ("proofs_tests/test_shield_details.py", "proofs_tests/test_fast_merge.py")),
+    # three shields that report something other than their prediction, each certifying honestly on what it
+    # reports: caught by assert_sound alone (it re-derives the trajectories), in the file whose shield tests
+    # use only the soundness helpers
+    Plant("sem-frozen", "the SEM reports trajectories in which nobody moves, and certifies on them",
+          "shieldpis/shields/sem.py", _SEM_REPORT,
+          "            states = np.repeat(states[:, :1], states.shape[1], axis=1)  # planted: nobody moves\n"
+          "            crashed = np.repeat(crashed[:, :1], crashed.shape[1], axis=1)\n"
+          "            separation = None\n" + _SEM_REPORT,
+          _HELPERS),
+    Plant("sem-cv-as-idm-mobil", "the SEM reports a constant-velocity prediction labelled idm-mobil, certified on it",
+          "shieldpis/shields/sem.py", _SEM_REPORT,
+          "            states, crashed, targets = (a[0] for a in rollout_action_sets(  # planted\n"
+          "                scene, np.asarray(final)[None], 'constant-velocity', self.horizon, self.intent_model,\n"
+          "                self.frames_per_decision, self.dt))\n"
+          "            separation = None\n" + _SEM_REPORT,
+          _HELPERS),
+    Plant("sem-one-sample-late", "the SEM reports every trajectory one sample late, and certifies on that",
+          "shieldpis/shields/sem.py", _SEM_REPORT,
+          "            states = np.concatenate([states[:, :1], states[:, :-1]], axis=1)  # planted\n"
+          "            crashed = np.concatenate([crashed[:, :1], crashed[:, :-1]], axis=1)\n"
+          "            separation = None\n" + _SEM_REPORT,
+          _HELPERS),
     Plant("igm-one-decision-short", "the IGM's intents stop one decision before the horizon (held still after)",
           "shieldpis/intent.py",
           "def rollout_cavs(",

@@ -253,31 +253,41 @@ def env_scenes(draw, modes=("easy", "hard"), traffic=("homogeneous", "heterogene
 #         assert_sound(my_shield, scene, actions)
 
 SAFE_BAND = 1e-6  # [m] how far every box is grown before a proposal counts as clearly safe
-SPEED_BOUND = 40.0 + 1.0  # [m/s] highway-env's MAX_SPEED, with room for one step past it
 
 
 def assert_sound(shield, scene: Scene, actions=None, result=None):
-    """``shield.correct(scene, actions)`` keeps the soundness property, checked by python-fcl (a kernel
-    independent of the SAT one shields certify with): for every certified CAV, at every sample, its box
-    (inflated by nothing: the safety distance only adds margin) touches no other vehicle or obstacle, and
-    it is never crashed; sample 0 of the trajectories is the scene; the trajectories are physically
-    plausible (finite, speeds within highway-env's bounds, displacements within speed x dt). Returns the
-    result."""
+    """``shield.correct(scene, actions)`` (or ``result``, when given) keeps the soundness property.
+
+    First the trajectories, by :func:`shieldpis.verify.motion_violations` (the very checks ``verify`` runs,
+    so the two cannot disagree): they hold every vehicle of the scene, finite, sample 0 the scene's state,
+    as many samples as the shield's own ``horizon`` x ``frames_per_decision`` (where it has them); they are
+    a motion the vehicle model can make (overrides within the result's declared acceleration bounds, speeds
+    within highway-env's, speed, heading and position changes that the controllers and clipped steering
+    can produce); and they *are* the declared prediction of the result's final actions and overrides,
+    re-derived from the scene with the numpy kernel (not the compiled one shields run), to 1e-9 (the two
+    kernels differ by a few ulps at times: :data:`shieldpis.verify.RERUN_TOL`), crash flags included. A
+    shield that fakes, freezes, shortens or shifts its trajectories fails here, and so does a result that
+    certifies a CAV relative to a prediction model that cannot be re-run.
+
+    Then the certificates, by python-fcl (a kernel independent of the SAT one shields certify with): for
+    every certified CAV, at every sample, its box (inflated by nothing: the safety distance only adds
+    margin) touches no other vehicle or obstacle, it is never crashed, and its margin is positive;
+    ``certified`` is the conjunction of the CAVs'. Returns the result."""
+    from shieldpis.verify import motion_violations
 
     result = result if result is not None else shield.correct(scene, actions)
     traj = result.trajectories
     states = traj.states
     assert states.shape[0] == scene.n_vehicles, "trajectories must hold every vehicle of the scene"
-    np.testing.assert_array_equal(states[:, 0], np.stack([scene.x, scene.y, scene.heading, scene.speed], -1),
-                                  err_msg="sample 0 must be the scene's state")
-    assert np.all(np.isfinite(states)), "trajectories must be finite"
-    assert np.all(np.abs(states[..., 3]) <= SPEED_BOUND), "speeds beyond highway-env's bounds"
-    if states.shape[1] > 1:
-        # a collision impact displaces a vehicle (and marks it crashed): samples ending crashed are exempt
-        step = np.linalg.norm(np.diff(states[..., :2], axis=1), axis=-1)
-        bound = np.maximum(np.abs(states[:, :-1, 3]), np.abs(states[:, 1:, 3])) * traj.dt + 1e-9
-        moving = ~traj.crashed[:, 1:]
-        assert np.all((step <= bound) | ~moving), "a vehicle moved farther in a sample than its speed allows"
+    assert tuple(traj.ids) == tuple(scene.ids), "trajectories must hold the scene's vehicles in its order"
+    frames = getattr(shield, "frames_per_decision", None)
+    if isinstance(getattr(shield, "horizon", None), int) and isinstance(frames, int) and states.shape[1] > 1:
+        expected = shield.horizon * frames + 1
+        assert result.horizon == shield.horizon and states.shape[1] == expected, (
+            f"trajectories of {states.shape[1]} samples over {result.horizon} decisions; the shield's horizon "
+            f"of {shield.horizon} decisions of {frames} frames has {expected}")
+    bad = motion_violations(scene, result)
+    assert not bad, "; ".join(_describe(v) for v in bad[:3]) + (f" (and {len(bad) - 3} more)" if len(bad) > 3 else "")
     for i, cid in zip(scene.cav_indices, scene.cav_ids):
         cert = result.certificates[cid]
         if not cert.certified:
@@ -288,6 +298,11 @@ def assert_sound(shield, scene: Scene, actions=None, result=None):
         assert touch is None, f"{cid} is certified but FCL finds it touching {touch[0]} at sample {touch[1]}"
     assert result.certified == all(c.certified for c in result.certificates.values())
     return result
+
+
+def _describe(v) -> str:
+    where = " ".join(s for s in (v.agent or "", f"at sample {v.sample}" if v.sample is not None else "") if s)
+    return f"{where}: {v.what}" if where else v.what
 
 
 def assert_idempotent(shield, scene: Scene, actions=None):

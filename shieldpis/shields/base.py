@@ -57,7 +57,8 @@ class Certificate:
 class ShieldResult:
     """What a shield returns. ``actions``: the final action of every CAV; ``proposed``: what was proposed;
     ``accelerations``: optional per-sample CAV acceleration overrides (``proposed_accelerations``: those
-    proposed with the actions, for shields that take them); ``trajectories``: every vehicle in
+    proposed with the actions, for shields that take them; ``acceleration_bounds``: the (lo, hi) limits
+    [m/s2] every override keeps, as the shield declares them); ``trajectories``: every vehicle in
     the final joint roll-out (the CAVs' final intents, the HVs' predictions); ``intervened``: CAVs whose
     action was changed; ``certificates`` per CAV; ``timing_ms``: the time ``correct`` took."""
 
@@ -75,6 +76,7 @@ class ShieldResult:
     accelerations: dict[str, list[float]] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
     proposed_accelerations: dict[str, list[float]] | None = None
+    acceleration_bounds: tuple[float, float] | None = None  # [m/s2] the override limits the shield declares
 
     @property
     def certified(self) -> bool:
@@ -118,6 +120,8 @@ class ShieldResult:
             d["accelerations"] = {k: [float(a) for a in v] for k, v in self.accelerations.items()}
         if self.proposed_accelerations is not None:
             d["proposed_accelerations"] = {k: [float(a) for a in v] for k, v in self.proposed_accelerations.items()}
+        if self.acceleration_bounds is not None:
+            d["acceleration_bounds"] = [float(a) for a in self.acceleration_bounds]
         return d
 
 

@@ -481,10 +481,15 @@ class QPShield:
                 result = self._keeping(scene, proposed, acc0)
             if result is None:
                 result = self._improve(scene, proposed, acc0, self._fallback(scene, proposed, acc0, outcome))
-        return replace(result, timing_ms=timer.ms)
+        return replace(result, timing_ms=timer.ms, acceleration_bounds=self.a_bounds)
 
     def _proposed_profiles(self, scene: Scene, accelerations) -> np.ndarray:
-        """The proposed profiles as overrides ``(N, V)`` (NaN: none); ValueError naming the field."""
+        """The proposed profiles as overrides ``(N, V)`` (NaN: none); ValueError naming the field.
+
+        A profile is refused, not clipped, unless it is N finite numbers within the shield's declared
+        ``a_min`` .. ``a_max`` (the error names the element, ``accelerations.cav0[3]``): the certificate is
+        about the motion the profile gives, and a profile outside the limits is not one this shield plans
+        or vouches for (clipping it would certify a proposal nobody made)."""
         n = self.horizon * self.frames_per_decision
         acc = np.full((n, scene.n_vehicles), np.nan)
         if accelerations is None:
@@ -496,8 +501,30 @@ class QPShield:
         for cid, values in accelerations.items():
             if cid not in ids:
                 raise ValueError(f"accelerations.{cid}: no CAV has this id")
-            acc[:, scene.cav_indices[ids.index(cid)]] = check_override_values(values, n, f"accelerations.{cid}")
+            acc[:, scene.cav_indices[ids.index(cid)]] = self._check_profile(values, n, f"accelerations.{cid}")
         return acc
+
+    def _check_profile(self, values, n: int, where: str) -> np.ndarray:
+        if isinstance(values, (str, bytes, Mapping)) or not hasattr(values, "__len__"):
+            raise ValueError(f"{where}: must be a list of {n} finite numbers [m/s2], one per sample interval, "
+                             f"got {type(values).__name__}")
+        if len(values) != n:
+            raise ValueError(f"{where}: must be {n} finite numbers [m/s2], one per sample interval, got {len(values)}")
+        lo, hi = self.a_bounds
+        for k, a in enumerate(values):
+            if isinstance(a, (bool, np.bool_)) or not isinstance(a, (int, float, np.integer, np.floating)):
+                raise ValueError(f"{where}[{k}]: must be a number [m/s2], got {type(a).__name__}")
+            try:
+                x = float(a)
+            except OverflowError:  # an integer beyond float range
+                x = float("inf")
+            if not np.isfinite(x):
+                shown = "an integer beyond float range" if isinstance(a, (int, np.integer)) else repr(x)
+                raise ValueError(f"{where}[{k}]: must be a finite number [m/s2], got {shown}")
+            if not lo <= x <= hi:
+                raise ValueError(f"{where}[{k}]: {x!r} m/s2 is outside the shield's limits a_min = {lo:g} .. "
+                                 f"a_max = {hi:g} m/s2")
+        return check_override_values(values, n, where)
 
     def _keeping(self, scene: Scene, proposed: np.ndarray, acc0: np.ndarray) -> ShieldResult | None:
         """When the proposal's own QP fails: a certified outcome that keeps every proposed action, found by
@@ -631,6 +658,7 @@ class QPShield:
                                               f"{' and '.join(ACTIONS[a] for a in tried)}")
                     out["extra"].update(rollouts=rollouts, passes=passes)
                     return out
+                a_star = np.clip(a_star, *self.a_bounds)  # OSQP keeps its bounds to ~1e-8 only: exactly within
                 acc[:, i] = a_star
                 decided.add(i)
                 report["max_deviation"] = float(np.max(np.abs(a_star - a_ref)))
