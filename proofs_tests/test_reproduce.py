@@ -100,6 +100,13 @@ def test_a_tiny_grid_trains_tests_ships_and_resumes_with_its_curriculum(tmp_path
     assert (hard / "run.json").read_text() == before
     full = status(layout, manifest(), 100)
     assert full.splitlines()[-1].startswith(f"2 done, 0 running, {len(manifest()) - 2} left")
+    from trainers.report import write_report
+
+    report = write_report(layout, tmp_path / "reproduction.md", tmp_path / "img")
+    assert f"**2 of {len(manifest())} runs are done**" in report
+    row = next(line for line in report.splitlines() if line.startswith("| MAPPO-PIS | hard |"))
+    hard_info = json.loads((hard / "run.json").read_text())
+    assert f"{hard_info['test']['reward_mean']:.2f} (1)" in row and "33.27 / 0.01 / 21.61" in row
 
 
 # ------------------------------------------------------------------ periodic evaluation
