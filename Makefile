@@ -8,7 +8,7 @@ TORCH  := torch==2.13.0
 EXTRAS := train,ray,dev
 PYTEST_WORKERS ?= 2
 
-.PHONY: demo test test-latest lock proofs mutation mutation-sample plants lint install clean
+.PHONY: demo test test-latest lock proofs mutation mutation-sample plants fuzz lint install clean
 
 install: $(STAMP)
 
@@ -77,6 +77,11 @@ mutation-sample: $(STAMP)
 # plant known bugs in the shields one at a time (in a temporary copy) and show the suite catches each
 plants: $(STAMP)
 	$(BIN)/python scripts/planted_bugs.py --workers $(PYTEST_WORKERS)
+
+# hostile input against the CLI and the API for FUZZ_SECONDS (counts of inputs and outcomes: docs/guarantees.md)
+FUZZ_SECONDS ?= 600
+fuzz: $(STAMP)
+	$(BIN)/python scripts/fuzz.py --seconds $(FUZZ_SECONDS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check shieldpis trainers proofs_tests examples scripts

@@ -6,9 +6,15 @@ All errors are :class:`SceneError`, a ``ValueError`` whose message starts with t
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import stat
 from collections.abc import Mapping
 from typing import Any
+
+MAX_FILE_BYTES = 32 * 2**20  # [bytes] largest scene or result file read: a scene at the vehicle limit is ~0.1 MB
+MAX_INT_DIGITS = 30  # [] an integer of more digits is refused before it is converted (no field needs 1e30)
 
 
 class SceneError(ValueError):
@@ -27,8 +33,23 @@ def one_line(text: str) -> str:
 
 
 def _show(value: Any) -> str:
-    text = repr(value)
+    if isinstance(value, int) and not isinstance(value, bool) and _huge(value):
+        return f"an integer of about {_digits(value)} digits"  # repr of a huge int raises (Python's 4300-digit limit)
+    try:
+        text = repr(value)
+    except (ValueError, RecursionError):  # a huge int inside a container, or a container nested too deeply
+        text = f"<{type(value).__name__}>"
     return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _huge(value: int) -> bool:
+    """More than :data:`MAX_INT_DIGITS` decimal digits (decided without converting it to a string)."""
+    return abs(value) >= 10 ** MAX_INT_DIGITS
+
+
+def _digits(value: int) -> int:
+    """Decimal digits of ``|value|``, without converting it to a string (an estimate within one digit)."""
+    return max(1, int(abs(value).bit_length() * 0.30103) + 1)
 
 
 def number(value: Any, field: str, *, lo: float | None = None, hi: float | None = None,
@@ -36,6 +57,8 @@ def number(value: Any, field: str, *, lo: float | None = None, hi: float | None 
     """A finite real number (bools refused), optionally within ``[lo, hi]`` or ``> 0``."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise SceneError(field, f"must be a number, got {_show(value)}")
+    if isinstance(value, int) and _huge(value):
+        raise SceneError(field, f"must be a number of reasonable size, got {_show(value)}")
     try:
         x = float(value)
     except OverflowError:
@@ -53,9 +76,146 @@ def integer(value: Any, field: str, *, lo: int | None = None, hi: int | None = N
     """An integer (bools and floats refused), optionally within ``[lo, hi]``."""
     if isinstance(value, bool) or not isinstance(value, int):
         raise SceneError(field, f"must be an integer, got {_show(value)}")
+    if _huge(value):
+        raise SceneError(field, f"must be an integer of reasonable size, got {_show(value)}")
     if lo is not None and value < lo or hi is not None and value > hi:
         raise SceneError(field, f"must be within {lo}-{hi}, got {_show(value)}")
     return int(value)
+
+
+def read_json(path: Any, field: str) -> Any:
+    """The JSON value in the file at ``path``, or a one-line :class:`SceneError` on ``field`` that says why not.
+
+    Only a regular file is read (a FIFO, a terminal or a device could block forever or never end: it is
+    opened without blocking and refused by its type before any byte is read), of at most
+    :data:`MAX_FILE_BYTES`. The text must be UTF-8, with or without a byte-order mark; a UTF-16 or UTF-32 file
+    (by its byte-order mark), a binary file (NUL bytes) and any other encoding (Latin-1, ...) are refused by
+    name. JSON numbers: integers of more than :data:`MAX_INT_DIGITS` digits are refused here, before Python
+    converts them; ``NaN`` and ``Infinity`` parse, and are refused by the field they are in."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0))
+    except OSError as err:
+        raise SceneError(field, f"cannot read {path}: {err.strerror or err}") from None
+    except (ValueError, TypeError):  # an embedded null byte, or not a path at all
+        raise SceneError(field, f"not a file name: {_show(path)}") from None
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise SceneError(field, f"{path} is not a regular file ({_file_kind(info.st_mode)})")
+        if info.st_size > MAX_FILE_BYTES:
+            raise SceneError(field, f"{path} has {info.st_size} bytes; at most {MAX_FILE_BYTES} are read")
+        chunks, size = [], 0
+        while True:
+            chunk = os.read(fd, 1 << 20)
+            if not chunk:
+                break
+            size += len(chunk)
+            if size > MAX_FILE_BYTES:  # a file that grew while being read
+                raise SceneError(field, f"{path} has more than {MAX_FILE_BYTES} bytes; at most that many are read")
+            chunks.append(chunk)
+    except OSError as err:
+        raise SceneError(field, f"cannot read {path}: {err.strerror or err}") from None
+    finally:
+        os.close(fd)
+    return parse_json(decode(b"".join(chunks), f"{field}", str(path)), field, str(path))
+
+
+def check_output_path(path: Any, field: str) -> None:
+    """A path a command will write to, checked before any work starts: a name (not a folder, not a FIFO or
+    device) in an existing, writable folder. Raises :class:`SceneError` on ``field``."""
+    if not isinstance(path, str) or not path or "\x00" in path:
+        raise SceneError(field, f"not a file name: {_show(path)}")
+    if path.endswith(os.sep) or os.path.isdir(path):
+        raise SceneError(field, f"{path} is a folder; name a file in it")
+    try:
+        info = os.stat(path)
+    except OSError:
+        info = None
+    if info is not None and not stat.S_ISREG(info.st_mode):
+        raise SceneError(field, f"{path} is not a regular file ({_file_kind(info.st_mode)})")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise SceneError(field, f"cannot write {path}: no folder {folder}")
+    if not os.access(folder, os.W_OK) or info is not None and not os.access(path, os.W_OK):
+        raise SceneError(field, f"cannot write {path}: permission denied")
+
+
+def _file_kind(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a plain file"
+
+
+_BOMS = ((b"\x00\x00\xfe\xff", "UTF-32 (big-endian)"), (b"\xff\xfe\x00\x00", "UTF-32 (little-endian)"),
+         (b"\xfe\xff", "UTF-16 (big-endian)"), (b"\xff\xfe", "UTF-16 (little-endian)"))
+
+
+def decode(data: bytes, field: str, where: str) -> str:
+    """``data`` as UTF-8 text (a leading byte-order mark dropped); other encodings refused by name."""
+    if data.startswith(b"\xef\xbb\xbf"):
+        data = data[3:]
+    else:
+        for bom, name in _BOMS:
+            if data.startswith(bom):
+                raise SceneError(field, f"{where} is {name} text; save it as UTF-8")
+    if b"\x00" in data:  # never in JSON text (a NUL must be escaped in a string): a wide encoding, or binary
+        raise SceneError(field, f"{where} is {_wide_encoding(data)}")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise SceneError(field, f"{where} is not UTF-8 text (byte {err.start} is {data[err.start]:#04x}; Latin-1 "
+                                "or another 8-bit encoding?); save it as UTF-8") from None
+
+
+def _wide_encoding(data: bytes) -> str:
+    """What a text with NUL bytes and no byte-order mark is, by where its NULs are (ASCII JSON in UTF-16 has
+    every other byte NUL; in UTF-32, three in four)."""
+    head = data[:64]
+    for name, width, keep in (("UTF-32 (big-endian)", 4, 3), ("UTF-32 (little-endian)", 4, 0),
+                              ("UTF-16 (big-endian)", 2, 1), ("UTF-16 (little-endian)", 2, 0)):
+        if len(head) >= 2 * width and all(b == 0 for i, b in enumerate(head) if i % width != keep):
+            return f"{name} text without a byte-order mark; save it as UTF-8"
+    return "a binary file, not UTF-8 JSON text"
+
+
+def _int_of_reasonable_size(text: str) -> int:
+    if len(text.lstrip("-")) > MAX_INT_DIGITS:
+        raise _HugeInt(len(text.lstrip("-")))
+    return int(text)
+
+
+class _HugeInt(Exception):
+    pass
+
+
+def _locate_digits(text: str, n: int) -> str:
+    """`` (line L, column C)`` of the first run of exactly ``n`` digits in ``text`` (the number json refused)."""
+    import re
+
+    match = re.search(rf"(?<![0-9.])-?[0-9]{{{n}}}(?![0-9.eE])", text)
+    if match is None:
+        return ""
+    line = text.count("\n", 0, match.start()) + 1
+    return f" (line {line}, column {match.start() - text.rfind(chr(10), 0, match.start())})"
+
+
+def parse_json(text: str, field: str, where: str) -> Any:
+    """``json.loads(text)``, every failure a one-line :class:`SceneError` on ``field`` (integers: see
+    :func:`read_json`)."""
+    try:
+        return json.loads(text, parse_int=_int_of_reasonable_size)
+    except json.JSONDecodeError as err:
+        raise SceneError(field, f"invalid JSON in {where} ({err.msg} at line {err.lineno}, column {err.colno})") \
+            from None
+    except _HugeInt as err:
+        raise SceneError(field, f"an integer of {err.args[0]} digits in {where}{_locate_digits(text, err.args[0])}; "
+                                "numbers that large are refused") from None
+    except RecursionError:
+        raise SceneError(field, f"JSON nested too deeply in {where}") from None
+    except ValueError as err:  # anything else json refuses
+        raise SceneError(field, f"invalid JSON in {where} ({err})") from None
 
 
 def boolean(value: Any, field: str) -> bool:

@@ -21,6 +21,8 @@ import os
 import sys
 
 MODES = ("easy", "hard")
+PLUGIN_HELP = ("import this Python module first (repeatable), e.g. one that registers shields with "
+               "shieldpis.register_shield (shields of installed packages' shieldpis.shields entry points need none)")
 TRAFFIC = ("homogeneous", "heterogeneous", "released")
 
 
@@ -60,6 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     from shieldpis import __version__
 
     parser.add_argument("--version", action="version", version=f"shieldpis {__version__}")
+    parser.add_argument("--plugin", metavar="MODULE", action="append", default=[], help=PLUGIN_HELP)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     demo = sub.add_parser("demo", help="run a seeded episode batch of the paper scenario and print a table")
@@ -124,6 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     compare.add_argument("--plot", metavar="PATH", help="also write a bar chart (PNG, matplotlib) to PATH")
     compare.add_argument("--no-progress", action="store_true", help="no progress bar")
+    for command in (demo, bench, certify, compare):  # also after the command: shieldpis certify --plugin m ...
+        command.add_argument("--plugin", metavar="MODULE", action="append", dest="plugin_here", default=[],
+                             help=PLUGIN_HELP)
     return parser
 
 
@@ -144,7 +150,10 @@ def _cmd_scene(args) -> int:
     import gymnasium as gym
 
     from shieldpis import ENV_ID, Scene
+    from shieldpis._validate import check_output_path
 
+    if args.output:
+        check_output_path(args.output, "output")  # before the env runs: nothing is written on error
     env = gym.make(ENV_ID, config={"mode": args.mode, "traffic": args.traffic})
     env.reset(seed=args.seed)
     scene = Scene.from_highway_env(env)
@@ -247,16 +256,11 @@ def _cmd_bench(args) -> int:
 
 def _cmd_verify(args) -> int:
     from shieldpis import Scene
+    from shieldpis._validate import read_json
     from shieldpis.verify import verify
 
     scene = Scene.from_json(args.scene)
-    try:
-        with open(args.result) as f:
-            result = json.load(f)
-    except OSError as err:
-        raise BadInput(f"result: cannot read {args.result}: {err.strerror or err}") from None
-    except json.JSONDecodeError as err:
-        raise BadInput(f"result: not valid JSON ({err.msg} at line {err.lineno})") from None
+    result = read_json(args.result, "result")  # a regular UTF-8 file of JSON, or a SceneError naming "result"
     try:
         violations = verify(scene, result, kernel=args.kernel, rerun=not args.no_rerun)
     except ValueError as err:
@@ -269,15 +273,17 @@ def _cmd_compare(args) -> int:
     from shieldpis import compare
 
     shields = tuple(args.shield or compare.SHIELDS)
+    _check_shields(shields)
     if args.plot:
-        folder = os.path.dirname(os.path.abspath(args.plot))
-        if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
-            raise BadInput(f"plot: cannot write {args.plot}: no writable folder {folder}")
+        try:
+            compare.check_plot_path(args.plot)  # before any episode runs
+        except ValueError as err:
+            raise BadInput(str(err)) from None
     report = compare.compare(args.episodes, args.seed, args.mode, args.traffic, shields, not args.no_progress,
-                             isolate=True)
-    if args.plot:
+                             isolate=True, plugins=tuple(args.plugin))
+    print(compare.to_json(report) if args.json else "\n".join(compare.format_compare(report)), flush=True)
+    if args.plot:  # after the table, so that a failure to draw cannot lose it
         compare.plot_compare(report, args.plot)
-    print(compare.to_json(report) if args.json else "\n".join(compare.format_compare(report)))
     return 0
 
 
@@ -285,7 +291,52 @@ COMMANDS = {"demo": _cmd_demo, "scene": _cmd_scene, "validate": _cmd_validate, "
             "certify": _cmd_certify, "verify": _cmd_verify, "compare": _cmd_compare}
 
 
+def _check_shields(names) -> None:
+    """Every name a registered shield (after the plugins were imported), else BadInput naming ``shield``."""
+    from shieldpis.shields import registered_shields
+
+    known = registered_shields()
+    for name in names:
+        if name not in known:
+            raise BadInput(f"shield: unknown shield {name!r} (known: {known})")
+
+
+def _check_environment() -> None:
+    """The environment variables shieldpis reads, checked before any work starts."""
+    from shieldpis.models._ckernel import KERNELS
+
+    kernel = os.environ.get("SHIELDPIS_KERNEL")
+    if kernel is not None and kernel not in KERNELS:
+        raise BadInput(f"SHIELDPIS_KERNEL: must be one of {list(KERNELS)} or unset, got {kernel!r}")
+
+
+def _load_plugins(modules) -> None:
+    from shieldpis.shields.base import load_plugin
+
+    for module in modules:
+        try:
+            load_plugin(module)
+        except ValueError as err:
+            raise BadInput(str(err)) from None
+
+
 def main(argv: list[str] | None = None) -> int:
+    """The command line; returns the exit status. A closed standard output (``shieldpis ... | head``) ends
+    the command quietly with status 141, as a command killed by SIGPIPE ends."""
+    try:
+        try:
+            return _main(argv)
+        finally:  # --help and usage errors leave by SystemExit: their output is flushed here too
+            sys.stdout.flush()  # here, so that a broken pipe is met inside the try, not at interpreter exit
+    except BrokenPipeError:
+        try:  # what is left in the buffer must not be flushed again at exit (Python's documented recipe)
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 141
+
+
+def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
@@ -294,7 +345,12 @@ def main(argv: list[str] | None = None) -> int:
     from shieldpis import SceneError
 
     try:
+        args.plugin = [*args.plugin, *getattr(args, "plugin_here", [])]
+        _check_environment()
+        _load_plugins(args.plugin)
         return COMMANDS[args.command](args)
+    except BrokenPipeError:
+        raise
     except (SceneError, BadInput) as err:  # bad input: one line naming the field
         print(f"shieldpis: error: {_one_line(err)}", file=sys.stderr)
         return 2

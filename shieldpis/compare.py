@@ -22,6 +22,7 @@ skipped, with a note):
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 
@@ -60,9 +61,14 @@ class _Deviation:
         return self.total / self.count if self.count else float("nan")
 
 
-def _row(name: str, episodes: int, seed: int, mode: str, traffic: str, progress: bool) -> dict:
-    """One shield's row of the table (runs the episodes)."""
+def _row(name: str, episodes: int, seed: int, mode: str, traffic: str, progress: bool, plugins=()) -> dict:
+    """One shield's row of the table (runs the episodes); ``plugins``: modules to import first (a worker
+    process does not inherit the registrations of the parent)."""
     from shieldpis.bench import run_episodes
+    from shieldpis.shields.base import load_plugin
+
+    for module in plugins:
+        load_plugin(module)
 
     deviation = _Deviation()
     r = run_episodes(name, episodes, seed, mode, traffic, progress=progress, on_step=deviation)
@@ -78,11 +84,12 @@ def _row(name: str, episodes: int, seed: int, mode: str, traffic: str, progress:
 
 
 def compare(episodes: int = 1000, seed: int = 0, mode: str = "hard", traffic: str = "homogeneous",
-            shields=SHIELDS, progress: bool = True, isolate: bool = False) -> dict:
+            shields=SHIELDS, progress: bool = True, isolate: bool = False, plugins=()) -> dict:
     """Run every registered shield of ``shields`` on the same seeded episodes; returns ``{"episodes", "seed",
     "mode", "traffic", "rows": [per-shield metrics], "skipped": [notes]}`` (metrics: the module docstring
     and :func:`shieldpis.bench.run_episodes`). ``isolate``: each shield in its own process, so that a shield
-    whose native code aborts the interpreter is reported as a note instead of ending the comparison."""
+    whose native code aborts the interpreter is reported as a note instead of ending the comparison;
+    ``plugins``: modules each process imports first (``shieldpis compare --plugin``)."""
     from shieldpis.shields import registered_shields
 
     known = registered_shields()
@@ -92,7 +99,7 @@ def compare(episodes: int = 1000, seed: int = 0, mode: str = "hard", traffic: st
             skipped.append(f"{name}: not registered (known: {', '.join(known)}), skipped")
             continue
         if not isolate:
-            rows.append(_row(name, episodes, seed, mode, traffic, progress))
+            rows.append(_row(name, episodes, seed, mode, traffic, progress, tuple(plugins)))
             continue
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
@@ -100,7 +107,7 @@ def compare(episodes: int = 1000, seed: int = 0, mode: str = "hard", traffic: st
 
         with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
             try:
-                rows.append(pool.submit(_row, name, episodes, seed, mode, traffic, progress).result())
+                rows.append(pool.submit(_row, name, episodes, seed, mode, traffic, progress, tuple(plugins)).result())
             except BrokenProcessPool:
                 skipped.append(f"{name}: its process ended abnormally (native code aborted); no row")
     return {"episodes": episodes, "seed": seed, "mode": mode, "traffic": traffic, "rows": rows, "skipped": skipped}
@@ -128,8 +135,30 @@ def _num(x, width: int, digits: int) -> str:
     return f"{'n/a':>{width}}" if x is None else f"{x:>{width}.{digits}f}"
 
 
+PLOT_FORMATS = ("png", "pdf", "svg")  # what --plot writes, chosen by the file's suffix
+
+
+def check_plot_path(path: str) -> None:
+    """``--plot PATH``, checked before any episode runs: its suffix names one of :data:`PLOT_FORMATS` (a path
+    without one, ``--plot plot``, is refused rather than silently written as ``plot.png``; ``.json`` or
+    ``.txt`` is refused, not written as a picture under a misleading name), and it is a file that can be
+    written (not a folder). Raises ``ValueError`` starting ``plot:``."""
+    from shieldpis._validate import SceneError, check_output_path
+
+    try:
+        check_output_path(path, "plot")
+    except SceneError as err:
+        raise ValueError(str(err)) from None
+    suffix = os.path.splitext(path)[1].lower().lstrip(".")
+    if suffix not in PLOT_FORMATS:
+        got = f"suffix .{suffix}" if suffix else "no suffix"
+        raise ValueError(f"plot: {path} has {got}; the chart is written as one of "
+                         f"{', '.join('.' + f for f in PLOT_FORMATS)}, chosen by the suffix")
+
+
 def plot_compare(report: dict, path: str) -> None:
-    """A bar chart of the four headline metrics per shield, written to ``path`` (matplotlib, Agg)."""
+    """A bar chart of the four headline metrics per shield, written to ``path`` (matplotlib, Agg), in the
+    format its suffix names (:func:`check_plot_path`)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -147,7 +176,7 @@ def plot_compare(report: dict, path: str) -> None:
         ax.tick_params(labelsize=8)
     fig.suptitle(f"{report['episodes']} seeded {report['mode']}-mode episodes, random policy", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, format=os.path.splitext(path)[1].lower().lstrip(".") or None)
     plt.close(fig)
 
 
@@ -187,4 +216,4 @@ def qp_breakdown(n_scenes: int = 50, seed: int = 0) -> str:
             f"roll-outs per decision median {np.median(rollouts):.0f} (max {max(rollouts)}); OSQP solves: "
             f"{len(solves)}, {solve_txt}; SEM fallbacks {fallbacks}/{n_scenes}; decisions needing no QP "
             f"{no_qp}/{n_scenes}")
-__all__ = ["SHIELDS", "compare", "format_compare", "plot_compare", "qp_breakdown"]
+__all__ = ["PLOT_FORMATS", "SHIELDS", "check_plot_path", "compare", "format_compare", "plot_compare", "qp_breakdown"]

@@ -49,6 +49,11 @@ DEFAULT_LENGTH, DEFAULT_WIDTH = 5.0, 2.0  # [m] highway-env Vehicle.LENGTH, WIDT
 IDM_DELTA = 4.0  # [] highway-env IDMVehicle.DELTA
 LANE_CHANGE_DELAY = 1.0  # [s] highway-env IDMVehicle.LANE_CHANGE_DELAY
 SPEED_LIMIT = 50.0  # [m/s] largest |speed| accepted in a file (highway-env clips at 40)
+# Scene size limits, checked at load: a shield's decision on one interaction cluster grows faster than
+# linearly with its CAVs and vehicles, and a scene above these is refused at once instead of running for
+# minutes (or out of memory). Decision times measured at the limits: docs/guarantees.md, scripts/scene_limits.py.
+MAX_VEHICLES = 128  # [] vehicles (CAVs and HVs) in one scene
+MAX_CAVS = 16  # [] CAVs in one scene
 
 _VEHICLE_KEYS = {"id", "kind", "style", "x", "y", "heading", "speed", "length", "width", "lane", "target_lane",
                  "target_speed", "crashed", "lane_change_timer", "delta", "impact"}
@@ -115,6 +120,7 @@ class Scene:
         self._check()
 
     def _check(self) -> None:
+        _check_size(len(self.ids), int(np.sum(self.is_cav)))
         _check_speed_grid(self.cav_target_speeds)
         seen = set()
         for i, vid in enumerate(self.ids):
@@ -254,25 +260,13 @@ class Scene:
 
     @classmethod
     def from_json(cls, source: str | Path) -> Scene:
-        """A scene from a file path, or from JSON text (a string starting with ``{``)."""
-        if isinstance(source, str) and source.lstrip().startswith("{"):
-            text, where = source, "scene"
-        else:
-            try:
-                text, where = Path(source).read_text(), str(source)
-            except OSError as err:
-                raise SceneError("scene", f"cannot read {source}: {err.strerror or err}") from None
-            except ValueError:  # an embedded null byte, which no file name holds
-                raise SceneError("scene", f"not a file name: {source!r}") from None
-            except UnicodeDecodeError:
-                raise SceneError("scene", f"{source} is not UTF-8 text") from None
-        try:
-            data = json.loads(text)  # NaN / Infinity parse to floats, refused below by the field they are in
-        except json.JSONDecodeError as err:
-            raise SceneError("scene", f"invalid JSON in {where} (line {err.lineno}, column {err.colno})") from None
-        except RecursionError:
-            raise SceneError("scene", f"JSON nested too deeply in {where}") from None
-        return cls.from_dict(data)
+        """A scene from a file path, or from JSON text (a string starting with ``{``). A file must be a
+        regular file of UTF-8 text (a byte-order mark allowed); anything else is refused by what it is."""
+        if isinstance(source, str) and source.lstrip("\ufeff \t\r\n").startswith("{"):
+            data = v.parse_json(source.lstrip("\ufeff"), "scene", "scene")
+        else:  # a regular file only, UTF-8 (BOM or not), other encodings named: _validate.read_json
+            data = v.read_json(source, "scene")
+        return cls.from_dict(data)  # NaN / Infinity parse to floats, refused by the field they are in
 
     @classmethod
     def from_dict(cls, data: Any) -> Scene:
@@ -291,7 +285,9 @@ class Scene:
             _check_speed_grid(cav_speeds)  # before the vehicles: a CAV without a target speed snaps to it
         columns = {name: [] for name in ("ids", "is_cav", *_FLOAT_FIELDS, "lane", "target_lane", "style",
                                          "crashed")}
-        for i, raw in enumerate(v.sequence(v.required(data, "vehicles", ""), "vehicles")):
+        raw_vehicles = v.sequence(v.required(data, "vehicles", ""), "vehicles")
+        _check_size(len(raw_vehicles), sum(isinstance(r, Mapping) and r.get("kind") == "cav" for r in raw_vehicles))
+        for i, raw in enumerate(raw_vehicles):
             f = f"vehicles[{i}]"
             raw = v.mapping(raw, f)
             v.known_keys(raw, _VEHICLE_KEYS, f)
@@ -387,6 +383,15 @@ def speed_grid_problem(grid) -> str | None:
     if g.ndim != 1 or g.size < 2 or not np.all(np.isfinite(g)) or np.any(np.diff(g) <= 0):
         return f"must be a strictly increasing list of at least two finite speeds, got {g.tolist()}"
     return None
+
+
+def _check_size(n_vehicles: int, n_cavs: int) -> None:
+    """The declared scene size limits (:data:`MAX_VEHICLES`, :data:`MAX_CAVS`), with the reason."""
+    why = "a decision's time grows faster than linearly with the vehicles of one cluster; see docs/guarantees.md"
+    if n_vehicles > MAX_VEHICLES:
+        raise SceneError("vehicles", f"{n_vehicles} vehicles; a scene holds at most {MAX_VEHICLES} ({why})")
+    if n_cavs > MAX_CAVS:
+        raise SceneError("vehicles", f"{n_cavs} CAVs; a scene holds at most {MAX_CAVS} ({why})")
 
 
 def _check_speed_grid(speeds: tuple[float, ...]) -> None:

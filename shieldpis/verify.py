@@ -45,6 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shieldpis._validate import _show
 from shieldpis.geometry.sat import boxes_from_states, separation
 from shieldpis.scene import Scene
 
@@ -56,6 +57,8 @@ from shieldpis.scene import Scene
 RERUN_TOL = 1e-9
 DEFAULT_ACCELERATION_BOUNDS = (-9.0, 6.0)  # [m/s2] override limits of a result that declares none (the qp's)
 MOTION_TOL = 1e-9  # [m, m/s, rad] per sample: rounding of the model's own arithmetic in the motion checks
+POSITION_LIMIT = 1e7  # [m] largest |x|, |y| of a trajectory handed to a kernel (python-fcl crashes near 1e154)
+HEADING_LIMIT = 1e4  # [rad] largest |heading| of a trajectory handed to a kernel
 
 
 @dataclass(frozen=True)
@@ -157,7 +160,7 @@ def _claim_from_dict(d: Mapping, scene: Scene) -> _Claim:
             raise ValueError(f"result.trajectories.{vid}: missing (every vehicle of the scene needs one)")
         try:
             arr = np.asarray(trajs[vid], dtype=float)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError, RecursionError):
             raise ValueError(f"result.trajectories.{vid}: must be a list of [x, y, heading, speed]") from None
         if arr.ndim != 2 or arr.shape[1] != 4 or arr.shape[0] < 1:
             raise ValueError(f"result.trajectories.{vid}: must be a list of [x, y, heading, speed]")
@@ -175,11 +178,11 @@ def _claim_from_dict(d: Mapping, scene: Scene) -> _Claim:
             raise ValueError(f"result.agents.{cid}.certified: must be true or false")
         certified[str(cid)] = ok
     sd = d.get("safety_distance", 0.0)
-    if isinstance(sd, bool) or not isinstance(sd, (int, float)) or not np.isfinite(sd) or sd < 0:
-        raise ValueError(f"result.safety_distance: must be a number >= 0, got {sd!r}")
+    if isinstance(sd, bool) or not isinstance(sd, (int, float)) or not 0 <= sd <= 50:
+        raise ValueError(f"result.safety_distance: must be a number in [0, 50] m, got {_show(sd)}")
     dt = _field(d, "dt")
-    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not np.isfinite(dt) or dt <= 0:
-        raise ValueError(f"result.dt: must be a positive number, got {dt!r}")
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not 0 < dt <= 1:
+        raise ValueError(f"result.dt: must be a positive number of seconds up to 1, got {_show(dt)}")
     actions = d.get("actions", {})
     if not isinstance(actions, Mapping):
         raise ValueError("result.actions: must be an object of CAV id -> action code")
@@ -192,8 +195,8 @@ def _claim_from_dict(d: Mapping, scene: Scene) -> _Claim:
             and bounds[0] <= 0 <= bounds[1]):
         raise ValueError("result.acceleration_bounds: must be [lo, hi] m/s2 with lo <= 0 <= hi")
     horizon = d.get("horizon", 8)
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise ValueError(f"result.horizon: must be a positive integer, got {horizon!r}")
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or not 1 <= horizon <= 100:
+        raise ValueError(f"result.horizon: must be an integer in 1-100, got {_show(horizon)}")
     scene_ok = d.get("certified", all(certified.values()))
     if not isinstance(scene_ok, bool):
         raise ValueError("result.certified: must be true or false")
@@ -234,6 +237,8 @@ def verify(scene: Scene, result, kernel: str | None = None, rerun: bool = True) 
 
     ``result``: a :class:`~shieldpis.shields.base.ShieldResult` or a ``shieldpis.result/1`` dict. Raises
     ``ValueError`` naming the field when the result cannot be read."""
+    if not isinstance(result, Mapping) and not hasattr(result, "trajectories"):
+        raise ValueError(f"result: must be a shieldpis.result/1 object or a ShieldResult, got {type(result).__name__}")
     claim = _claim_from_dict(result, scene) if isinstance(result, Mapping) else _claim_from_result(result, scene)
     kernel = kernel or ("sat" if claim.kernel == "fcl" else "fcl")
     if kernel not in ("sat", "fcl"):
@@ -243,6 +248,11 @@ def verify(scene: Scene, result, kernel: str | None = None, rerun: bool = True) 
     if not np.all(np.isfinite(states)):
         bad = np.argwhere(~np.isfinite(states).all(axis=-1))[0]
         return [Violation(scene.ids[int(bad[0])], int(bad[1]), None, "trajectory is not finite")]
+    limits = np.array([POSITION_LIMIT, POSITION_LIMIT, HEADING_LIMIT, np.inf])
+    if np.any(np.abs(states) > limits):  # before any kernel: python-fcl's AABB tree crashes on huge coordinates
+        bad = np.argwhere((np.abs(states) > limits).any(axis=-1))[0]
+        return [Violation(scene.ids[int(bad[0])], int(bad[1]), None,
+                          f"trajectory leaves |x|, |y| <= {POSITION_LIMIT:g} m, |heading| <= {HEADING_LIMIT:g} rad")]
     motion, flags = _motion(scene, claim, rerun)  # sample 0, physical bounds, re-derivation: assert_sound's own
     out += motion
     for cid in scene.cav_ids:
@@ -376,9 +386,9 @@ def _motion(scene: Scene, claim: _Claim, rerun: bool):
                     rerun_out.append(Violation(scene.ids[i], k, None,
                                                "crash flags differ from the re-derived roll-out's"))
     crashed = claim.crashed if claim.crashed is not None else flags
-    out += physical_violations(scene, states, claim.dt, crashed, claim.accelerations, claim.acceleration_bounds,
-                               checked=certified)
-    return out + rerun_out, flags
+    physical = physical_violations(scene, states, claim.dt, crashed, claim.accelerations, claim.acceleration_bounds,
+                                   checked=certified)
+    return out + rerun_out + physical, flags  # the re-derivation's first: it says what the trajectories should be
 
 
 def _override_rows(scene: Scene, accelerations, n: int, bounds) -> tuple[np.ndarray, list[Violation]]:

@@ -137,19 +137,72 @@ class Shield(Protocol):
 
 
 _REGISTRY: dict[str, Callable[..., Shield]] = {}
+ENTRY_POINT_GROUP = "shieldpis.shields"  # packaging entry points: name = shield name, object = shield class
+_PLUGIN_ERRORS: dict[str, str] = {}  # entry-point name -> why it did not load
+_ENTRY_POINTS_LOADED = False
+
+
+def _qualname(cls) -> str:
+    return f"{getattr(cls, '__module__', '?')}.{getattr(cls, '__qualname__', repr(cls))}"
 
 
 def register_shield(name: str):
-    """Class decorator: make ``make_shield(name, **config)`` build this shield."""
+    """Class decorator: make ``make_shield(name, **config)`` build this shield (and the CLI's ``--shield
+    name``, in a process that imported the class's module: ``shieldpis --plugin module``, or an entry point
+    of the ``shieldpis.shields`` group).
+
+    Registering the same class again under the same name changes nothing; so does a class of the same
+    module and qualified name, which replaces the old one (a notebook cell run again, ``importlib.reload``).
+    A different class under a name already taken is a ``ValueError`` that names both classes."""
+    if not isinstance(name, str) or not name or name != name.strip() or not name.isprintable():
+        raise ValueError(f"shield name: must be a non-empty printable string without surrounding spaces, "
+                         f"got {name!r}")
 
     def deco(cls):
-        if name in _REGISTRY and _REGISTRY[name] is not cls:
-            raise ValueError(f"shield {name!r} is already registered")
+        old = _REGISTRY.get(name)
+        if old is not None and old is not cls and _qualname(old) != _qualname(cls):
+            raise ValueError(f"shield {name!r} is already registered to {_qualname(old)}; {_qualname(cls)} "
+                             "cannot take the name")
         _REGISTRY[name] = cls
         cls.name = name
         return cls
 
     return deco
+
+
+def load_plugin(module: str) -> None:
+    """Import ``module`` (e.g. one whose classes call :func:`register_shield`); any failure is a one-line
+    ``ValueError`` starting ``plugin:``. What ``shieldpis --plugin module`` does."""
+    import importlib
+
+    if not isinstance(module, str) or not module or not all(part.isidentifier() for part in module.split(".")):
+        raise ValueError(f"plugin: {module!r} is not a module name (dotted Python identifiers)")
+    try:
+        importlib.import_module(module)
+    except Exception as err:  # a plugin's own failure, whatever it is, is reported, not raised through
+        raise ValueError(f"plugin: importing {module!r} failed: {type(err).__name__}: {err}") from None
+
+
+def _load_entry_points() -> None:
+    """Register the shields of the ``shieldpis.shields`` entry-point group, once per process. An entry point
+    ``name = "package.module:Class"`` registers ``Class`` under ``name``; one that names a module registers
+    what the module registers when imported. A plugin that fails to load is kept out, and the reason shows
+    when its name is asked for (``make_shield``), so that one broken package cannot stop the others."""
+    global _ENTRY_POINTS_LOADED
+    if _ENTRY_POINTS_LOADED:
+        return
+    _ENTRY_POINTS_LOADED = True
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        try:
+            obj = ep.load()
+            if isinstance(obj, type):
+                register_shield(ep.name)(obj)
+            elif ep.name not in _REGISTRY:
+                raise ValueError(f"{ep.value} registered no shield named {ep.name!r}")
+        except Exception as err:  # noqa: BLE001 - a broken plugin is reported, not raised at import
+            _PLUGIN_ERRORS[ep.name] = f"{ep.value}: {type(err).__name__}: {err}"
 
 
 def registered_shields() -> list[str]:
@@ -163,7 +216,8 @@ def make_shield(name: str, **config) -> Shield:
     try:
         cls = _REGISTRY[name]
     except (KeyError, TypeError):
-        raise ValueError(f"shield: unknown shield {name!r} (known: {sorted(_REGISTRY)})") from None
+        why = f"; its plugin did not load ({_PLUGIN_ERRORS[name]})" if name in _PLUGIN_ERRORS else ""
+        raise ValueError(f"shield: unknown shield {name!r} (known: {sorted(_REGISTRY)}){why}") from None
     import inspect
 
     params = inspect.signature(cls).parameters
@@ -175,10 +229,13 @@ def make_shield(name: str, **config) -> Shield:
 
 
 def _load_builtins() -> None:
+    """The built-in shields, then the installed plugins (entry points)."""
     import shieldpis.shields.fcl  # noqa: F401  (python-fcl)
     import shieldpis.shields.none  # noqa: F401
     import shieldpis.shields.qp  # noqa: F401  (OSQP, scipy)
     import shieldpis.shields.sem  # noqa: F401
+
+    _load_entry_points()
 
 
 def _finite_or_none(x: float):
@@ -275,5 +332,5 @@ def check_common_config(horizon, safety_distance, intent_model, prediction_model
         raise ValueError(f"prediction_model: must be one of {sorted(PREDICTION_MODELS)}, got {prediction_model!r}")
 
 
-__all__ = ["Certificate", "Shield", "ShieldResult", "certify_trajectories", "make_shield", "register_shield",
-           "registered_shields"]
+__all__ = ["Certificate", "Shield", "ShieldResult", "certify_trajectories", "load_plugin", "make_shield",
+           "register_shield", "registered_shields"]
