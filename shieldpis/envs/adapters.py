@@ -307,15 +307,214 @@ def benchmark(n_runs: int = 21, warmup_decisions: int = 10, seed: int = 0) -> di
     return timings
 
 
+# -------------------------------------------------------------------- stock envs: what the shield models
+
+
+# Config keys of highway-env's envs (and ours) that change how vehicles move, and how the wrapper takes each:
+# modelled (read from the env, so the prediction runs the same world) or refused by name.
+BEHAVIOUR_KEYS: dict[str, str] = {
+    "action": "DiscreteMetaAction (or a MultiAgentAction of them) with both lateral and longitudinal meta-actions; "
+              "other action types refused",
+    "action.target_speeds": "modelled: the CAVs' speed set-points are read from the controlled vehicles",
+    "simulation_frequency": "modelled: the shield's frame length, 1 / simulation_frequency",
+    "policy_frequency": "modelled: frames per decision, simulation_frequency // policy_frequency (as the env "
+                        "steps), and the horizon in decisions (horizon_s / decision period)",
+    "other_vehicles_type": "modelled for IDMVehicle, AggressiveVehicle, DefensiveVehicle (the prediction's "
+                           "styles); any other class refused",
+    "controlled_vehicles": "modelled: every controlled vehicle is a CAV; more than one needs a MultiAgentAction",
+    "lanes_count": "modelled: the road is read from the env at every step (StraightLane and SineLane lanes)",
+    "before_merge_length": "modelled: road geometry, read from the env",
+    "converge_merge_length": "modelled: road geometry, read from the env",
+    "parallel_merge_length": "modelled: road geometry, read from the env",
+    "after_merge_length": "modelled: road geometry, read from the env",
+    "length": "modelled: road geometry, read from the env",
+    "roundabout_lanes": "road geometry: circular lanes, refused when read",
+    "roundabout_radius": "road geometry: circular lanes, refused when read",
+    "neighbour_vehicles_connected_lanes": "False only (the models search neighbours on the current and target "
+                                          "lanes, as highway-env does by default); True refused",
+    "manual_control": "False only (the keyboard would override the executed actions); True refused",
+    "spawn_probability": "refused when positive (vehicles that enter during the horizon are not predicted)",
+    "vehicles_count": "initial traffic only; the state is read at every step",
+    "vehicles_density": "initial traffic only; the state is read at every step",
+    "initial_vehicle_count": "initial traffic only; the state is read at every step",
+    "initial_lane_id": "initial traffic only; the state is read at every step",
+    "ego_spacing": "initial traffic only; the state is read at every step",
+}
+# keys that do not change vehicle behaviour: observation, reward, termination, rendering
+PASSIVE_KEYS = frozenset({
+    "observation", "observation_backend", "duration", "collision_reward", "right_lane_reward", "high_speed_reward",
+    "lane_change_reward", "reward_speed_range", "normalize_reward", "offroad_terminal", "merging_speed_reward",
+    "goal_reward", "arrived_reward", "action_reward", "left_lane_reward", "left_lane_constraint", "reward_weights",
+    "success_goal_reward", "headway_time", "headway_cost", "merging_lane_cost", "lane_centering_cost",
+    "lane_centering_reward", "terminate_off_road", "destination", "incoming_vehicle_destination", "screen_width",
+    "screen_height", "centering_position", "scaling", "show_trajectories", "render_agent", "offscreen_rendering",
+    "real_time_rendering", "no_lanes", "speed_limit", "other_vehicles", "block_lane", "force_decision",
+})
+# the reference env's own keys (shieldpis.envs.highway_merge): traffic draws and reward variants
+OWN_ENV_KEYS = frozenset({"mode", "traffic", "reward", "n_cavs", "n_hvs"})
+HV_TYPES = {f"{cls.__module__}.{cls.__name__}" for cls in HV_CLASSES}
+
+
+def check_env_config(env, allow_keys=()) -> None:
+    """Refuse, with a ``ValueError`` whose message starts with the key, a highway-env env whose config
+    changes vehicle behaviour in a way the shield's prediction does not model (:data:`BEHAVIOUR_KEYS`), or
+    holds a key of unknown effect (not in :data:`BEHAVIOUR_KEYS` or :data:`PASSIVE_KEYS`; ``allow_keys``
+    accepts such keys on the caller's word). Reads the config only: see :func:`check_env_state` for what the
+    env builds at reset."""
+    from highway_env import utils
+
+    base = getattr(env, "unwrapped", env)
+    config = getattr(base, "config", None)
+    if not isinstance(config, Mapping):
+        raise ValueError("env: not a highway-env env (it has no config)")
+    known = set(BEHAVIOUR_KEYS) | PASSIVE_KEYS | OWN_ENV_KEYS | set(allow_keys)
+    for key in config:
+        if key not in known:
+            raise ValueError(f"{key}: config key of unknown effect on vehicle behaviour; refused (pass "
+                             f"allow_keys=[{key!r}] if it changes none)")
+    sim_f, pol_f = config.get("simulation_frequency"), config.get("policy_frequency")
+    if not (isinstance(sim_f, numbers.Real) and isinstance(pol_f, numbers.Real) and sim_f > 0 and pol_f > 0):
+        raise ValueError(f"simulation_frequency: needs positive simulation and policy frequencies, got {sim_f!r}, "
+                         f"{pol_f!r}")
+    if int(sim_f // pol_f) < 1:
+        raise ValueError(f"policy_frequency: {pol_f} Hz is above the simulation frequency {sim_f} Hz")
+    if config.get("neighbour_vehicles_connected_lanes", False):
+        raise ValueError("neighbour_vehicles_connected_lanes: True is not modelled (the prediction looks for "
+                         "neighbours on the current and target lanes only, highway-env's default)")
+    if config.get("manual_control", False):
+        raise ValueError("manual_control: True lets the keyboard override the executed actions")
+    if config.get("spawn_probability", 0):
+        raise ValueError(f"spawn_probability: {config['spawn_probability']} > 0 brings vehicles in that no "
+                         "prediction contains")
+    hv_type = config.get("other_vehicles_type", "highway_env.vehicle.behavior.IDMVehicle")
+    try:
+        cls = utils.class_from_path(hv_type) if isinstance(hv_type, str) else hv_type
+    except (ImportError, AttributeError, ValueError):
+        raise ValueError(f"other_vehicles_type: cannot import {hv_type!r}") from None
+    if cls not in HV_CLASSES:
+        raise ValueError(f"other_vehicles_type: {getattr(cls, '__name__', cls)} is not modelled (the prediction "
+                         "knows IDMVehicle, AggressiveVehicle and DefensiveVehicle)")
+
+
+def check_env_state(env) -> None:
+    """Refuse (``ValueError`` naming the attribute) an env whose vehicles, as built at reset, behave in a way
+    the prediction does not model: controlled vehicles that are not plain MDPVehicles, more controlled
+    vehicles than the action controls, vehicles that cannot collide or HVs whose lane changes are switched
+    off, HVs with a route. Lanes and HV classes are checked by :meth:`Scene.from_highway_env`; HVs that do not
+    check collisions with each other (``highway-fast-v0``) are modelled (see :func:`hv_pairs_in_reach`)."""
+    from highway_env.envs.common.action import MultiAgentAction
+
+    base = getattr(env, "unwrapped", env)
+    controlled = list(base.controlled_vehicles)
+    if not isinstance(base.action_type, MultiAgentAction) and len(controlled) > 1:
+        raise ValueError(f"controlled_vehicles: {len(controlled)} controlled vehicles need a MultiAgentAction "
+                         "(a single DiscreteMetaAction drives the first one only)")
+    cav_ids = {id(v) for v in controlled}
+    for k, vehicle in enumerate(controlled):
+        if type(vehicle) is not MDPVehicle:
+            raise ValueError(f"action.vehicle_class: controlled vehicle {k} is a {type(vehicle).__name__}; the "
+                             "prediction models highway-env's MDPVehicle")
+        if not vehicle.check_collisions:
+            raise ValueError(f"check_collisions: controlled vehicle {k} does not check collisions")
+    for vehicle in base.road.vehicles:
+        what = "a controlled vehicle" if id(vehicle) in cav_ids else f"vehicle {type(vehicle).__name__}"
+        if not (getattr(vehicle, "collidable", True) and getattr(vehicle, "solid", True)):
+            raise ValueError(f"collidable: {what} is not collidable and solid, which the prediction assumes")
+        if id(vehicle) in cav_ids:
+            continue
+        if getattr(vehicle, "enable_lane_change", True) is False:
+            raise ValueError(f"enable_lane_change: {what} has lane changes switched off; the prediction's HVs "
+                             "change lanes by MOBIL")
+        if getattr(vehicle, "route", None):
+            raise ValueError(f"route: {what} follows a planned route; the prediction's HVs have none")
+    check_vehicle_constants(base)
+
+
+def _model_constants() -> tuple[dict, list[dict]]:
+    """The vehicle constants the prediction is written with: those of every vehicle, and per HV style."""
+    from shieldpis.models import control, kinematics, state
+
+    every = {name: getattr(control, name) for name in ("TAU_ACC", "TAU_HEADING", "TAU_LATERAL", "TAU_PURSUIT", "KP_A",
+                                                      "KP_HEADING", "KP_LATERAL", "MAX_STEERING_ANGLE")}
+    every.update(MAX_SPEED=kinematics.MAX_SPEED, MIN_SPEED=kinematics.MIN_SPEED)
+    hv = {name: getattr(state, name) for name in ("ACC_MAX", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN", "DISTANCE_WANTED",
+                                                  "LANE_CHANGE_MAX_BRAKING_IMPOSED", "LANE_CHANGE_DELAY", "POLITENESS")}
+    styles = []
+    for s in range(len(HV_CLASSES)):
+        row = {**hv, "TIME_WANTED": state.STYLE_TIME_WANTED[s], "LANE_CHANGE_MIN_ACC_GAIN": state.STYLE_MIN_ACC_GAIN[s]}
+        if state.STYLE_IS_LINEAR[s]:
+            row.update(ACCELERATION_PARAMETERS=state.STYLE_THETA[s], STEERING_PARAMETERS=state.LINEAR_STEERING)
+        styles.append(row)
+    return every, styles
+
+
+def check_vehicle_constants(env) -> None:
+    """Refuse (``ValueError`` naming ``Class.CONSTANT``) an env whose vehicles run with behaviour constants
+    other than those the prediction models (highway-env's defaults). They are class attributes, shared by
+    every env of the process: ``intersection-v0``'s reset sets ``IDMVehicle.COMFORT_ACC_MAX = 6`` and two
+    more, for itself and for any highway env made after it; ``u-turn-v0`` sets one on its ego vehicle."""
+    base = getattr(env, "unwrapped", env)
+    every, styles = _model_constants()
+    seen = set()
+    for vehicle in base.road.vehicles:
+        cls = type(vehicle)
+        if cls in seen and not any(name.isupper() for name in vars(vehicle)):
+            continue
+        seen.add(cls)
+        expected = dict(every)
+        if cls in HV_CLASSES:
+            expected.update(styles[HV_CLASSES.index(cls)])
+        for name, want in expected.items():
+            got = getattr(vehicle, name, None)
+            if got is None or np.shape(got) != np.shape(want) or not np.allclose(got, want, rtol=1e-12, atol=0):
+                raise ValueError(f"{cls.__name__}.{name}: {got!r} differs from {np.asarray(want).tolist()!r}, the "
+                                 "value the prediction models (vehicle constants are shared by every env of the "
+                                 "process: an env such as intersection-v0 changes them at reset)")
+
+
+def unchecked_hvs(env) -> np.ndarray:
+    """``(V,)`` bool in :meth:`Scene.from_highway_env` order: HVs whose ``check_collisions`` is off (between two
+    of them, highway-env skips the collision rule; ``highway-fast-v0`` does this to every HV)."""
+    base = getattr(env, "unwrapped", env)
+    cav_ids = {id(v) for v in base.controlled_vehicles}
+    return np.array([id(v) not in cav_ids and not v.check_collisions for v in base.road.vehicles], dtype=bool)
+
+
+def hv_pairs_in_reach(scene: Scene, states: np.ndarray, unchecked: np.ndarray, dt: float) -> bool:
+    """Whether the prediction ``states`` ``(V, T + 1, 4)`` brings two ``unchecked`` HVs within reach of
+    highway-env's collision rule at some sample: SAT separation at most their relative displacement in one
+    frame, |v_i - v_j| dt (the rule's look-ahead), plus TOUCH_TOL. Where it does not, the rule never fires
+    between them, so skipping it (as the env does) changes nothing and the prediction is the env's own."""
+    from shieldpis.geometry.sat import TOUCH_TOL, boxes_from_states, separation
+
+    idx = np.flatnonzero(unchecked)
+    if len(idx) < 2:
+        return False
+    st = states[idx]  # (H, T + 1, 4)
+    boxes = boxes_from_states(st, scene.length[idx, None], scene.width[idx, None])  # (H, T + 1, 5)
+    sep = separation(boxes[:, None], boxes[None])  # (H, H, T + 1)
+    vel = st[..., 3:4] * np.stack([np.cos(st[..., 2]), np.sin(st[..., 2])], axis=-1)  # (H, T + 1, 2)
+    reach = np.linalg.norm(vel[:, None] - vel[None], axis=-1) * dt  # (H, H, T + 1)
+    close = sep <= reach + TOUCH_TOL
+    close[np.arange(len(idx)), np.arange(len(idx))] = False
+    return bool(close.any())
+
+
 __all__ = [
     "ACTION_NAMES",
+    "BEHAVIOUR_KEYS",
     "HV_CLASSES",
     "HighwayEnvRollout",
     "action_schedule",
     "benchmark",
+    "check_env_config",
+    "check_env_state",
+    "check_vehicle_constants",
+    "hv_pairs_in_reach",
     "rollout_env_deepcopy",
     "rollout_highway_env",
     "scene_to_highway_env",
+    "unchecked_hvs",
 ]
 
 
