@@ -16,7 +16,8 @@ from proofs_tests.conftest import at_least
 from shieldpis import Scene
 from shieldpis.envs.adapters import rollout_highway_env
 from shieldpis.predict import joint_rollout
-from shieldpis.testing import scenes
+from shieldpis.road import Road
+from shieldpis.testing import scene_dicts, scenes
 
 POS_TOL = 1e-6  # [m]  the issue's bound; in practice the two agree to the last bit
 ANGLE_TOL = 1e-6  # [rad]
@@ -34,9 +35,91 @@ def assert_same_rollout(ours, ref):
     np.testing.assert_array_equal(ours.target_lane, ref.target_lane)
 
 
+def assert_bit_identical(ours, ref):
+    """The same bits at every sample (signed zeros included), and the same crash flags and lanes."""
+    assert_same_rollout(ours, ref)
+    differ = np.argwhere(ours.states.view(np.int64) != ref.states.view(np.int64))
+    assert differ.size == 0, (f"{len(differ)} values differ in their bits, first [vehicle, sample, item] "
+                              f"{differ[0].tolist()}: {ours.states[tuple(differ[0])]!r} (ours) vs "
+                              f"{ref.states[tuple(differ[0])]!r}")
+
+
+# -------------------------------------------------------------------- ties on purpose
+
+PAPER = Road.preset("paper-merge")
+BOUNDARIES = (0.0, 220.0, 320.0, 420.0)  # [m] where the paper road's lanes begin and end (and the obstacle is)
+
+
+def _lanes_at(road: Road, x: float) -> list[int]:
+    """Lanes whose span of x holds ``x`` (ends included)."""
+    return [lane for lane in range(road.n_lanes) if road._sx[lane] <= x <= road._sx[lane] + road.length[lane]]
+
+
+def _put(vehicle: dict, road: Road, lane: int, s: float, r: float = 0.0) -> None:
+    """Vehicle dict on ``lane`` at lane coordinates ``(s, r)``, heading along the lane, not changing lane."""
+    x, y = (float(c) for c in road.position(lane, s, r))
+    key = list(road.lane_keys[lane])
+    vehicle.update(x=x, y=y, heading=float(road.heading_at(lane, s)), lane=key, target_lane=key)
+
+
+TIES = ("coincident", "bumper", "beside", "boundary", "midway", "same speed", "keep")
+
+
+@st.composite
+def tied_scene_dicts(draw, road: str = "paper-merge", max_cavs: int = 4, max_hvs: int = 5) -> dict:
+    """Scene dicts (:func:`shieldpis.testing.scene_dicts`) whose vehicles tie on purpose, each with an
+    earlier one: on the same spot (box, heading, lane, sometimes speed and MOBIL timer: equal s, coincident
+    boxes, several impacts in one frame), bumper to bumper behind or ahead of it (a gap of exactly 0), at
+    the same x on another lane, exactly at a lane's start or end (x = 0, 220, 320, 420 on the paper road),
+    exactly midway between two lane centres (closest-lane ties), or at its speed."""
+    road_obj = Road.preset(road)
+    d = draw(scene_dicts(road=road, min_cavs=1, max_cavs=max_cavs, max_hvs=max_hvs))
+    vehicles = d["vehicles"]
+    for k in range(1, len(vehicles)):
+        me, other = vehicles[k], vehicles[draw(st.integers(0, k - 1))]
+        tie = draw(st.sampled_from(TIES))
+        lane = road_obj.lane_index(other["lane"])
+        if tie == "coincident":
+            for name in ("x", "y", "heading", "lane", "target_lane"):
+                me[name] = other[name]
+            if draw(st.booleans()):
+                me["speed"] = other["speed"]
+            if me["kind"] == other["kind"] == "hv" and draw(st.booleans()):
+                me["lane_change_timer"] = other["lane_change_timer"]
+        elif tie == "bumper":
+            gap = (other["length"] + me["length"]) / 2
+            me.update(x=other["x"] + draw(st.sampled_from([-gap, gap])), y=other["y"], heading=other["heading"],
+                      lane=other["lane"], target_lane=other["target_lane"])
+        elif tie == "beside":
+            lanes = _lanes_at(road_obj, other["x"])
+            beside = draw(st.sampled_from(lanes or [lane]))
+            _put(me, road_obj, beside, other["x"] - float(road_obj._sx[beside]))
+        elif tie == "boundary":
+            lanes = _lanes_at(road_obj, draw(st.sampled_from(BOUNDARIES)))
+            at = draw(st.sampled_from(lanes))
+            _put(me, road_obj, at, draw(st.sampled_from([0.0, float(road_obj.length[at])])),
+                 draw(st.sampled_from([0.0, 0.0, 1.0, -1.0])))
+        elif tie == "midway":
+            lanes = [a for a in _lanes_at(road_obj, other["x"]) if not road_obj._sine[a]]
+            if len(lanes) >= 2:
+                a, b = draw(st.lists(st.sampled_from(lanes), min_size=2, max_size=2, unique=True))
+                _put(me, road_obj, a, other["x"] - float(road_obj._sx[a]))
+                me["y"] = (float(road_obj._sy[a]) + float(road_obj._sy[b])) / 2
+        elif tie == "same speed":
+            me["speed"] = other["speed"]
+        if me["kind"] == "cav" and me["target_lane"] != me["lane"] and draw(st.booleans()):
+            me["target_lane"] = me["lane"]
+    return d
+
+
+def tied_scenes(**kwargs) -> st.SearchStrategy[Scene]:
+    """Valid :class:`Scene` objects from :func:`tied_scene_dicts`."""
+    return tied_scene_dicts(**kwargs).map(Scene.from_dict)
+
+
 @st.composite
 def scenes_with_actions(draw):
-    scene = draw(scenes(min_cavs=1, max_cavs=6, max_hvs=6))
+    scene = draw(st.one_of(scenes(min_cavs=1, max_cavs=6, max_hvs=6), tied_scenes()))
     codes = draw(st.lists(st.integers(0, 4), min_size=HORIZON * scene.n_cavs, max_size=HORIZON * scene.n_cavs))
     return scene, np.array(codes, dtype=np.int64).reshape(HORIZON, scene.n_cavs)
 
@@ -48,8 +131,17 @@ def test_joint_rollout_equals_highway_env_on_random_scenes(case):
     assert_same_rollout(joint_rollout(scene, actions, HORIZON), rollout_highway_env(scene, actions, HORIZON))
 
 
+@settings(max_examples=at_least(200), deadline=None)
+@given(tied_scenes(), st.data())
+def test_joint_rollout_is_bit_identical_to_highway_env_on_tied_scenes(scene, data):
+    codes = data.draw(st.lists(st.integers(0, 4), min_size=HORIZON * scene.n_cavs, max_size=HORIZON * scene.n_cavs))
+    actions = np.array(codes, dtype=np.int64).reshape(HORIZON, scene.n_cavs)
+    assert_bit_identical(joint_rollout(scene, actions, HORIZON), rollout_highway_env(scene, actions, HORIZON))
+
+
 @settings(max_examples=at_least(60), deadline=None)
-@given(scenes(min_cavs=1, max_cavs=4, max_hvs=6), st.sampled_from(["repeat", "once"]), st.integers(0, 4))
+@given(st.one_of(scenes(min_cavs=1, max_cavs=4, max_hvs=6), tied_scenes()), st.sampled_from(["repeat", "once"]),
+       st.integers(0, 4))
 def test_intent_models_match_highway_env(scene, model, code):
     expected = np.full((HORIZON, scene.n_cavs), code)
     if model == "once":
@@ -111,3 +203,121 @@ def test_random_scenes_cover_the_interesting_events():
         seen["hard_braking"] += int((np.diff(out.states[..., 3], axis=1) / out.dt < -4.0).any(axis=1).sum())
     print(seen)
     assert all(count > 0 for count in seen.values()), seen
+
+
+# -------------------------------------------------------------------- named tie scenes, bit for bit
+
+
+def _v(vid: str, x: float, y: float, lane, speed: float = 20.0, heading: float = 0.0, **extra) -> dict:
+    kind = "cav" if vid.startswith("cav") else "hv"
+    d = {"id": vid, "kind": kind, "x": x, "y": y, "heading": heading, "speed": speed, "lane": list(lane), **extra}
+    if kind == "hv":
+        d.setdefault("style", "normal")
+    return d
+
+
+AB, BC0, BC1, CD, JK, KB = ("a", "b", 0), ("b", "c", 0), ("b", "c", 1), ("c", "d", 0), ("j", "k", 0), ("k", "b", 0)
+ZERO_HV = {"speed": 0.0, "target_speed": 0.0, "lane_change_timer": 0.0}
+TIE_SCENES = {
+    # the issue's falsifying example: nine boxes on one spot, a tenth half a metre beside them
+    "ten-vehicle stack": [
+        _v("cav0", 0.0, 0.0, AB, 0.0), _v("cav1", 0.0, 0.0, AB, 0.0), _v("cav3", 0.0, 0.0, AB, 0.0, impact=[0.0, 0.0]),
+        _v("cav4", 0.0, 0.0, AB, 0.0), _v("cav5", 0.0, 0.0, AB, 0.0), _v("hv0", 0.0, 0.0, AB, **ZERO_HV),
+        _v("hv1", 0.0, 0.0, AB, **ZERO_HV), _v("hv2", 0.0, 0.0, AB, impact=[0.0, 0.0], **ZERO_HV),
+        _v("cav2", 0.0, 0.5, AB, 1.0), _v("hv3", 0.0, 0.0, AB, impact=[0.0, 0.0], **ZERO_HV)],
+    # a leader chosen among objects of equal s: the last in road order ahead, the first behind
+    "equal x on one lane, a CAV behind": [
+        _v("hv0", 100.0, 0.0, AB, 20.0), _v("hv1", 100.0, 0.0, AB, 25.0, style="aggressive"),
+        _v("hv2", 100.0, 0.0, AB, 15.0, style="timid"), _v("cav0", 80.0, 0.0, AB, 25.0)],
+    "equal x on one lane, the CAV among them": [
+        _v("hv0", 150.0, 0.0, AB, 22.0), _v("cav0", 150.0, 0.0, AB, 22.0), _v("hv1", 150.0, 0.0, AB, 22.0),
+        _v("hv2", 140.0, 0.0, AB, 22.0, style="timid")],
+    # s of the ego equal to s of an object on the target lane: that object is the leader there (s <= s_v)
+    "equal x on the merge lane and beside it": [
+        _v("cav0", 350.0, 4.0, BC1, 20.0), _v("hv0", 350.0, 0.0, BC0, 20.0), _v("hv1", 340.0, 0.0, BC0, 20.0),
+        _v("cav1", 360.0, 4.0, BC1, 20.0)],
+    "equal x on the ramp and the main line": [
+        _v("cav0", 100.0, 10.5, JK, 25.0), _v("hv0", 100.0, 0.0, AB, 25.0, lane_change_timer=0.0),
+        _v("hv1", 100.0, 10.5, JK, 20.0, lane_change_timer=0.0)],
+    # several pairs in contact in one frame: impacts of later pairs overwrite earlier ones
+    "three mutually overlapping boxes": [
+        _v("hv0", 200.0, 0.0, AB, 10.0), _v("cav0", 201.0, 0.3, AB, 12.0), _v("hv1", 202.0, -0.2, AB, 8.0)],
+    "four overlapping rotated boxes of every kind": [
+        _v("cav0", 260.0, 0.2, AB, 24.0, 0.2), _v("hv0", 260.5, 0.0, AB, 22.0, -0.1, style="aggressive"),
+        _v("hv1", 259.0, 0.5, AB, 20.0, 0.05, style="timid"), _v("hv2", 261.0, -0.4, AB, 26.0, -0.15)],
+    # lane boundaries: the ramp's end and the sine's start (x = 220), the sine's end, the merge lane's start
+    # and a main-line segment's end (x = 320), the merge lane's end on the obstacle (x = 420)
+    "x = 220 on the ramp's end": [
+        _v("cav0", 220.0, 10.5, JK, 20.0), _v("hv0", 210.0, 10.5, JK, 22.0, lane_change_timer=0.0),
+        _v("hv1", 220.0, 0.0, AB, 20.0)],
+    "x = 220 on the sine's start": [
+        _v("hv0", 220.0, 10.5, KB, 20.0, lane_change_timer=0.0), _v("cav0", 215.0, 10.5, JK, 25.0),
+        _v("cav1", 220.0, 10.5, JK, 20.0)],
+    "x = 320 where four lanes meet": [
+        _v("cav0", 320.0, 4.0, KB, 20.0), _v("hv0", 320.0, 0.0, AB, 20.0), _v("hv1", 320.0, 4.0, BC1, 18.0),
+        _v("cav1", 320.0, 0.0, BC0, 22.0)],
+    "x = 420 on the obstacle": [
+        _v("cav0", 420.0, 4.0, BC1, 5.0), _v("hv0", 420.0, 0.0, BC0, 20.0), _v("hv1", 420.0, 0.0, CD, 20.0),
+        _v("cav1", 415.0, 4.0, BC1, 10.0)],
+    # bumper to bumper: gaps of exactly 0 between boxes 5 m long
+    "bumper-to-bumper queue on the main line": [
+        *[_v(f"hv{k}", 300.0 - 5.0 * k, 0.0, AB, 20.0, lane_change_timer=0.0) for k in range(5)],
+        _v("cav0", 275.0, 0.0, AB, 25.0), _v("cav1", 270.0, 0.0, AB, 25.0)],
+    "bumper-to-bumper queue at the merge end": [
+        _v("cav0", 416.5, 4.0, BC1, 3.0), _v("hv0", 411.5, 4.0, BC1, 5.0), _v("cav1", 406.5, 4.0, BC1, 8.0),
+        _v("hv1", 416.5, 0.0, BC0, 20.0), _v("hv2", 411.5, 0.0, BC0, 20.0)],
+    # closest-lane ties: exactly midway between two lane centres (the first lane in road order wins)
+    "midway between the main line and the merge lane": [
+        _v("cav0", 350.0, 2.0, BC0, 20.0), _v("hv0", 360.0, 2.0, BC1, 20.0), _v("hv1", 340.0, 0.0, BC0, 20.0)],
+    "midway between the main line and the ramp": [
+        _v("hv0", 100.0, 5.25, AB, 20.0), _v("cav0", 110.0, 5.25, JK, 20.0), _v("hv1", 90.0, 5.25, JK, 20.0)],
+    # lane changes into each other from coincident starts
+    "coincident CAVs changing lanes": [
+        _v("cav0", 350.0, 4.0, BC1, 20.0), _v("cav1", 350.0, 4.0, BC1, 20.0), _v("cav2", 350.0, 0.0, BC0, 20.0),
+        _v("hv0", 350.0, 0.0, BC0, 20.0)],
+}
+
+
+def tie_scene(name: str) -> Scene:
+    return Scene.from_dict({"schema": "shieldpis.scene/1", "road": "paper-merge", "vehicles": TIE_SCENES[name]})
+
+
+@pytest.mark.parametrize("code", range(5))
+@pytest.mark.parametrize("name", TIE_SCENES)
+def test_tie_scenes_are_bit_identical_to_highway_env(name, code):
+    scene = tie_scene(name)
+    actions = np.full((HORIZON, scene.n_cavs), code)
+    assert_bit_identical(joint_rollout(scene, actions, HORIZON), rollout_highway_env(scene, actions, HORIZON))
+
+
+def test_tie_scenes_with_mixed_actions_are_bit_identical_to_highway_env():
+    """Every tie scene under a seeded per-decision schedule of all codes, on both kernels."""
+    import os
+
+    rng = np.random.default_rng(21)
+    for name in TIE_SCENES:
+        scene = tie_scene(name)
+        actions = rng.integers(0, 5, size=(HORIZON, scene.n_cavs))
+        ref = rollout_highway_env(scene, actions, HORIZON)
+        for kernel in ("numpy", "auto"):
+            before = os.environ.get("SHIELDPIS_KERNEL")
+            os.environ["SHIELDPIS_KERNEL"] = kernel
+            try:
+                ours = joint_rollout(scene, actions, HORIZON)
+            finally:
+                if before is None:
+                    del os.environ["SHIELDPIS_KERNEL"]
+                else:
+                    os.environ["SHIELDPIS_KERNEL"] = before
+            assert_bit_identical(ours, ref)
+
+
+def test_the_ten_vehicle_stack_crashes_and_separates_as_highway_env():
+    """The issue's example: every CAV LANE_LEFT for 8 decisions; the stacked boxes all crash, and the box
+    beside them is pushed along the axis highway-env takes (a tie of two opposite normals, settled by the
+    last bit of np.dot's projections)."""
+    scene = tie_scene("ten-vehicle stack")
+    actions = np.zeros((HORIZON, scene.n_cavs), dtype=np.int64)
+    ours, ref = joint_rollout(scene, actions, HORIZON), rollout_highway_env(scene, actions, HORIZON)
+    assert ref.crashed[:, -1].all()
+    assert_bit_identical(ours, ref)

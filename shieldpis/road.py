@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shieldpis.rounding import dot
+
 LaneKey = tuple[str, str, int]
 
 LANE_WIDTH = 4.0  # [m] highway-env AbstractLane.DEFAULT_WIDTH
@@ -132,7 +134,8 @@ class Road:
             raise ValueError("road.lanes: lanes must be in road-graph order; build the road with Road.from_lanes")
         start = np.array([lane.start for lane in self.lanes], dtype=float)
         end = np.array([lane.end for lane in self.lanes], dtype=float)
-        length = np.linalg.norm(end - start, axis=1)
+        delta = end - start
+        length = np.sqrt(dot((delta[:, 0], delta[:, 1]), (delta[:, 0], delta[:, 1])))  # np.linalg.norm, lane by lane
         if np.any(length <= 0):
             raise ValueError("road.lanes: a lane has zero length")
         direction = (end - start) / length[:, None]
@@ -417,9 +420,9 @@ class Road:
         ey = y - self._sy[lane]
         if self._along_x:  # every lane points along +x: d = (1, 0), n = (0, 1) make the dot products exact copies
             s, r = ex, ey
-        else:
-            s = ex * self._dx[lane] + ey * self._dy[lane]
-            r = ex * self._nx[lane] + ey * self._ny[lane]
+        else:  # StraightLane.local_coordinates: np.dot(delta, direction), rounded as numpy's dot
+            s = dot((ex, ey), (self._dx[lane], self._dy[lane]))
+            r = dot((ex, ey), (self._nx[lane], self._ny[lane]))
         if self._any_sine and lane is self._all_lanes and np.shape(s)[-1:] == lane.shape \
                 and np.shape(r) == np.shape(s) and np.isfinite(s).all():
             # every lane, finite s: a straight lane's offset 0 sin(0 s + 0) is +0 and leaves r as it is, so the

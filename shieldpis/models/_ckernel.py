@@ -18,7 +18,7 @@ import numpy as np
 
 from shieldpis.models.state import STYLE_THETA
 
-ABI_VERSION = 10
+ABI_VERSION = 11
 KERNELS = ("auto", "c", "numpy")
 
 _F64, _I64, _U8 = np.float64, np.int64, np.uint8
@@ -74,7 +74,10 @@ class _Sem(ctypes.Structure):  # the batched SEM's decision loop (SemT)
 
 _LIB = None
 _LOAD_ERROR: str | None = None
-EXACT_MATH = False  # numpy's own arctan / arcsin / tan / power loops are in use, and numpy's sin / cos are libm's
+EXACT_MATH = False  # numpy's own arctan / arcsin / tan / power loops are in use, numpy's sin / cos are libm's, and
+#                    the kernel's dot products round as numpy's np.dot (DOT_FUSED)
+EXACT_MATH_REASON = "the compiled kernel is not loaded"  # why EXACT_MATH holds or not, one sentence
+DOT_FUSED: bool | None = None  # numpy's np.dot of short vectors fuses its multiply-adds (None: not checked)
 _NPY_DOUBLE = 12  # numpy's type number of float64
 _LOOP = ctypes.CFUNCTYPE(None, ctypes.POINTER(ctypes.c_char_p), ctypes.POINTER(ctypes.c_ssize_t),
                          ctypes.POINTER(ctypes.c_ssize_t), ctypes.c_void_p)
@@ -142,6 +145,29 @@ def _numpy_math() -> list:
     return out
 
 
+def _numpy_dot(lib) -> bool:
+    """Sets the kernel's dot products to numpy's rounding and returns whether it is the fused one (see
+    :mod:`shieldpis.rounding`): both are tried on sample 2- and 3-vectors (random, so that a third of them
+    tell the two apart, and signed zeros); RuntimeError when the kernel reproduces ``np.dot`` in neither."""
+    rng = np.random.default_rng(0)
+    cases = [(rng.normal(size=n) * rng.choice([1e-3, 1.0, 1e3]), rng.normal(size=n)) for n in (2, 3)
+             for _ in range(300)]
+    cases += [(np.array(a, dtype=np.float64), np.array(b, dtype=np.float64)) for a, b in (
+        ([-0.0, -0.0], [1.0, 1.0]), ([-1.0, 0.0], [0.0, 1.0]), ([0.0, -1.0], [1.0, 0.0]), ([-0.0, 0.0], [0.0, -0.0]),
+        ([1.0, -0.0, -0.0], [-0.0, 1.0, 1.0]), ([1 + 2.0**-30, 1 - 2.0**-30], [1 + 2.0**-30, -(1 + 2.0**-29)]))]
+    lib.shieldpis_dot.restype = ctypes.c_double
+    lib.shieldpis_dot.argtypes = [ctypes.c_int64, _P, _P]
+    lib.shieldpis_set_dot.argtypes = [ctypes.c_int64]
+    for fused in (True, False):
+        lib.shieldpis_set_dot(int(fused))
+        ours = (np.float64(lib.shieldpis_dot(a.size, a.ctypes.data, b.ctypes.data)) for a, b in cases)
+        if all(mine.tobytes() == np.dot(a, b).tobytes() for mine, (a, b) in zip(ours, cases)):
+            return fused
+    lib.shieldpis_set_dot(0)
+    raise RuntimeError("numpy.dot of 2- and 3-vectors (its BLAS's ddot) rounds neither as plain nor as fused "
+                       "multiply-adds")
+
+
 def _load():
     global _LIB, _LOAD_ERROR
     if _LIB is not None or _LOAD_ERROR is not None:
@@ -155,12 +181,21 @@ def _load():
             raise ImportError(f"compiled kernel is ABI {lib.shieldpis_abi()}, this shieldpis needs {ABI_VERSION}: "
                               "rebuild it (pip install -e . or make install)")
         lib.shieldpis_set_math.argtypes = [_P] * 8
-        global EXACT_MATH
+        global EXACT_MATH, EXACT_MATH_REASON, DOT_FUSED
+        problems = []
         try:  # numpy's own transcendental loops: the kernel then rounds exactly as the numpy models
             lib.shieldpis_set_math(*_numpy_math())
-            EXACT_MATH = True
-        except (RuntimeError, ValueError, OSError):  # the C library's, within an ulp or so of numpy's
+        except (RuntimeError, ValueError, OSError) as exc:  # the C library's, within an ulp or so of numpy's
             lib.shieldpis_set_math(*([None] * 8))
+            problems.append(f"numpy's float64 loops cannot be borrowed ({exc}); the kernel uses the C library's")
+        try:
+            DOT_FUSED = _numpy_dot(lib)
+        except (RuntimeError, ValueError, OSError) as exc:
+            problems.append(str(exc))
+        EXACT_MATH = not problems
+        EXACT_MATH_REASON = "; ".join(problems) if problems else (
+            "numpy's float64 arctan, arcsin, tan and power loops are borrowed and check equal to numpy, its sin and "
+            f"cos are the C library's, and its np.dot rounds {'fused' if DOT_FUSED else 'plain'} as the kernel's")
         lib.shieldpis_near_flags.restype = ctypes.c_int64
         lib.shieldpis_near_flags.argtypes = [ctypes.c_int64] * 5 + [_P] * 7 + [ctypes.c_double] * 4 + [_P, _P]
         lib.shieldpis_margins.restype = None
@@ -183,6 +218,7 @@ def _load():
         _LIB = lib
     except (ImportError, OSError, AttributeError) as exc:
         _LOAD_ERROR = str(exc) or type(exc).__name__
+        EXACT_MATH_REASON = f"the compiled kernel is not available ({_LOAD_ERROR})"
     return _LIB
 
 

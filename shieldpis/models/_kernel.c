@@ -18,7 +18,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI_VERSION 10
+#define ABI_VERSION 11
 #define NONE (-1)
 
 /* highway-env 1.12.1 constants (names as in shieldpis.models) */
@@ -144,6 +144,31 @@ void shieldpis_set_math(void *atan_loop, void *atan_data, void *asin_loop, void 
     LOOP_POW = (loop_fn)pow_loop, DATA_POW = pow_data;
 }
 
+/* np.dot of short 1-d vectors, as numpy computes it here: its BLAS's ddot, which sums ((0 + a0 b0) + a1 b1) + ...
+   with each "+ ak bk" (k >= 1) one fused multiply-add where the BLAS's kernel for the CPU fuses them
+   (OpenBLAS on FMA CPUs), a plain product and sum where it does not. highway-env takes its projections with
+   np.dot, and their last bit settles ties (shieldpis/rounding.py); which rounding numpy's dot has is checked
+   when the kernel loads and set by shieldpis_set_dot. */
+static int DOT_FUSED = 0;
+
+static inline double dot2(double a0, double a1, double b0, double b1) {
+    double acc = 0.0 + a0 * b0;
+    return DOT_FUSED ? fma(a1, b1, acc) : acc + a1 * b1;
+}
+
+static inline double dot3(const double a[3], const double b[3]) {
+    double acc = 0.0 + a[0] * b[0];
+    if (DOT_FUSED) return fma(a[2], b[2], fma(a[1], b[1], acc));
+    return (acc + a[1] * b[1]) + a[2] * b[2];
+}
+
+void shieldpis_set_dot(int64_t fused) { DOT_FUSED = fused != 0; }
+
+/* the kernel's np.dot of two n-vectors (n = 2 or 3), for the load-time check against numpy's */
+double shieldpis_dot(int64_t n, const double *a, const double *b) {
+    return n == 3 ? dot3(a, b) : dot2(a[0], a[1], b[0], b[1]);
+}
+
 static inline double np_min(double a, double b) { return (isnan(a) || a < b) ? a : b; }
 static inline double np_max(double a, double b) { return (isnan(a) || a > b) ? a : b; }
 static inline double np_clip(double x, double lo, double hi) { return np_min(np_max(x, lo), hi); }
@@ -182,9 +207,9 @@ static inline void lane_sr(const RoadT *R, int64_t l, double x, double y, double
     if (R->along_x) {
         ss = ex;
         rr = ey;
-    } else {
-        ss = ex * R->dx[l] + ey * R->dy[l];
-        rr = ex * R->nx[l] + ey * R->ny[l];
+    } else { /* StraightLane.local_coordinates: np.dot(delta, direction), np.dot(delta, direction_lateral) */
+        ss = dot2(ex, ey, R->dx[l], R->dy[l]);
+        rr = dot2(ex, ey, R->nx[l], R->ny[l]);
     }
     if (R->sine[l]) rr = rr - R->amplitude[l] * sin(R->pulsation[l] * ss + R->phase[l]);
     *s = ss;
@@ -351,7 +376,7 @@ static inline double desired_gap(Work *w, int64_t e, int64_t f, double time_want
     trig(w, e);
     trig(w, f);
     double v = w->speed[e], vf = w->speed[f], c = w->cos_h[e], s = w->sin_h[e];
-    double dv = ((v * c - vf * w->cos_h[f]) * c + (v * s - vf * w->sin_h[f]) * s);
+    double dv = dot2(v * c - vf * w->cos_h[f], v * s - vf * w->sin_h[f], c, s);
     return DISTANCE_WANTED + v * time_wanted + v * dv / (2 * sqrt(-COMFORT_ACC_MAX * -5.0));
 }
 
@@ -386,7 +411,8 @@ static double acceleration(const RoadT *R, Work *w, int64_t ego, int64_t front, 
     double d_safe = DISTANCE_WANTED + np_max(v, 0) * time_wanted;
     double dv = has_front ? np_min(v_front - v, 0) : 0.0;
     double dp = has_front ? np_min(d - d_safe, 0) : 0.0;
-    double lin = theta[0] * vt + theta[1] * dv + theta[2] * dp;
+    const double features[3] = {vt, dv, dp};
+    double lin = dot3(theta, features); /* np.dot(ACCELERATION_PARAMETERS, features) */
     return has_ego ? lin : 0.0;
 }
 
@@ -441,7 +467,7 @@ static inline double linear_steering_law(double r, double future_heading, double
     const double k_heading = 1 / 0.2, k_lateral = 1 / 0.2 * KP_LATERAL;
     double f_heading = wrap_to_pi(future_heading - heading) * length / v;
     double f_lateral = -r * length / (v * v);
-    return k_heading * f_heading + k_lateral * f_lateral;
+    return dot2(k_heading, k_lateral, f_heading, f_lateral); /* np.dot(STEERING_PARAMETERS, features) */
 }
 
 /* ------------------------------------------------------------------ collisions */
@@ -459,7 +485,7 @@ static void polygon(double x, double y, double c, double s, double length, doubl
 static inline void normal_of(double p[4][2], int k, double out[2]) {
     int j = (k + 1) % 4;
     double nx = -p[j][1] + p[k][1], ny = p[j][0] - p[k][0];
-    double norm = sqrt(nx * nx + ny * ny);
+    double norm = sqrt(dot2(nx, ny, nx, ny)); /* np.linalg.norm */
     out[0] = nx / norm;
     out[1] = ny / norm;
 }
@@ -471,7 +497,7 @@ static inline double interval_distance(double min_a, double max_a, double min_b,
 static inline void project(const double n[2], double p[4][2], double *lo, double *hi) {
     double mn = 0, mx = 0;
     for (int c = 0; c < 4; c++) {
-        double v = n[0] * p[c][0] + n[1] * p[c][1];
+        double v = dot2(p[c][0], p[c][1], n[0], n[1]); /* p.dot(axis) */
         if (c == 0) {
             mn = mx = v;
         } else {
@@ -498,7 +524,7 @@ static void sat_pair(double pa[4][2], double pb[4][2], const double da[2], const
         project(normals[k], pa, &min_a, &max_a);
         project(normals[k], pb, &min_b, &max_b);
         if (interval_distance(min_a, max_a, min_b, max_b) > 0) inter = 0;
-        double vp = normals[k][0] * rel0 + normals[k][1] * rel1;
+        double vp = dot2(normals[k][0], normals[k][1], rel0, rel1);
         if (vp < 0) min_a = min_a + vp;
         else max_a = max_a + vp;
         distance[k] = interval_distance(min_a, max_a, min_b, max_b);
@@ -523,7 +549,7 @@ static void sat_pair(double pa[4][2], double pb[4][2], const double da[2], const
         ca[d] = (((pa[0][d] + pa[1][d]) + pa[2][d]) + pa[3][d]) / 4;
         cb[d] = (((pb[0][d] + pb[1][d]) + pb[2][d]) + pb[3][d]) / 4;
     }
-    double sign = ((ca[0] - cb[0]) * normals[best][0] + (ca[1] - cb[1]) * normals[best][1]) > 0 ? 1.0 : -1.0;
+    double sign = dot2(ca[0] - cb[0], ca[1] - cb[1], normals[best][0], normals[best][1]) > 0 ? 1.0 : -1.0;
     *intersecting = inter;
     *will = wi;
     translation[0] = wi ? best_d * (sign * normals[best][0]) : 0.0;
@@ -537,7 +563,8 @@ static void collide_pair(Work *w, int64_t a, int64_t b, double dt, uint8_t *cras
     int64_t V = w->V;
     double dx = w->x[b] - w->x[a], dy = w->y[b] - w->y[a];
     double reach = (w->diag[a] + w->diag[b]) / 2 + w->speed[a] * dt;
-    if (!(fabs(dx) <= reach && fabs(dy) <= reach && hypot(dx, dy) <= reach)) return;
+    /* np.linalg.norm(dx, dy): never below max(|dx|, |dy|), so the first two tests only save the third */
+    if (!(fabs(dx) <= reach && fabs(dy) <= reach && sqrt(dot2(dx, dy, dx, dy)) <= reach)) return;
     double pa[4][2], pb[4][2], da[2], db[2], t[2];
     trig(w, a);
     trig(w, b);

@@ -5,6 +5,8 @@ order, is checked. For boxes A (the earlier object) and B, with displacements u_
 (velocity along the heading, no slip):
 
 - pre-check: no contact when |p_B - p_A| > (diag_A + diag_B) / 2 + v_A dt;
+- every dot product (the norm of the pre-check and of each edge normal, the corner projections, the velocity
+  projection, the centre test) is ``np.dot``'s, :func:`~shieldpis.rounding.dot`: its rounding settles ties;
 - separating axes: the 4 edge normals of A, then the 4 of B; on each axis n, with projections [a-, a+] and
   [b-, b+], ``interval_distance`` = b- - a+ if a- < b- else a- - b+;
   *intersecting* unless some axis has a positive interval distance; A's projection is then swept by
@@ -22,6 +24,8 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
+
+from shieldpis.rounding import dot
 
 
 @lru_cache(maxsize=64)
@@ -64,7 +68,8 @@ def edge_normals(polys: np.ndarray) -> np.ndarray:
     normal = np.empty_like(polys)
     normal[..., 0] = -p2[..., 1] + polys[..., 1]
     normal[..., 1] = p2[..., 0] - polys[..., 0]
-    return normal / np.sqrt(normal[..., 0] ** 2 + normal[..., 1] ** 2)[..., None]
+    n = (normal[..., 0], normal[..., 1])
+    return normal / np.sqrt(dot(n, n))[..., None]  # normal /= np.linalg.norm(normal)
 
 
 def _interval_distance(min_a, max_a, min_b, max_b):
@@ -78,13 +83,14 @@ def sat_with_lookahead(poly_a, poly_b, disp_a, disp_b, normals=None):
     Returns (intersecting (P,), will_intersect (P,), translation (P, 2); zero where not will_intersect)."""
     if normals is None:
         normals = np.concatenate([edge_normals(poly_a), edge_normals(poly_b)], axis=1)  # (P, 8, 2)
-    proj_a = np.einsum("pkd,pcd->pkc", normals, poly_a)  # (P, 8, 4)
-    proj_b = np.einsum("pkd,pcd->pkc", normals, poly_b)
+    axes = (normals[..., 0, None], normals[..., 1, None])  # (P, 8, 1): against the corners (P, 1, 4)
+    proj_a = dot(axes, (poly_a[:, None, :, 0], poly_a[:, None, :, 1]))  # (P, 8, 4) p.dot(normal)
+    proj_b = dot(axes, (poly_b[:, None, :, 0], poly_b[:, None, :, 1]))
     min_a, max_a = proj_a.min(axis=-1), proj_a.max(axis=-1)
     min_b, max_b = proj_b.min(axis=-1), proj_b.max(axis=-1)
     intersecting = ~(_interval_distance(min_a, max_a, min_b, max_b) > 0).any(axis=-1)
     rel = disp_a - disp_b
-    vp = normals[..., 0] * rel[:, None, 0] + normals[..., 1] * rel[:, None, 1]  # (P, 8)
+    vp = dot((normals[..., 0], normals[..., 1]), (rel[:, None, 0], rel[:, None, 1]))  # (P, 8)
     min_a = np.where(vp < 0, min_a + vp, min_a)
     max_a = np.where(vp < 0, max_a, max_a + vp)
     distance = _interval_distance(min_a, max_a, min_b, max_b)
@@ -92,7 +98,7 @@ def sat_with_lookahead(poly_a, poly_b, disp_a, disp_b, normals=None):
     k = np.argmin(np.abs(distance), axis=-1)  # first smallest |distance|
     axis = normals[np.arange(len(k)), k]  # (P, 2)
     centre = poly_a.mean(axis=1) - poly_b.mean(axis=1)
-    sign = np.where((centre * axis).sum(axis=-1) > 0, 1.0, -1.0)
+    sign = np.where(dot((centre[:, 0], centre[:, 1]), (axis[:, 0], axis[:, 1])) > 0, 1.0, -1.0)
     min_distance = np.abs(distance[np.arange(len(k)), k])
     translation = np.where(will[:, None], min_distance[:, None] * (sign[:, None] * axis), 0.0)
     return intersecting, will, translation
@@ -113,12 +119,13 @@ def handle_collisions(objects, n_vehicles: int, dt: float):
     dx, dy = x.take(second, axis=1) - x.take(first, axis=1), y.take(second, axis=1) - y.take(first, axis=1)
     half_diag, both_present = _pair_constants(objects, first, second)
     reach = half_diag + objects.speed.take(first, axis=1) * dt
-    # hypot(dx, dy) >= max(|dx|, |dy|) holds in floating point too (|dx| is a float below the exact norm), so
-    # pairs further apart along an axis are out; the exact test runs on the few that are left
+    # np.linalg.norm: sqrt(dx dx + dy dy) rounded as np.dot, never below max(|dx|, |dy|) (sqrt(fl(x x)) is |x|
+    # and rounding is monotonic), so pairs further apart along an axis are out; the exact test runs on the rest
     close = (np.abs(dx) <= reach) & (np.abs(dy) <= reach) & both_present
     maybe = np.flatnonzero(close)
     if maybe.size:
-        close.flat[maybe] = np.hypot(dx.flat[maybe], dy.flat[maybe]) <= reach.flat[maybe]
+        d = (dx.flat[maybe], dy.flat[maybe])
+        close.flat[maybe] = np.sqrt(dot(d, d)) <= reach.flat[maybe]
     if not close.any():
         return crashed, impact_x, impact_y
     ee, pp = np.nonzero(close)  # (K,) the candidate pairs, in (scene, pair) order

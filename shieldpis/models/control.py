@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from shieldpis.road import VEHICLE_LENGTH, Road
+from shieldpis.rounding import dot
 
 TAU_ACC = 0.6  # [s]
 TAU_HEADING = 0.2  # [s]
@@ -98,7 +99,7 @@ def linear_steering_law(r, future_heading, heading, v, length, k_heading, k_late
     """The LinearVehicle law from :func:`lane_tracking`'s outputs (``v`` already passed through ``not_zero``)."""
     f_heading = wrap_to_pi(future_heading - heading) * length / v
     f_lateral = -r * length / (v**2)
-    return k_heading * f_heading + k_lateral * f_lateral
+    return dot((k_heading, k_lateral), (f_heading, f_lateral))  # np.dot(STEERING_PARAMETERS, features)
 
 
 def speed_control(target_speed: np.ndarray, speed: np.ndarray) -> np.ndarray:

@@ -27,6 +27,7 @@ from shieldpis.models.control import not_zero
 from shieldpis.models.neighbours import NONE, Objects
 from shieldpis.models.state import COMFORT_ACC_MAX, COMFORT_ACC_MIN, DISTANCE_WANTED
 from shieldpis.road import Road
+from shieldpis.rounding import dot
 
 SQRT_AB = np.sqrt(-COMFORT_ACC_MAX * COMFORT_ACC_MIN)  # [m/s2] sqrt(a_max b)
 
@@ -51,10 +52,10 @@ def _flat(values: np.ndarray, rows: np.ndarray, index: np.ndarray) -> np.ndarray
 
 
 def desired_gap(ego_speed, ego_heading, front_speed, front_heading, time_wanted) -> np.ndarray:
-    """IDMVehicle.desired_gap (projected): d_0 + v T + v dv / (2 sqrt(a_max b))."""
+    """IDMVehicle.desired_gap (projected): d_0 + v T + v dv / (2 sqrt(a_max b)), dv an ``np.dot``."""
     c, s = np.cos(ego_heading), np.sin(ego_heading)
-    dv = ((ego_speed * c - front_speed * np.cos(front_heading)) * c
-          + (ego_speed * s - front_speed * np.sin(front_heading)) * s)
+    dv = dot((ego_speed * c - front_speed * np.cos(front_heading), ego_speed * s - front_speed * np.sin(front_heading)),
+             (c, s))
     return DISTANCE_WANTED + ego_speed * time_wanted + ego_speed * dv / (2 * SQRT_AB)
 
 
@@ -101,7 +102,7 @@ def acceleration(road: Road, objects: Objects, ego: np.ndarray, front: np.ndarra
         d_safe = DISTANCE_WANTED + np.maximum(v, 0) * time_wanted
         dv = np.where(has_front, np.minimum(v_front - v, 0), 0.0)
         dp = np.where(has_front, np.minimum(d - d_safe, 0), 0.0)
-        lin = theta[..., 0] * vt + theta[..., 1] * dv + theta[..., 2] * dp
+        lin = dot((theta[..., 0], theta[..., 1], theta[..., 2]), (vt, dv, dp))  # np.dot(ACCELERATION_PARAMETERS, .)
         lin = np.where(has_ego, lin, 0.0)
     if idm is None:
         return lin

@@ -1,0 +1,43 @@
+"""highway-env's dot products, rounded as highway-env rounds them.
+
+highway-env takes its projections with ``np.dot`` of 1-d arrays: ``StraightLane.local_coordinates``, the
+norms, edge normals, corner projections, velocity projection and centre test of the collision check
+(``utils.are_polygons_intersecting``, ``np.linalg.norm``), the velocity difference of ``IDMVehicle.desired_gap``
+and the feature products of ``LinearVehicle``. numpy hands those to its BLAS's ``ddot``, and the BLAS's kernel
+for the CPU decides the rounding: OpenBLAS's on a CPU with fused multiply-add accumulates as
+
+    ((0 + a_0 b_0) + a_1 b_1) + a_2 b_2   with every "+ a_k b_k" one fused multiply-add (k >= 1),
+
+which differs from the plain expression in the last bit for about a third of arguments. Those bits decide
+ties: two boxes stacked on one spot have opposite edge normals at equal distances, and which of them the
+collision's translation takes (a 1.5 m difference a frame later) is settled by the last bit of the corner
+projections. So the numpy models take these products as :func:`dot`, numpy's own: a ``(1, n) @ (n, 1)``
+matrix product, which numpy computes with the same ``dot`` function as ``np.dot`` of 1-d arrays. The
+compiled kernel cannot call it; it computes either rounding and is told at load which one numpy's is
+(``_ckernel`` checks it, ``shieldpis doctor`` reports it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def dot(a, b) -> np.ndarray:
+    """``np.dot`` of the vectors with components ``a = (a_0, .., a_n-1)`` and ``b``, elementwise over the
+    broadcast shape of all components: ``(...)`` from ``n`` arrays ``(...)`` each."""
+    n = len(a)
+    shape = np.broadcast(*a, *b).shape
+    left, right = np.empty(shape + (1, n)), np.empty(shape + (n, 1))  # contiguous rows and columns
+    for k in range(n):
+        left[..., 0, k] = a[k]
+        right[..., k, 0] = b[k]
+    with np.errstate(all="ignore"):  # np.dot of 1-d arrays raises no floating-point warnings either
+        return np.matmul(left, right)[..., 0, 0]
+
+
+def dot_plain(a, b) -> np.ndarray:
+    """The same sum, unfused: ``((0 + a_0 b_0) + a_1 b_1) + ...`` (numpy's own loop without a BLAS)."""
+    out = 0.0 + np.asarray(a[0], dtype=np.float64) * b[0]
+    for x, y in zip(a[1:], b[1:]):
+        out = out + x * y
+    return out
