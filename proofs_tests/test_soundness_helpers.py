@@ -177,6 +177,19 @@ def test_the_real_shields_pass_assert_sound_and_assert_idempotent(name):
             assert_safe_input_unchanged(_make(name), scene, proposal)
 
 
+@pytest.mark.parametrize("name", ["sem", "fcl", "qp", "none"])
+def test_the_rest_of_the_walk_through_holds_for_the_real_shields(name):
+    """closed_loop (and, for the shields that report a decision trace, assert_priority_respected) on the
+    real shields: no certified CAV crashes, and the idm-mobil results predicted every step exactly."""
+    from shieldpis.testing import assert_priority_respected, closed_loop
+
+    scene = _busy_scene()
+    counts = closed_loop(_make(name), scene, 6, np.random.default_rng(0))
+    assert counts["steps"] == 6 and counts["certified_crashes"] == 0 and counts["mismatches"] == 0
+    if name in ("sem", "fcl"):
+        assert_priority_respected(_make(name), scene, {"cav0": 0})
+
+
 def test_the_real_shields_pass_on_reference_env_decisions():
     import gymnasium as gym
 

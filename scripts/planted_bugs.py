@@ -37,8 +37,8 @@ class Plant:
 
 
 # where the SEM builds its result from the final roll-out (the three reporting plants edit just before it)
-_SEM_REPORT = ("            traj = Trajectories(scene.ids, states, crashed, lanes, targets, self.dt, self.prediction_model)\n"
-               "            result = base_result(")
+_SEM_REPORT = ("            traj = Trajectories(scene.ids, states, crashed, lanes, targets, self.dt, "
+               "self.prediction_model)\n            result = base_result(")
 _HELPERS = ("proofs_tests/test_soundness_helpers.py",)
 
 PLANTS = [

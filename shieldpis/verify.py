@@ -386,9 +386,9 @@ def _motion(scene: Scene, claim: _Claim, rerun: bool):
                     rerun_out.append(Violation(scene.ids[i], k, None,
                                                "crash flags differ from the re-derived roll-out's"))
     crashed = claim.crashed if claim.crashed is not None else flags
-    out += physical_violations(scene, states, claim.dt, crashed, claim.accelerations, claim.acceleration_bounds,
-                               checked=certified)
-    return out + rerun_out, flags
+    physical = physical_violations(scene, states, claim.dt, crashed, claim.accelerations, claim.acceleration_bounds,
+                                   checked=certified)
+    return out + rerun_out + physical, flags  # the re-derivation's first: it says what the trajectories should be
 
 
 def _override_rows(scene: Scene, accelerations, n: int, bounds) -> tuple[np.ndarray, list[Violation]]:
