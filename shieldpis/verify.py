@@ -22,11 +22,10 @@ What is checked, each failure one :class:`Violation`:
   (:func:`rederive`): the roll-out is re-run from the scene with the numpy kernel, independent of the
   compiled one the shields run (``idm-mobil``: the joint roll-out, accelerations applied;
   ``constant-velocity``: that model) and must equal it to :data:`RERUN_TOL` (1e-9, a few ulps of the
-  kernels' difference; the reason is beside it); its crash flags (highway-env's collision rule) must equal the result's
-  when it carries them (a ``ShieldResult``) and are then checked for every certified CAV;
-
-:func:`motion_violations` is the first three, exactly what :func:`shieldpis.testing.assert_sound` checks of
-the trajectories before its own geometry, so the two cannot disagree about a result's motion.
+  kernels' difference; the reason is beside it); its crash flags (highway-env's collision rule) must equal
+  the result's when it carries them (a ``ShieldResult``) and are then checked for every certified CAV
+  (without the re-run, a JSON result has no crash flags, and only the certified CAVs' displacements are
+  checked: an HV's may hold a collision impact);
 - for every certified CAV, at every sample, the distance from its box to every other vehicle's box and to
   every obstacle of the scene's road (the road's, not the result's list) exceeds the declared safety
   distance (``<=`` is a violation; touching is one at distance 0);
@@ -34,6 +33,9 @@ the trajectories before its own geometry, so the two cannot disagree about a res
   ``continuous_time_certified``), every interval between samples is proved clear by the bound of
   :mod:`shieldpis.geometry.fcl`, with this kernel's exact distance;
 - ``certified`` for the scene is the conjunction of the agents'.
+
+:func:`motion_violations` is the first three, exactly what :func:`shieldpis.testing.assert_sound` checks of
+the trajectories before its own geometry: one function, so the two cannot disagree about a result's motion.
 """
 
 from __future__ import annotations
