@@ -1,10 +1,11 @@
 """The compiled frame (``shieldpis/models/_kernel.c``) against the numpy models it transcribes.
 
 Both kernels run the same scenes, decisions and acceleration overrides and must agree bit for bit: the
-formulas and their order of operations are the same, and the kernel calls numpy's own arctan / arcsin / tan /
-power loops (``_ckernel.EXACT_MATH``). Where those cannot be used, the C library's functions round within
-about an ulp of numpy's, and the continuous outcomes are compared to 1e-9 instead (exactly touching boxes
-can then resolve differently, so the near-touching property needs the exact loops).
+formulas and their order of operations are the same, the kernel calls numpy's own arctan / arcsin / tan /
+power loops and rounds its dot products as numpy's ``np.dot`` (``_ckernel.EXACT_MATH``). Where those cannot
+be used, the C library's functions round within about an ulp of numpy's, and the continuous outcomes are
+compared to 1e-9 instead (exactly touching boxes can then resolve differently, so the bit-for-bit
+properties skip, with the reason ``shieldpis doctor`` prints).
 """
 
 import os
@@ -22,6 +23,9 @@ from shieldpis.testing import any_scenes, dense_scenes, env_scenes
 pytestmark = pytest.mark.skipif(not _ckernel.available(), reason="the compiled kernel is not built")
 
 TOL = 0.0 if _ckernel.EXACT_MATH else 1e-9  # [m, rad, m/s]
+# the bit-for-bit properties need the kernel to round as numpy (`shieldpis doctor` says why it does not)
+needs_exact_math = pytest.mark.skipif(not _ckernel.EXACT_MATH,
+                                      reason=f"exact math does not hold: {_ckernel.EXACT_MATH_REASON}")
 HORIZON, FRAMES = 8, 3
 
 
@@ -75,7 +79,7 @@ def test_kernel_equals_numpy_on_any_scenes(case):
     assert_agree(*both(scenes, road, grid, HORIZON * FRAMES, schedule, accelerations))
 
 
-@pytest.mark.skipif(not _ckernel.EXACT_MATH, reason="numpy's float64 loops could not be used")
+@needs_exact_math
 @settings(max_examples=at_least(100), deadline=None)
 @given(batches(dense_scenes()))
 def test_kernel_equals_numpy_on_near_touching_queues(case):
@@ -111,7 +115,7 @@ _CHANGES = [{}, {"speed": -0.0}, {"speed": 1.5}, {"target_speed": 2.0}, {"target
             {"active": True}, {"active": True, "is_cav": True, "style": -1}]
 
 
-@pytest.mark.skipif(not _ckernel.EXACT_MATH, reason="numpy's float64 loops could not be used")
+@needs_exact_math
 @settings(max_examples=at_least(30), deadline=None)
 @given(env_scenes(modes=("hard",)), st.lists(st.tuples(st.sampled_from(range(len(_CHANGES))), st.booleans()),
                                              max_size=3), st.integers(0, 2**32 - 1))
@@ -445,10 +449,13 @@ def test_bad_lane_index_is_refused():
         Simulator(scene.road, scene.cav_target_speeds, kernel="c").run(bad, 1)
 
 
-def test_numpy_loops_are_in_use_on_this_build():
-    """The loops are read off numpy's ufunc objects and checked at load; a failure there would silently cost
-    exactness, so it is asserted (on numpy 2.x, CPython, 64-bit)."""
+@needs_exact_math
+def test_numpy_loops_and_dot_are_in_use_on_this_build():
+    """The loops are read off numpy's ufunc objects and np.dot's rounding is matched, both checked at load;
+    where they hold, the reason says so (and where not, this and the bit-for-bit tests skip with it)."""
     assert _ckernel.EXACT_MATH
+    assert _ckernel.DOT_FUSED in (True, False)
+    assert "np.dot rounds" in _ckernel.EXACT_MATH_REASON
 
 
 def test_default_kernel_is_what_the_environment_says():

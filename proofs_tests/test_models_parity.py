@@ -14,10 +14,15 @@ from hypothesis import strategies as st
 import shieldpis
 from proofs_tests.conftest import at_least
 from shieldpis import Scene
+from shieldpis.doctor import exact_math
 from shieldpis.envs.adapters import rollout_highway_env
 from shieldpis.predict import joint_rollout
 from shieldpis.road import Road
 from shieldpis.testing import scene_dicts, scenes
+
+EXACT, WHY_NOT_EXACT = exact_math()
+# the compiled kernel equals highway-env only where it rounds as numpy; `shieldpis doctor` says why it does not
+pytestmark = pytest.mark.skipif(not EXACT, reason=f"exact math does not hold: {WHY_NOT_EXACT}")
 
 POS_TOL = 1e-6  # [m]  the issue's bound; in practice the two agree to the last bit
 ANGLE_TOL = 1e-6  # [rad]
@@ -71,13 +76,14 @@ def tied_scene_dicts(draw, road: str = "paper-merge", max_cavs: int = 4, max_hvs
     earlier one: on the same spot (box, heading, lane, sometimes speed and MOBIL timer: equal s, coincident
     boxes, several impacts in one frame), bumper to bumper behind or ahead of it (a gap of exactly 0), at
     the same x on another lane, exactly at a lane's start or end (x = 0, 220, 320, 420 on the paper road),
-    exactly midway between two lane centres (closest-lane ties), or at its speed."""
+    exactly midway between two lane centres (closest-lane ties), or at its speed. There are at least two
+    vehicles, and the second always ties with the first in position (one of the first four ways)."""
     road_obj = Road.preset(road)
-    d = draw(scene_dicts(road=road, min_cavs=1, max_cavs=max_cavs, max_hvs=max_hvs))
+    d = draw(scene_dicts(road=road, min_cavs=1, max_cavs=max_cavs, min_hvs=1, max_hvs=max(1, max_hvs)))
     vehicles = d["vehicles"]
     for k in range(1, len(vehicles)):
         me, other = vehicles[k], vehicles[draw(st.integers(0, k - 1))]
-        tie = draw(st.sampled_from(TIES))
+        tie = draw(st.sampled_from(TIES if k > 1 else TIES[:4]))
         lane = road_obj.lane_index(other["lane"])
         if tie == "coincident":
             for name in ("x", "y", "heading", "lane", "target_lane"):

@@ -7,6 +7,7 @@
     shieldpis verify scene.json result.json
     shieldpis bench models | parity
     shieldpis compare [--episodes 1000] [--json] [--plot compare.png]
+    shieldpis doctor
 
 Exit status: 0 on success, 2 on bad input (one line on stderr naming the offending field), 1 on an
 internal error (one line; set ``SHIELDPIS_DEBUG=1`` for the traceback), and for ``verify`` 1 when it found
@@ -127,6 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     compare.add_argument("--plot", metavar="PATH", help="also write a bar chart (PNG, matplotlib) to PATH")
     compare.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sub.add_parser("doctor", help="versions, the kernel in use, and whether exact math holds (exit 1 when not)")
     for command in (demo, bench, certify, compare):  # also after the command: shieldpis certify --plugin m ...
         command.add_argument("--plugin", metavar="MODULE", action="append", dest="plugin_here", default=[],
                              help=PLUGIN_HELP)
@@ -287,8 +289,15 @@ def _cmd_compare(args) -> int:
     return 0
 
 
+def _cmd_doctor(args) -> int:
+    from shieldpis.doctor import main as doctor
+
+    return doctor()
+
+
 COMMANDS = {"demo": _cmd_demo, "scene": _cmd_scene, "validate": _cmd_validate, "bench": _cmd_bench,
-            "certify": _cmd_certify, "verify": _cmd_verify, "compare": _cmd_compare}
+            "certify": _cmd_certify, "verify": _cmd_verify, "compare": _cmd_compare,
+            "doctor": _cmd_doctor}
 
 
 def _check_shields(names) -> None:
