@@ -159,7 +159,11 @@ class Simulator:
         return self._frame_numpy(state, cav_actions, acceleration_override, behaviour)
 
     def _frame_numpy(self, state: TrafficState, cav_actions=None, acceleration_override=None,
-                     behaviour: Behaviour | None = None) -> TrafficState:
+                     behaviour: Behaviour | None = None, hv_acceleration_override=None) -> TrafficState:
+        """One frame in numpy. ``hv_acceleration_override (E, V)``: an HV acceleration [m/s2] that replaces
+        its IDM / linear model this frame (NaN elsewhere; its steering stays highway-env's), as
+        :func:`shieldpis.envs.overrides.acceleration_overrides` does to a highway-env HV: a behaviour drawn
+        within the bounded prediction model's bounds, in its tests."""
         road = self.road
         cached = self._coords
         coords = on = None
@@ -225,6 +229,8 @@ class Simulator:
                 hv_acc = np.where(changing, np.minimum(hv_acc, target_acc), hv_acc)
             acc = acc.copy()
             acc[rows, ego] = control.clip(hv_acc, -ACC_MAX, ACC_MAX)
+        if hv_acceleration_override is not None:
+            acc = np.where(hv & ~np.isnan(hv_acceleration_override), hv_acceleration_override, acc)
 
         # 3. step
         st.timer = np.where(hv, st.timer + self.dt, st.timer)

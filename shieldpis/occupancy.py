@@ -1,0 +1,362 @@
+"""The ``bounded`` prediction model: where an HV can be under any behaviour within declared bounds.
+
+A certificate under ``idm-mobil`` holds when the HVs do exactly what IDM/MOBIL makes them do. Under
+``bounded`` it holds for every HV behaviour within :class:`HVBounds`: longitudinal accelerations in
+``[a_min, a_max]``, speeds clipped to ``[v_min, v_max]`` (an HV already outside keeps what it has), along its
+lane (and, while it changes lane or with ``lane_changes``, towards the lanes it can reach). Each HV's
+*occupancy* over every interval between two samples is a set of oriented boxes that contains every box the
+HV can occupy in that interval; a CAV is certified when its intent, swept over each interval and inflated
+by the safety distance, stays clear of every HV's occupancy of that interval (and of the other CAVs'
+intents and the obstacles, as under the other models). The CAVs keep their exact intents: they share them.
+
+The occupancy, proved piece by piece (what each step assumes is said where it is used):
+
+1. **Speeds.** A speed profile v with v' in [a_min, a_max] and v clipped to [lo, hi] = [min(v_min, v0),
+   max(v_max, v0)] lies between l(t) = clip(v0 + a_min t, lo, hi) and u(t) = clip(v0 + a_max t, lo, hi), for
+   every t (comparison of the clipped integrals). Both are monotone, so on [t_i, t_i+1] the speed lies in
+   [min(l(t_i), l(t_i+1)), max(u(t_i), u(t_i+1))]. v_min >= 0: the HVs do not reverse.
+2. **Distance along the lane.** A lane's longitudinal coordinate s is the projection on its base line
+   (highway-env's ``StraightLane`` / ``SineLane.local_coordinates``), so |ds| <= |dp| <= v dt: after t_k,
+   s - s0 <= S_hi(t_k) = sum over the intervals of dt max(u(t_i), u(t_i+1)), which bounds both the
+   continuous motion and highway-env's forward-Euler frames (each frame moves by the speed at its start). And
+   ds >= v cos(theta) dt when the HV's velocity makes an angle of at most theta with the lane's base line:
+   theta = ``heading_tolerance`` (an assumption about lane keeping: highway-env's HVs follow their lane's
+   heading) + the lane's largest slope (a sine lane's atan(amplitude pulsation)) + for an HV that changes or
+   may change lane :data:`LANE_CHANGE_HEADING` (highway-env clips the heading command to pi / 4 off the
+   lane), so s - s0 >= S_lo(t_k) =
+   cos(theta) sum dt min(l(t_i), l(t_i+1)). s is non-decreasing (cos(theta) > 0, v >= 0), so between t_k
+   and t_k+1 it lies in [S_lo(t_k), S_hi(t_k+1)] (shifted by s0).
+3. **Across the lane.** The HV's lateral offset r (on its lane) stays within the hull of its current
+   offset, its lane's centre and, while changing lane, the target lane's centre (with ``lane_changes``:
+   the centre of every lane it can reach, :func:`reachable_lanes`), widened by ``lateral_tolerance``
+   (lane-keeping overshoot: an assumption about the lateral controller, which the tests check on
+   highway-env's own controller under drawn behaviours).
+4. **Lane ends.** Past its lane's end an HV is on one of the lanes that continue it (highway-env's
+   next-lane candidates; each starts where the lane ends, s measured afresh there, widened by
+   ``JUNCTION_SLACK``) or, where none does, on the lane's own extension; the occupancy covers all of them.
+5. **Footprint.** Every point of an HV's box lies within its half-diagonal R = hypot(L, W) / 2 of its
+   centre, whatever its heading, so the set of boxes whose centres lie in a region is inside the region
+   grown by R. For a straight lane the centre region [s_a, s_b] x [r_a, r_b] is a rectangle, and the
+   occupancy box is that rectangle grown by R. For a sine lane the centre (s, r + A sin(w s + phi)) of the
+   base frame lies, for s in a piece [p, q] of at most :data:`SINE_PIECE` m, within the base-frame rectangle
+   [p, q] x [r_a + min sin, r_b + max sin] (the extremes of A sin over [p, q], its critical points
+   included), grown by R.
+6. **The CAV between samples.** Between samples k and k + 1 a CAV's box moves as highway-env's frame moves
+   it: the centre along the chord, the heading at a constant rate. With A_m the interpolated box at the
+   midpoint, every point of the box at any time of the interval (and of highway-env's one-frame look-ahead
+   polygon, translated by velocity dt) is within rho = |dc| / 2 + 2 r sin(min(|dh| / 4, pi / 2)) of A_m (the
+   proof in :mod:`shieldpis.geometry.fcl`). So if SAT separation(A_m, box) - rho > d, the CAV stays more than
+   d from the box over the whole interval, and highway-env's collision rule (overlap now, or overlap after
+   the frame's displacement) never fires for that pair.
+
+7. **Astray, crashed and hit HVs.** An HV whose state does not meet the lane model's preconditions
+   (:func:`lane_model_applies`: near its lane's centre, heading close to its lane's or turned towards its
+   target lane) gets the box of half-side S_hi(t_k+1) + R around where it is: any motion at a speed within u
+   moves it no farther. So does a crashed HV (highway-env brakes it with a = -v: no farther than v0 t) and one
+   with a collision impact pending (which moves it by the impact at its next frame, added to the half-side).
+   An HV hit during the horizon by another HV is pushed, which no bound on its own driving covers: the
+   certificate assumes the HVs do not collide with each other.
+
+Together: the clearance reported for a CAV, an HV and an interval is a lower bound on their distance at every
+instant of the interval, for every HV behaviour the bounds allow.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shieldpis.geometry.sat import separation
+from shieldpis.models.kinematics import MAX_SPEED
+from shieldpis.models.state import ACC_MAX
+from shieldpis.scene import Scene
+
+SINE_PIECE = 2.0  # [m] longest piece of a sine lane covered by one occupancy box
+JUNCTION_SLACK = 0.5  # [m] widening of the s-range carried onto a continuing lane
+MAX_JUNCTIONS = 3  # lanes followed past their ends within one horizon
+LANE_CHANGE_HEADING = math.pi / 4  # [rad] highway-env's clip of the heading command relative to the lane
+MAX_LANE_OFFSET = 2.0  # [m] lane model: an HV this close to its lane's centre (else it is astray)
+MAX_KEEP_HEADING = 0.1  # [rad] lane model: heading error of an HV keeping its lane
+MAX_CHANGE_HEADING = 0.35  # [rad] lane model: heading error of an HV changing lane, turned towards the target
+
+
+@dataclass(frozen=True)
+class HVBounds:
+    """What an HV may do under the ``bounded`` model. Defaults: the bounds highway-env's own HVs obey
+    (every IDM / linear vehicle clips its acceleration to +-ACC_MAX = 6 m/s2; speeds up to MAX_SPEED = 40 m/s;
+    no reversing; MOBIL lane changes into the lanes it may enter). ``lane_changes=False`` claims less of the
+    HVs: no lane change starts within the horizon (one under way may finish or be aborted)."""
+
+    acceleration: tuple[float, float] = (-ACC_MAX, ACC_MAX)  # [m/s2] (a_min, a_max)
+    speed: tuple[float, float] = (0.0, MAX_SPEED)  # [m/s] (v_min, v_max)
+    lane_changes: bool = True  # may start lane changes within the horizon (MOBIL does; False: lanes kept)
+    heading_tolerance: float = 0.2  # [rad] angle between an HV's velocity and its lane's heading
+    lateral_tolerance: float = 0.5  # [m] lane-keeping overshoot beyond the hull of offsets
+
+    def __post_init__(self) -> None:
+        for name, pair in (("hv_acceleration", self.acceleration), ("hv_speed", self.speed)):
+            if not isinstance(pair, (tuple, list)) or len(pair) != 2 or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in pair):
+                raise ValueError(f"{name}: must be two finite numbers (low, high), got {pair!r}")
+            if pair[0] > pair[1]:
+                raise ValueError(f"{name}: low must not exceed high, got {tuple(pair)}")
+            object.__setattr__(self, "acceleration" if name == "hv_acceleration" else "speed",
+                               (float(pair[0]), float(pair[1])))
+        if self.speed[0] < 0:
+            raise ValueError(f"hv_speed: the low bound must be >= 0 (HVs do not reverse), got {self.speed[0]}")
+        if self.speed[1] > 100:
+            raise ValueError(f"hv_speed: the high bound must be at most 100 m/s, got {self.speed[1]}")
+        if max(abs(self.acceleration[0]), abs(self.acceleration[1])) > 100:
+            raise ValueError(f"hv_acceleration: bounds must lie within +-100 m/s2, got {self.acceleration}")
+        if not isinstance(self.lane_changes, (bool, np.bool_)):
+            raise ValueError(f"hv_lane_changes: must be true or false, got {self.lane_changes!r}")
+        for name, value, high in (("heading_tolerance", self.heading_tolerance, 1.0),
+                                  ("lateral_tolerance", self.lateral_tolerance, 5.0)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= high:
+                raise ValueError(f"hv_{name}: must be a number in [0, {high}], got {value!r}")
+
+    def to_dict(self) -> dict:
+        return {"hv_acceleration": list(self.acceleration), "hv_speed": list(self.speed),
+                "hv_lane_changes": bool(self.lane_changes), "hv_heading_tolerance": self.heading_tolerance,
+                "hv_lateral_tolerance": self.lateral_tolerance}
+
+
+def _clipped_line(v0: np.ndarray, a: float, t: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    return np.clip(v0[:, None] + a * t[None, :], lo[:, None], hi[:, None])
+
+
+def speed_envelope(v0: np.ndarray, t: np.ndarray, bounds: HVBounds) -> tuple[np.ndarray, np.ndarray]:
+    """(l, u) ``(H, T + 1)``: the lowest and highest speed [m/s] each HV can have at the times ``t`` (step 1)."""
+    v0 = np.asarray(v0, dtype=float)
+    lo = np.minimum(bounds.speed[0], v0)
+    hi = np.maximum(bounds.speed[1], v0)
+    return (_clipped_line(v0, bounds.acceleration[0], t, lo, hi),
+            _clipped_line(v0, bounds.acceleration[1], t, lo, hi))
+
+
+def distance_envelope(v0: np.ndarray, n_samples: int, dt: float, bounds: HVBounds,
+                      cos_theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(S_lo, S_hi) ``(H, T + 1)``: bounds on each HV's advance along its lane [m] at every sample (step 2)."""
+    t = np.arange(n_samples) * dt
+    low, high = speed_envelope(v0, t, bounds)
+    step_hi = dt * np.maximum(high[:, :-1], high[:, 1:])
+    step_lo = dt * np.minimum(low[:, :-1], low[:, 1:])
+    zeros = np.zeros((len(v0), 1))
+    s_hi = np.concatenate([zeros, np.cumsum(step_hi, axis=1)], axis=1)
+    s_lo = np.concatenate([zeros, np.cumsum(step_lo, axis=1)], axis=1) * np.asarray(cos_theta)[:, None]
+    return s_lo, s_hi
+
+
+@dataclass(frozen=True)
+class Occupancy:
+    """Boxes ``(N, 5)`` [x, y, heading, length, width] covering the HVs over the intervals: box n covers HV
+    ``hv[n]`` (a scene vehicle index) over the interval ``interval[n]`` (samples k to k + 1)."""
+
+    boxes: np.ndarray
+    hv: np.ndarray
+    interval: np.ndarray
+    n_intervals: int
+    bounds: HVBounds
+
+
+def _sine_offset_range(amp: float, w: float, phase: float, p: float, q: float) -> tuple[float, float]:
+    vals = [amp * math.sin(w * p + phase), amp * math.sin(w * q + phase)]
+    if w != 0 and amp != 0:
+        lo, hi = sorted((w * p + phase, w * q + phase))
+        n = math.ceil((lo - math.pi / 2) / math.pi)
+        while n * math.pi + math.pi / 2 <= hi:  # critical points of sin inside the piece
+            vals.append(amp * math.sin(n * math.pi + math.pi / 2))
+            n += 1
+    return min(vals), max(vals)
+
+
+def _lane_boxes(road, lane: int, sa: float, sb: float, ra: float, rb: float, grow: float) -> list[list[float]]:
+    """Boxes covering every point within ``grow`` of a centre at (s, r) in [sa, sb] x [ra, rb] of ``lane``."""
+    ux, uy = road.direction[lane]
+    nx, ny = road.lateral[lane]
+    x0, y0 = road.start[lane]
+    heading = float(road.heading[lane])
+    if road.amplitude[lane] == 0:
+        pieces = [(sa, sb, 0.0, 0.0)]
+    else:
+        amp, w, ph = float(road.amplitude[lane]), float(road.pulsation[lane]), float(road.phase[lane])
+        n = max(1, math.ceil((sb - sa) / SINE_PIECE))
+        edges = np.linspace(sa, sb, n + 1)
+        pieces = [(float(p), float(q), *_sine_offset_range(amp, w, ph, float(p), float(q)))
+                  for p, q in zip(edges[:-1], edges[1:])]
+    out = []
+    for p, q, off_lo, off_hi in pieces:
+        sc, rc = (p + q) / 2, (ra + off_lo + rb + off_hi) / 2
+        out.append([x0 + sc * ux + rc * nx, y0 + sc * uy + rc * ny, heading, (q - p) + 2 * grow,
+                    (rb + off_hi) - (ra + off_lo) + 2 * grow])
+    return out
+
+
+def _pieces(road, lane: int, sa: float, sb: float, depth: int = 0) -> list[tuple[int, float, float]]:
+    """(lane, s_a, s_b) pieces covering an advance from sa to sb along ``lane`` and the lanes after it (step 4)."""
+    length = float(road.length[lane])
+    if sb <= length or depth >= MAX_JUNCTIONS:
+        return [(lane, sa, sb)]
+    out = [(lane, sa, sb)]  # the lane's own extension (where no lane continues it, or the HV goes astray)
+    for nxt in road.next_candidates[lane]:
+        if nxt < 0 or nxt == lane:
+            continue
+        out += _pieces(road, int(nxt), max(sa - length, 0.0) - JUNCTION_SLACK, sb - length + JUNCTION_SLACK,
+                       depth + 1)
+    return out
+
+
+def reachable_lanes(road, lane: int, target: int, lane_changes: bool) -> set[int]:
+    """The lanes an HV on ``lane`` heading for ``target`` can be on within the horizon (step 3): those two
+    (a lane change under way may be aborted), and with ``lane_changes`` every lane two side steps away that
+    MOBIL may enter (highway-env's ``is_reachable_from``: never a ``forbidden`` lane); two, since MOBIL
+    decides at most every LANE_CHANGE_DELAY = 1 s, so at most twice in a horizon under 2 s."""
+    reach = {lane, target}
+    if lane_changes:
+        for _ in range(2):
+            reach |= {side for known in reach for side in road.side_lanes(known) if not road.forbidden[side]}
+    return reach
+
+
+def lane_model_applies(scene: Scene, bounds: HVBounds) -> np.ndarray:
+    """``(H,)`` for each HV: does its state meet the lane model's preconditions (step 3): within
+    ``MAX_LANE_OFFSET`` of its lane's centre, heading within ``MAX_KEEP_HEADING`` of the lane's (a lane
+    change under way: ``MAX_CHANGE_HEADING``, turned towards its target lane or within the keep limit)?"""
+    road = scene.road
+    hvs = scene.hv_indices
+    lanes, targets = scene.lane[hvs], scene.target_lane[hvs]
+    s0, r0 = road.lane_coordinates(lanes, scene.x[hvs], scene.y[hvs])
+    err = (scene.heading[hvs] - road.heading_at(lanes, s0) + np.pi) % (2 * np.pi) - np.pi
+    changing = lanes != targets
+    _, r_target = road.lane_coordinates(targets, scene.x[hvs], scene.y[hvs])  # < 0: target to the right? sign
+    towards = np.sign(err) == np.sign(-r_target)  # heading turns towards the target lane's centre
+    keep = np.abs(err) <= MAX_KEEP_HEADING
+    change = changing & (np.abs(err) <= MAX_CHANGE_HEADING) & towards
+    return (np.abs(r0) <= MAX_LANE_OFFSET) & (keep | change) & np.isfinite(err)
+
+
+def lane_slope(road, lane: int) -> float:
+    """The largest angle [rad] between ``lane`` and its base line (0 for straight lanes)."""
+    return float(math.atan(abs(road.amplitude[lane] * road.pulsation[lane])))
+
+
+def occupancy(scene: Scene, bounds: HVBounds, n_samples: int, dt: float) -> Occupancy:
+    """The HVs' occupancy boxes over the ``n_samples - 1`` intervals of ``dt`` seconds (module docstring)."""
+    road = scene.road
+    hvs = scene.hv_indices
+    if not len(hvs) or n_samples < 2:
+        return Occupancy(np.zeros((0, 5)), np.zeros(0, np.int64), np.zeros(0, np.int64), max(n_samples - 1, 0),
+                         bounds)
+    lanes = scene.lane[hvs]
+    s0, r0 = road.lane_coordinates(lanes, scene.x[hvs], scene.y[hvs])
+    slopes = np.array([lane_slope(road, int(lane)) for lane in lanes])
+    reach = [reachable_lanes(road, int(lane), int(scene.target_lane[i]), bounds.lane_changes)
+             for lane, i in zip(lanes, hvs)]
+    # an HV that changes lane heads up to LANE_CHANGE_HEADING off its lane (highway-env's heading command)
+    turning = np.array([len(r) > 1 for r in reach])
+    cos_theta = np.cos(np.minimum(bounds.heading_tolerance + slopes + np.where(turning, LANE_CHANGE_HEADING, 0.0),
+                                  1.5))
+    live = ~scene.crashed[hvs]
+    kept = lane_model_applies(scene, bounds)  # (H,) the others: anywhere their speed can take them
+    v0 = np.maximum(scene.speed[hvs], 0.0)
+    s_lo, s_hi = distance_envelope(v0, n_samples, dt, bounds, cos_theta)
+    # a crashed HV brakes (a = -v each frame): no farther than v0 t
+    t = np.arange(n_samples) * dt
+    s_hi = np.where(live[:, None], s_hi, np.maximum(s_hi, v0[:, None] * t[None, :]))
+    grow = np.hypot(scene.length[hvs], scene.width[hvs]) / 2
+    boxes, owner, interval = [], [], []
+    impact = np.hypot(scene.impact_x[hvs], scene.impact_y[hvs])
+    impact = np.where(np.isfinite(impact), impact, 0.0)  # a pending impact moves the HV at its next frame
+    for j, i in enumerate(hvs):
+        lane = int(lanes[j])
+        if not (live[j] and kept[j] and impact[j] == 0):
+            # astray (step 7), crashed (it brakes with a = -v: no farther than v0 t) or hit: within reach of
+            # where it is, in any direction
+            for k in range(n_samples - 1):
+                side = 2 * (float(s_hi[j, k + 1]) + impact[j] + grow[j])
+                boxes.append([scene.x[i], scene.y[i], 0.0, side, side])
+                owner.append(i)
+                interval.append(k)
+            continue
+        offsets = [float(r0[j]), 0.0]
+        for other in reach[j]:
+            if other != lane:  # the other lane's centre in this lane's frame (lanes of a road are parallel)
+                ox, oy = road.start[other]
+                offsets.append(float(road.lane_coordinates(np.array(lane), ox, oy)[1]))
+        ra = min(offsets) - bounds.lateral_tolerance
+        rb = max(offsets) + bounds.lateral_tolerance
+        for k in range(n_samples - 1):
+            sa, sb = float(s0[j] + s_lo[j, k]), float(s0[j] + s_hi[j, k + 1])
+            for piece_lane, pa, pb in _pieces(road, lane, sa, sb):
+                piece_ra, piece_rb = (ra, rb) if piece_lane == lane else (
+                    -abs(ra) - bounds.lateral_tolerance, abs(rb) + bounds.lateral_tolerance)
+                for box in _lane_boxes(road, piece_lane, pa, pb, piece_ra, piece_rb, float(grow[j])):
+                    boxes.append(box)
+                    owner.append(i)
+                    interval.append(k)
+    return Occupancy(np.array(boxes, dtype=float).reshape(-1, 5), np.array(owner, np.int64),
+                     np.array(interval, np.int64), n_samples - 1, bounds)
+
+
+def interval_boxes(cav_states: np.ndarray, length: np.ndarray, width: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The midpoint boxes ``(..., T, 5)`` of trajectories ``cav_states (..., T + 1, 4)`` and the radius
+    ``(..., T)`` within which every box of each interval lies (module docstring, step 6)."""
+    x, y, h = cav_states[..., 0], cav_states[..., 1], cav_states[..., 2]
+    dx, dy = np.diff(x, axis=-1), np.diff(y, axis=-1)
+    dh = np.diff(h, axis=-1)
+    half_diag = (np.hypot(length, width) / 2)[..., None]
+    mid = np.stack([x[..., :-1] + dx / 2, y[..., :-1] + dy / 2, h[..., :-1] + dh / 2,
+                    np.broadcast_to(np.asarray(length, float)[..., None], dx.shape),
+                    np.broadcast_to(np.asarray(width, float)[..., None], dx.shape)], axis=-1)
+    rho = np.hypot(dx, dy) / 2 + 2 * half_diag * np.sin(np.minimum(np.abs(dh) / 4, np.pi / 2))
+    return mid, rho
+
+
+def clearances(occ: Occupancy, cav_states: np.ndarray, length: np.ndarray, width: np.ndarray,
+               n_vehicles: int) -> np.ndarray:
+    """Lower bounds on the distance [m] between each CAV and each vehicle's occupancy, per sample:
+    ``(..., C, V, T + 1)`` for CAV trajectories ``cav_states (..., C, T + 1, 4)`` (sizes ``(C,)``); sample k
+    takes the intervals k - 1 and k; +inf for vehicles without occupancy (CAVs, absent HVs)."""
+    lead = cav_states.shape[:-2]
+    t1 = cav_states.shape[-2]
+    out = np.full(lead + (n_vehicles, t1 - 1), np.inf)
+    if len(occ.boxes):
+        mid, rho = interval_boxes(cav_states, length, width)  # (..., C, T, 5), (..., C, T)
+        sel_mid = mid[..., occ.interval, :]  # (..., C, N, 5)
+        gap = separation(sel_mid, occ.boxes) - rho[..., occ.interval]  # (..., C, N)
+        flat = out.reshape(-1, n_vehicles * (t1 - 1))
+        cols = occ.hv * (t1 - 1) + occ.interval
+        for row, g in zip(flat, gap.reshape(-1, gap.shape[-1])):
+            np.minimum.at(row, cols, g)
+    per_sample = np.full(lead + (n_vehicles, t1), np.inf)
+    per_sample[..., :-1] = out
+    per_sample[..., 1:] = np.minimum(per_sample[..., 1:], out)
+    return per_sample
+
+
+def nominal_hv_states(scene: Scene, n_samples: int, dt: float) -> np.ndarray:
+    """A member of the occupancy, reported as the HVs' trajectories ``(H, T + 1, 4)``: along the lane at
+    the current speed (clipped at 0) and lateral offset, with the lane's heading."""
+    road = scene.road
+    hvs = scene.hv_indices
+    out = np.empty((len(hvs), n_samples, 4))
+    if not len(hvs):
+        return out
+    lanes = scene.lane[hvs]
+    s0, r0 = road.lane_coordinates(lanes, scene.x[hvs], scene.y[hvs])
+    v0 = np.maximum(scene.speed[hvs], 0.0)
+    t = np.arange(n_samples) * dt
+    live = ~scene.crashed[hvs]
+    s = s0[:, None] + np.where(live, v0, 0.0)[:, None] * t[None, :]
+    pos = road.position(lanes[:, None], s, r0[:, None])
+    out[..., 0], out[..., 1] = pos[..., 0], pos[..., 1]
+    out[..., 2] = road.heading_at(lanes[:, None], s)
+    out[..., 3] = np.where(live, v0, 0.0)[:, None]
+    out[:, 0] = np.stack([scene.x[hvs], scene.y[hvs], scene.heading[hvs], scene.speed[hvs]], -1)
+    return out
+
+
+__all__ = ["HVBounds", "Occupancy", "clearances", "distance_envelope", "interval_boxes", "nominal_hv_states",
+           "occupancy", "speed_envelope"]
