@@ -31,8 +31,11 @@ def test_doctor_prints_versions_kernel_and_exact_math_and_exits_0_when_exact(cap
 
 
 def test_exact_math_holds_on_this_build_with_both_kernels():
-    """This machine's numpy (its loops and its BLAS's dot) is one the kernel reproduces; the numpy kernel is
-    exact wherever it runs."""
+    """Where the kernel reproduces this machine's numpy (its loops and its BLAS's dot), every check passes
+    and the reason says which kernel is exact (elsewhere this skips with the reason, as the parity tests)."""
+    exact, reason = doctor.exact_math()
+    if not exact:
+        pytest.skip(f"exact math does not hold: {reason}")
     assert doctor.exact_math() == (True, f"the {doctor.kernel_in_use()[0]} kernel rounds as numpy and highway-env")
     found = {name: passed for name, passed, _ in doctor.checks()}
     assert all(found.values()), found
@@ -73,8 +76,9 @@ def test_doctor_command_line_exit_status_and_lines():
     env.pop("SHIELDPIS_KERNEL", None)
     proc = subprocess.run([sys.executable, "-m", "shieldpis.cli", "doctor"], capture_output=True, text=True,
                           timeout=300, env=env)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    exact = doctor._exact(None)[1]  # the default kernel's, as the command runs without SHIELDPIS_KERNEL
+    assert proc.returncode == (0 if exact else 1), proc.stdout + proc.stderr
     assert proc.stderr == ""
     lines = proc.stdout.splitlines()
-    assert lines[0].startswith("shieldpis ") and lines[-1].startswith("exact math: yes: ")
+    assert lines[0].startswith("shieldpis ") and lines[-1].startswith(f"exact math: {'yes' if exact else 'no'}: ")
     assert sum(line.startswith(("ok   ", "FAIL ")) for line in lines) == (3 if _ckernel.available() else 1)

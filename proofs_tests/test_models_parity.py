@@ -3,6 +3,9 @@
 The reference is :func:`shieldpis.envs.adapters.rollout_highway_env`: the same scene rebuilt as highway-env
 vehicles, ``vehicle.act(action)`` at each decision and ``road.act(); road.step(1/15)`` at each sample (its
 own tests show that it continues a running env exactly). Our side is :func:`shieldpis.predict.joint_rollout`.
+The two agree bit for bit, ties included: scenes drawn with ties on purpose (:func:`tied_scene_dicts`) and
+named tie scenes (:data:`TIE_SCENES`). Everything here skips, with the reason, where exact math does not
+hold on this machine (``shieldpis doctor``).
 """
 
 import gymnasium as gym
@@ -134,7 +137,7 @@ def scenes_with_actions(draw):
 @given(scenes_with_actions())
 def test_joint_rollout_equals_highway_env_on_random_scenes(case):
     scene, actions = case
-    assert_same_rollout(joint_rollout(scene, actions, HORIZON), rollout_highway_env(scene, actions, HORIZON))
+    assert_bit_identical(joint_rollout(scene, actions, HORIZON), rollout_highway_env(scene, actions, HORIZON))
 
 
 @settings(max_examples=at_least(200), deadline=None)
@@ -153,7 +156,7 @@ def test_intent_models_match_highway_env(scene, model, code):
     if model == "once":
         expected[1:] = 1
     ours = joint_rollout(scene, {cid: code for cid in scene.cav_ids}, HORIZON, intent_model=model)
-    assert_same_rollout(ours, rollout_highway_env(scene, expected, HORIZON))
+    assert_bit_identical(ours, rollout_highway_env(scene, expected, HORIZON))
 
 
 def _snapshot(mode, traffic, seed, warm, idle_bias=0.0):
@@ -178,7 +181,7 @@ def test_snapshots_continue_as_the_running_env(mode, traffic, seed):
     env, scene, rng = _snapshot(mode, traffic, seed, warm=3 + 5 * seed, idle_bias=0.7)
     actions = rng.integers(0, 5, size=(HORIZON, scene.n_cavs))
     ours = joint_rollout(scene, actions, HORIZON)
-    assert_same_rollout(ours, rollout_highway_env(scene, actions, HORIZON))
+    assert_bit_identical(ours, rollout_highway_env(scene, actions, HORIZON))
     for k in range(HORIZON):
         env.step(tuple(int(a) for a in actions[k]))
         now = Scene.from_highway_env(env)

@@ -52,11 +52,15 @@ def blas() -> str:
     return f"{info.get('name', 'unknown')} {info.get('version', '')}{dynamic}"
 
 
-def kernel_in_use() -> tuple[str, str]:
-    """("compiled" or "numpy", why): what a ``Simulator()`` runs under the present ``SHIELDPIS_KERNEL``."""
+_PRESENT = object()
+
+
+def kernel_in_use(kernel_env=_PRESENT) -> tuple[str, str]:
+    """("compiled" or "numpy", why): what a ``Simulator()`` runs under the present ``SHIELDPIS_KERNEL``, or
+    under ``kernel_env`` as its value (None: unset); "none" where ``c`` is asked for and not built."""
     from shieldpis.models import _ckernel
 
-    choice = os.environ.get("SHIELDPIS_KERNEL") or "auto"
+    choice = (os.environ.get("SHIELDPIS_KERNEL") if kernel_env is _PRESENT else kernel_env) or "auto"
     if choice == "numpy":
         return "numpy", "SHIELDPIS_KERNEL=numpy asks for the numpy models"
     if _ckernel.available():
@@ -116,11 +120,12 @@ def _highway_env_rollout():
     return ref.states, ref.crashed, ref.lane, ref.target_lane
 
 
-def checks() -> list[tuple[str, bool, str]]:
-    """(name, passed, what it found) of each check that applies to the kernel in use."""
+def checks(kernel_env=_PRESENT) -> list[tuple[str, bool, str]]:
+    """(name, passed, what it found) of each check that applies to the kernel in use (see
+    :func:`kernel_in_use` for ``kernel_env``)."""
     from shieldpis.models import _ckernel
 
-    kernel, why = kernel_in_use()
+    kernel, why = kernel_in_use(kernel_env)
     out = []
     if kernel == "none":
         return [("kernel", False, why)]
@@ -144,8 +149,8 @@ def checks() -> list[tuple[str, bool, str]]:
 
 @functools.lru_cache(maxsize=4)
 def _exact(kernel_env: str | None) -> tuple[tuple, bool, str]:
-    kernel, why = kernel_in_use()
-    found = tuple(checks())
+    kernel, _ = kernel_in_use(kernel_env)
+    found = tuple(checks(kernel_env))
     failed = [f"{name}: {what}" for name, passed, what in found if not passed]
     if failed:
         return found, False, "; ".join(failed)
