@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from proofs_tests.conftest import at_least
 from shieldpis.models import Simulator, TrafficState, _ckernel
-from shieldpis.testing import any_scenes, dense_scenes, env_scenes
+from shieldpis.testing import any_scenes, dense_scenes, env_scenes, tied_scenes
 
 pytestmark = pytest.mark.skipif(not _ckernel.available(), reason="the compiled kernel is not built")
 
@@ -85,6 +85,16 @@ def test_kernel_equals_numpy_on_any_scenes(case):
 def test_kernel_equals_numpy_on_near_touching_queues(case):
     """Dense traffic at the merge end, boxes touching or within rounding of touching: the collision rule's
     projections and impacts must round as numpy's."""
+    scenes, road, grid, schedule, accelerations = case
+    assert_agree(*both(scenes, road, grid, HORIZON * FRAMES, schedule, accelerations))
+
+
+@needs_exact_math
+@settings(max_examples=at_least(100), deadline=None)
+@given(batches(tied_scenes()))
+def test_kernel_equals_numpy_on_tied_scenes(case):
+    """Coincident boxes, gaps of exactly 0, equal x on two lanes, lane boundaries, midway points: the ties
+    resolve the same way on both kernels (np.dot's rounding, the neighbour and closest-lane tie rules)."""
     scenes, road, grid, schedule, accelerations = case
     assert_agree(*both(scenes, road, grid, HORIZON * FRAMES, schedule, accelerations))
 

@@ -3,9 +3,9 @@
 The reference is :func:`shieldpis.envs.adapters.rollout_highway_env`: the same scene rebuilt as highway-env
 vehicles, ``vehicle.act(action)`` at each decision and ``road.act(); road.step(1/15)`` at each sample (its
 own tests show that it continues a running env exactly). Our side is :func:`shieldpis.predict.joint_rollout`.
-The two agree bit for bit, ties included: scenes drawn with ties on purpose (:func:`tied_scene_dicts`) and
-named tie scenes (:data:`TIE_SCENES`). Everything here skips, with the reason, where exact math does not
-hold on this machine (``shieldpis doctor``).
+The two agree bit for bit, ties included: scenes drawn with ties on purpose
+(:func:`shieldpis.testing.tied_scene_dicts`) and named tie scenes (:data:`TIE_SCENES`). Everything here
+skips, with the reason, where exact math does not hold on this machine (``shieldpis doctor``).
 """
 
 import gymnasium as gym
@@ -20,8 +20,7 @@ from shieldpis import Scene
 from shieldpis.doctor import exact_math
 from shieldpis.envs.adapters import rollout_highway_env
 from shieldpis.predict import joint_rollout
-from shieldpis.road import Road
-from shieldpis.testing import scene_dicts, scenes
+from shieldpis.testing import scenes, tied_scenes
 
 EXACT, WHY_NOT_EXACT = exact_math()
 # the compiled kernel equals highway-env only where it rounds as numpy; `shieldpis doctor` says why it does not
@@ -50,80 +49,6 @@ def assert_bit_identical(ours, ref):
     assert differ.size == 0, (f"{len(differ)} values differ in their bits, first [vehicle, sample, item] "
                               f"{differ[0].tolist()}: {ours.states[tuple(differ[0])]!r} (ours) vs "
                               f"{ref.states[tuple(differ[0])]!r}")
-
-
-# -------------------------------------------------------------------- ties on purpose
-
-PAPER = Road.preset("paper-merge")
-BOUNDARIES = (0.0, 220.0, 320.0, 420.0)  # [m] where the paper road's lanes begin and end (and the obstacle is)
-
-
-def _lanes_at(road: Road, x: float) -> list[int]:
-    """Lanes whose span of x holds ``x`` (ends included)."""
-    return [lane for lane in range(road.n_lanes) if road._sx[lane] <= x <= road._sx[lane] + road.length[lane]]
-
-
-def _put(vehicle: dict, road: Road, lane: int, s: float, r: float = 0.0) -> None:
-    """Vehicle dict on ``lane`` at lane coordinates ``(s, r)``, heading along the lane, not changing lane."""
-    x, y = (float(c) for c in road.position(lane, s, r))
-    key = list(road.lane_keys[lane])
-    vehicle.update(x=x, y=y, heading=float(road.heading_at(lane, s)), lane=key, target_lane=key)
-
-
-TIES = ("coincident", "bumper", "beside", "boundary", "midway", "same speed", "keep")
-
-
-@st.composite
-def tied_scene_dicts(draw, road: str = "paper-merge", max_cavs: int = 4, max_hvs: int = 5) -> dict:
-    """Scene dicts (:func:`shieldpis.testing.scene_dicts`) whose vehicles tie on purpose, each with an
-    earlier one: on the same spot (box, heading, lane, sometimes speed and MOBIL timer: equal s, coincident
-    boxes, several impacts in one frame), bumper to bumper behind or ahead of it (a gap of exactly 0), at
-    the same x on another lane, exactly at a lane's start or end (x = 0, 220, 320, 420 on the paper road),
-    exactly midway between two lane centres (closest-lane ties), or at its speed. There are at least two
-    vehicles, and the second always ties with the first in position (one of the first four ways)."""
-    road_obj = Road.preset(road)
-    d = draw(scene_dicts(road=road, min_cavs=1, max_cavs=max_cavs, min_hvs=1, max_hvs=max(1, max_hvs)))
-    vehicles = d["vehicles"]
-    for k in range(1, len(vehicles)):
-        me, other = vehicles[k], vehicles[draw(st.integers(0, k - 1))]
-        tie = draw(st.sampled_from(TIES if k > 1 else TIES[:4]))
-        lane = road_obj.lane_index(other["lane"])
-        if tie == "coincident":
-            for name in ("x", "y", "heading", "lane", "target_lane"):
-                me[name] = other[name]
-            if draw(st.booleans()):
-                me["speed"] = other["speed"]
-            if me["kind"] == other["kind"] == "hv" and draw(st.booleans()):
-                me["lane_change_timer"] = other["lane_change_timer"]
-        elif tie == "bumper":
-            gap = (other["length"] + me["length"]) / 2
-            me.update(x=other["x"] + draw(st.sampled_from([-gap, gap])), y=other["y"], heading=other["heading"],
-                      lane=other["lane"], target_lane=other["target_lane"])
-        elif tie == "beside":
-            lanes = _lanes_at(road_obj, other["x"])
-            beside = draw(st.sampled_from(lanes or [lane]))
-            _put(me, road_obj, beside, other["x"] - float(road_obj._sx[beside]))
-        elif tie == "boundary":
-            lanes = _lanes_at(road_obj, draw(st.sampled_from(BOUNDARIES)))
-            at = draw(st.sampled_from(lanes))
-            _put(me, road_obj, at, draw(st.sampled_from([0.0, float(road_obj.length[at])])),
-                 draw(st.sampled_from([0.0, 0.0, 1.0, -1.0])))
-        elif tie == "midway":
-            lanes = [a for a in _lanes_at(road_obj, other["x"]) if not road_obj._sine[a]]
-            if len(lanes) >= 2:
-                a, b = draw(st.lists(st.sampled_from(lanes), min_size=2, max_size=2, unique=True))
-                _put(me, road_obj, a, other["x"] - float(road_obj._sx[a]))
-                me["y"] = (float(road_obj._sy[a]) + float(road_obj._sy[b])) / 2
-        elif tie == "same speed":
-            me["speed"] = other["speed"]
-        if me["kind"] == "cav" and me["target_lane"] != me["lane"] and draw(st.booleans()):
-            me["target_lane"] = me["lane"]
-    return d
-
-
-def tied_scenes(**kwargs) -> st.SearchStrategy[Scene]:
-    """Valid :class:`Scene` objects from :func:`tied_scene_dicts`."""
-    return tied_scene_dicts(**kwargs).map(Scene.from_dict)
 
 
 @st.composite

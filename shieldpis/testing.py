@@ -13,9 +13,10 @@
 Strategies: :func:`scenes` (vehicles anywhere on valid lanes of a road, any speed 0-40 m/s, mid lane
 changes, crashes, pending impacts), :func:`dense_scenes` (queues near the merge end with gaps of exactly 0
 and within rounding of 0), :func:`env_scenes` (reference-env snapshots), :func:`any_scenes` (all three),
-:func:`proposals` (one action per CAV), :func:`invalid_scene_dicts` (a scene dict broken in one place, with
-the field its error must name). They build scenes through :meth:`Scene.from_dict`, so they also exercise
-the parser.
+:func:`tied_scenes` (vehicles tied on purpose: coincident boxes, gaps of exactly 0, equal x on two
+lanes, exactly on lane boundaries or midway between lanes), :func:`proposals` (one action per CAV),
+:func:`invalid_scene_dicts` (a scene dict broken in one place, with the field its error must name).
+They build scenes through :meth:`Scene.from_dict`, so they also exercise the parser.
 
 Assertions (each raises ``AssertionError`` with the reason): :func:`assert_sound`,
 :func:`assert_idempotent`, :func:`assert_safe_input_unchanged`, :func:`assert_priority_respected`; and
@@ -145,6 +146,80 @@ def dense_scene_dicts(draw, road: str = "paper-merge", max_cavs: int = 4, max_hv
 def dense_scenes(**kwargs) -> st.SearchStrategy[Scene]:
     """Valid :class:`Scene` objects from :func:`dense_scene_dicts`."""
     return dense_scene_dicts(**kwargs).map(Scene.from_dict)
+
+
+def _boundaries(road: Road) -> list[float]:
+    """The x where a lane begins or ends (0, 220, 320, 420, 520 on the paper road: 420 is the obstacle's)."""
+    return sorted({float(x) for x in np.concatenate([road._sx, road._sx + road.length])})
+
+
+def _lanes_at(road: Road, x: float) -> list[int]:
+    """Lanes whose span of x holds ``x`` (ends included)."""
+    return [lane for lane in range(road.n_lanes) if road._sx[lane] <= x <= road._sx[lane] + road.length[lane]]
+
+
+def _put(vehicle: dict, road: Road, lane: int, s: float, r: float = 0.0) -> None:
+    """Vehicle dict on ``lane`` at lane coordinates ``(s, r)``, heading along the lane, not changing lane."""
+    x, y = (float(c) for c in road.position(lane, s, r))
+    key = list(road.lane_keys[lane])
+    vehicle.update(x=x, y=y, heading=float(road.heading_at(lane, s)), lane=key, target_lane=key)
+
+
+TIES = ("coincident", "bumper", "beside", "boundary", "midway", "same speed", "keep")
+
+
+@st.composite
+def tied_scene_dicts(draw, road: str = "paper-merge", max_cavs: int = 4, max_hvs: int = 5) -> dict:
+    """Scene dicts (:func:`scene_dicts`) whose vehicles tie on purpose, each with an earlier one (on a road
+    whose lanes run along x, as the presets): on the same spot (box, heading, lane, sometimes speed and MOBIL
+    timer: equal s, coincident boxes, several impacts in one frame), bumper to bumper behind or ahead of it (a
+    gap of exactly 0), at the same x on another lane, exactly at a lane's start or end (x = 0, 220, 320, 420,
+    520 on the paper road), exactly midway between two lane centres (closest-lane ties), or at its speed.
+    There are at least two vehicles, and the second always ties with the first in position (one of the
+    first four ways)."""
+    road_obj = Road.preset(road)
+    d = draw(scene_dicts(road=road, min_cavs=1, max_cavs=max_cavs, min_hvs=1, max_hvs=max(1, max_hvs)))
+    vehicles = d["vehicles"]
+    for k in range(1, len(vehicles)):
+        me, other = vehicles[k], vehicles[draw(st.integers(0, k - 1))]
+        tie = draw(st.sampled_from(TIES if k > 1 else TIES[:4]))
+        lane = road_obj.lane_index(other["lane"])
+        if tie == "coincident":
+            for name in ("x", "y", "heading", "lane", "target_lane"):
+                me[name] = other[name]
+            if draw(st.booleans()):
+                me["speed"] = other["speed"]
+            if me["kind"] == other["kind"] == "hv" and draw(st.booleans()):
+                me["lane_change_timer"] = other["lane_change_timer"]
+        elif tie == "bumper":
+            gap = (other["length"] + me["length"]) / 2
+            me.update(x=other["x"] + draw(st.sampled_from([-gap, gap])), y=other["y"], heading=other["heading"],
+                      lane=other["lane"], target_lane=other["target_lane"])
+        elif tie == "beside":
+            lanes = _lanes_at(road_obj, other["x"])
+            beside = draw(st.sampled_from(lanes or [lane]))
+            _put(me, road_obj, beside, other["x"] - float(road_obj._sx[beside]))
+        elif tie == "boundary":
+            lanes = _lanes_at(road_obj, draw(st.sampled_from(_boundaries(road_obj))))
+            at = draw(st.sampled_from(lanes))
+            _put(me, road_obj, at, draw(st.sampled_from([0.0, float(road_obj.length[at])])),
+                 draw(st.sampled_from([0.0, 0.0, 1.0, -1.0])))
+        elif tie == "midway":
+            lanes = [a for a in _lanes_at(road_obj, other["x"]) if not road_obj._sine[a]]
+            if len(lanes) >= 2:
+                a, b = draw(st.lists(st.sampled_from(lanes), min_size=2, max_size=2, unique=True))
+                _put(me, road_obj, a, other["x"] - float(road_obj._sx[a]))
+                me["y"] = (float(road_obj._sy[a]) + float(road_obj._sy[b])) / 2
+        elif tie == "same speed":
+            me["speed"] = other["speed"]
+        if me["kind"] == "cav" and me["target_lane"] != me["lane"] and draw(st.booleans()):
+            me["target_lane"] = me["lane"]
+    return d
+
+
+def tied_scenes(**kwargs) -> st.SearchStrategy[Scene]:
+    """Valid :class:`Scene` objects from :func:`tied_scene_dicts`."""
+    return tied_scene_dicts(**kwargs).map(Scene.from_dict)
 
 
 def any_scenes(max_cavs: int = 5, max_hvs: int = 6) -> st.SearchStrategy[Scene]:
