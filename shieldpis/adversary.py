@@ -130,4 +130,59 @@ def resimulate(scene: Scene, actions, hv_acc: np.ndarray, horizon: int = 8, fram
     return states, crashed, hit
 
 
-__all__ = ["KINDS", "behaviour", "resimulate", "speed_clipped"]
+def closed_loop_highway_env(name: str, episodes: int, seed: int = 0, mode: str = "hard",
+                        traffic: str = "heterogeneous", bounds: HVBounds | None = None,
+                        progress=None) -> dict:
+    """Episodes of the reference env inside ShieldWrapper(``name``, bounded), every HV's acceleration
+    overridden in highway-env by a behaviour within the bounds at every decision (steering and MOBIL stay
+    highway-env's). Counts CAV decisions, certified ones, and crashes of CAVs certified at that decision."""
+    import gymnasium as gym
+
+    import shieldpis
+    from shieldpis.envs.overrides import acceleration_overrides
+    from shieldpis.wrappers import ShieldWrapper
+
+    bounds = bounds or HVBounds()
+    rng = np.random.default_rng(seed)
+    env = ShieldWrapper(gym.make("shieldpis/Merge-v0", config={"mode": mode, "traffic": traffic}), name,
+                        prediction_model="bounded", hv_acceleration=bounds.acceleration, hv_speed=bounds.speed,
+                        hv_lane_changes=bounds.lane_changes)
+    base = env.unwrapped
+    dt = 1 / base.config["simulation_frequency"]
+    frames = int(base.config["simulation_frequency"] // base.config["policy_frequency"])
+    out = {"decisions": 0, "certified": 0, "certified_crashes": 0, "crashes": 0}
+    for ep in range(episodes):
+        obs, info = env.reset(seed=seed + ep)
+        while True:
+            scene = shieldpis.Scene.from_highway_env(env)
+            kind = KINDS[int(rng.integers(len(KINDS)))]
+            plan = behaviour(kind, scene, bounds, frames, dt, rng)
+            hooks = {}
+            controlled = [id(v) for v in base.controlled_vehicles]
+            hv_vehicles = [v for v in base.road.vehicles if id(v) not in controlled]  # the scene's HVs, in order
+            for j, vehicle in zip(scene.hv_indices, hv_vehicles):
+                if vehicle.crashed:
+                    continue
+                v, values = float(vehicle.speed), []
+                for k in range(frames):
+                    a = float(speed_clipped(np.array(plan[j, k]), np.array(v), bounds, dt))
+                    values.append(a)
+                    v += a * dt
+                hooks[vehicle] = values
+            action = tuple(int(rng.choice(np.flatnonzero(m))) for m in info["action_mask"])
+            with acceleration_overrides(base, hooks):
+                obs, _, terminated, truncated, info = env.step(action)
+            certified = info["shield"]["certified"]
+            for cert, crashed in zip(certified, info["agents_crashed"]):
+                out["decisions"] += 1
+                out["certified"] += bool(cert)
+                out["crashes"] += bool(crashed)
+                out["certified_crashes"] += bool(cert and crashed)
+            if terminated or truncated:
+                break
+        if progress is not None:
+            progress(ep, out)
+    return out
+
+
+__all__ = ["KINDS", "behaviour", "closed_loop_highway_env", "resimulate", "speed_clipped"]
