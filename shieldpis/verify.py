@@ -59,6 +59,9 @@ from shieldpis.scene import Scene
 RERUN_TOL = 1e-9
 DEFAULT_ACCELERATION_BOUNDS = (-9.0, 6.0)  # [m/s2] override limits of a result that declares none (the qp's)
 MOTION_TOL = 1e-9  # [m, m/s, rad] per sample: rounding of the model's own arithmetic in the motion checks
+# prediction models whose HV trajectories are motions of the vehicle model (constant velocity is one: a = 0,
+# straight ahead); under the others (``bounded``: one member of an occupancy set) only the HVs' speeds are
+VEHICLE_MODEL_PREDICTIONS = ("idm-mobil", "constant-velocity")
 POSITION_LIMIT = 1e7  # [m] largest |x|, |y| of a trajectory handed to a kernel (python-fcl crashes near 1e154)
 HEADING_LIMIT = 1e4  # [rad] largest |heading| of a trajectory handed to a kernel
 
@@ -389,7 +392,8 @@ def _motion(scene: Scene, claim: _Claim, rerun: bool):
                                                "crash flags differ from the re-derived roll-out's"))
     crashed = claim.crashed if claim.crashed is not None else flags
     physical = physical_violations(scene, states, claim.dt, crashed, claim.accelerations, claim.acceleration_bounds,
-                                   checked=certified)
+                                   checked=certified,
+                                   hvs_by_vehicle_model=claim.prediction_model in VEHICLE_MODEL_PREDICTIONS)
     return out + rerun_out + physical, flags  # the re-derivation's first: it says what the trajectories should be
 
 
@@ -431,7 +435,8 @@ _EPS = float(np.finfo(float).eps)
 
 
 def physical_violations(scene: Scene, states: np.ndarray, dt: float, crashed: np.ndarray | None = None,
-                        accelerations=None, acceleration_bounds=None, checked=()) -> list[Violation]:
+                        accelerations=None, acceleration_bounds=None, checked=(),
+                        hvs_by_vehicle_model: bool = True) -> list[Violation]:
     """Violations of the vehicle model's bounds by finite trajectories ``states (V, T + 1, 4)`` sampled every
     ``dt`` seconds, each naming the vehicle and the first sample (highway-env's ``Vehicle.step``, as
     :mod:`shieldpis.models.kinematics`: p += v [cos(psi + beta), sin(psi + beta)] dt, psi += v sin(beta) /
@@ -451,8 +456,9 @@ def physical_violations(scene: Scene, states: np.ndarray, dt: float, crashed: np
 
     ``crashed (V, T + 1)``: the crash flags, when known; where they are not, any interval of a vehicle may
     hold a crash, except for the vehicles ``checked`` (indices: the certified CAVs, never crashed if their
-    certificates hold). Tolerances: :data:`MOTION_TOL` plus a few ulps of the values involved, the
-    rounding of the model's own arithmetic."""
+    certificates hold). ``hvs_by_vehicle_model`` False (a prediction model whose HV trajectories are not
+    vehicle motions, :data:`VEHICLE_MODEL_PREDICTIONS`): the HVs' speed bounds only. Tolerances:
+    :data:`MOTION_TOL` plus a few ulps of the values involved, the rounding of the model's own arithmetic."""
     from shieldpis.models.control import KP_A, MAX_STEERING_ANGLE
     from shieldpis.models.kinematics import MAX_SPEED, MIN_SPEED
     from shieldpis.models.state import ACC_MAX
@@ -475,6 +481,7 @@ def physical_violations(scene: Scene, states: np.ndarray, dt: float, crashed: np
                                               f"[{MIN_SPEED:g}, {MAX_SPEED:g}] m/s (with one sample's acceleration)"))
     if n == 0:
         return out
+    by_model = (scene.is_cav | hvs_by_vehicle_model)[:, None]  # (V, 1) rows whose motion is the vehicle model's
     v0, v1 = speed[:, :-1], speed[:, 1:]  # (V, T) at the start and the end of each interval
     if crashed is not None:
         crash = np.asarray(crashed[:, :-1], dtype=bool) | np.asarray(crashed[:, 1:], dtype=bool)
@@ -493,7 +500,7 @@ def physical_violations(scene: Scene, states: np.ndarray, dt: float, crashed: np
     hi = np.where(over, np.minimum(hi, MAX_SPEED - v0), np.where(under, np.maximum(hi, MIN_SPEED - v0), hi))
     dv = v1 - v0
     tol = MOTION_TOL + 4 * _EPS * (np.abs(v0) + np.abs(v1))
-    bad = (dv < lo * dt - tol) | (dv > hi * dt + tol)
+    bad = by_model & ((dv < lo * dt - tol) | (dv > hi * dt + tol))
     for i in np.flatnonzero(bad.any(axis=1)):
         k = int(np.argmax(bad[i]))
         out.append(Violation(ids[i], k, None, (
@@ -504,7 +511,7 @@ def physical_violations(scene: Scene, states: np.ndarray, dt: float, crashed: np
     dpsi = psi1 - psi0
     turn = (np.abs(v0) * np.sin(beta_max) / (scene.length[:, None] / 2) * dt + MOTION_TOL
             + 4 * _EPS * (np.abs(psi0) + np.abs(psi1)))
-    bad = np.abs(dpsi) > turn
+    bad = by_model & (np.abs(dpsi) > turn)
     for i in np.flatnonzero(bad.any(axis=1)):
         k = int(np.argmax(bad[i]))
         out.append(Violation(ids[i], k, None, (
@@ -517,7 +524,7 @@ def physical_violations(scene: Scene, states: np.ndarray, dt: float, crashed: np
     along = np.sign(v0) * (dp[..., 0] * np.cos(psi0) + dp[..., 1] * np.sin(psi0))
     length_off = np.abs(dist - np.abs(v0) * dt) > ptol
     angle_off = along < np.cos(beta_max) * dist - ptol
-    bad = ~crash & (length_off | angle_off)
+    bad = by_model & ~crash & (length_off | angle_off)
     for i in np.flatnonzero(bad.any(axis=1)):
         k = int(np.argmax(bad[i]))
         what = (f"moves {dist[i, k]:.6g} m from sample {k} to {k + 1}, where its speed {v0[i, k]:.6g} m/s moves "
@@ -556,7 +563,14 @@ def rederive(scene: Scene, prediction_model: str, actions, horizon: int, intent_
     model. ``n_samples`` = horizon x frames per decision + 1. Returns states ``(V, T + 1, 4)`` and crash
     flags ``(V, T + 1)``; ValueError naming the field when it cannot be re-run."""
     from shieldpis.models import Simulator, TrafficState
-    from shieldpis.predict import PREDICTION_MODELS, cav_actions, cav_schedule, joint_rollout_state, rollout_action_sets
+    from shieldpis.predict import (
+        PREDICTION_MODELS,
+        cav_actions,
+        cav_schedule,
+        joint_rollout_state,
+        make_prediction_model,
+        rollout_action_sets,
+    )
 
     if prediction_model not in PREDICTION_MODELS:
         raise ValueError(f"prediction_model: must be one of {sorted(PREDICTION_MODELS)}, got {prediction_model!r}")
@@ -575,9 +589,22 @@ def rederive(scene: Scene, prediction_model: str, actions, horizon: int, intent_
         states, crashed, _, _, _ = joint_rollout_state(sim, TrafficState.from_scene(scene), schedule, frames,
                                                        acc.T[None] if overridden else None)
         return states[0], crashed[0]
+    if prediction_model == "constant-velocity":  # the SEM's batched path: a pending impact crashes a CAV
+        if overridden:
+            raise ValueError(f"accelerations: the {prediction_model} prediction cannot apply overrides")
+        with _numpy_kernel():
+            states, crashed, _ = rollout_action_sets(scene, cav_actions(scene, actions)[None], prediction_model,
+                                                     horizon, intent_model, frames, dt)
+        return states[0], crashed[0]
+    import inspect
+
+    model = make_prediction_model(prediction_model)  # any other registered model, through its own interface
+    kwargs = {}
     if overridden:
-        raise ValueError(f"accelerations: the {prediction_model} prediction cannot apply overrides")
-    with _numpy_kernel():
-        states, crashed, _ = rollout_action_sets(scene, cav_actions(scene, actions)[None], prediction_model, horizon,
-                                                 intent_model, frames, dt)
-    return states[0], crashed[0]
+        if "accelerations" not in inspect.signature(model.predict).parameters:
+            raise ValueError(f"accelerations: the {prediction_model} prediction cannot apply overrides")
+        kwargs["accelerations"] = {scene.ids[i]: acc[i].tolist() for i in scene.cav_indices
+                                   if np.isfinite(acc[i]).any()}
+    with _numpy_kernel():  # its simulators and intents built with the default kernel: numpy's
+        traj = model.predict(scene, actions, horizon, intent_model, frames, dt, **kwargs)
+    return traj.states, traj.crashed
