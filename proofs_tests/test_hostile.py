@@ -136,6 +136,20 @@ def test_output_into_a_closed_pipe_ends_quietly(scene_file):
     assert proc.wait(timeout=120) == 141 and err == b""
 
 
+@pytest.mark.parametrize("key", ["length", "width"])
+def test_a_vehicle_too_small_for_the_bicycle_model_is_refused_naming_the_field(key, tmp_path):
+    """Found by make fuzz: a 5e-324 m long vehicle passed as positive, and the SEM then failed inside numpy
+    on the NaN states of its roll-out (internal error). Boxes are at least 0.1 m."""
+    d = copy.deepcopy(EXAMPLE)
+    d["vehicles"][1][key] = 5e-324
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(d))
+    assert "[0.1, 50.0]" in one_line_error(*run("certify", str(path)), f"vehicles[1].{key}")
+    d["vehicles"][1][key] = 0.1
+    scene = Scene.from_dict(d)
+    assert make_shield("sem").correct(scene, scene.actions).actions
+
+
 # ------------------------------------------------------------------------------------ encodings and file kinds
 
 
@@ -348,6 +362,9 @@ def test_plugin_option_imports_a_module_whose_shields_the_cli_then_names(tmp_pat
         rc, out, err = run(*args, env=env)
         assert rc == 0 and json.loads(out)["shield"] == "passthrough-test", err
     one_line_error(*run("certify", "--shield", "passthrough-test", str(scene_file), env=env), "shield")
+    rc, out, err = run("--plugin", "my_test_plugin", "certify", "--shield", "passthrough-test", str(scene_file),
+                       cwd=tmp_path)  # a module in the current folder, as `python -m` finds it
+    assert rc == 0 and json.loads(out)["shield"] == "passthrough-test", err
 
 
 @pytest.mark.parametrize("module, words", [("no_such_module_here", "No module named"), ("1abc", "not a module name"),

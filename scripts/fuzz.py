@@ -153,7 +153,7 @@ def _strategies():
             d["vehicles"][veh][draw(st.sampled_from(["x", "speed", "heading", "length"]))] = 12345
             return kind, dump(d).replace(b"12345", b"9" * draw(st.integers(31, 6000)), 1)
         if kind == "size":
-            n = draw(st.sampled_from([33, 257, 500, 5000]))
+            n = draw(st.sampled_from([16, 17, 33, 128, 129, 500, 5000]))  # at and past MAX_CAVS, MAX_VEHICLES
             first = dict(d["vehicles"][0])
             d["vehicles"] = [dict(first, id=f"{first['id']}-{k}", x=float(first["x"]) + 7.0 * k) for k in range(n)]
             d["actions"] = {}
@@ -204,11 +204,17 @@ def _strategies():
         if target == "scene-out":
             c["output"] = draw(hostile_text)
         if target == "options":
-            c["plugin"] = draw(st.one_of(st.none(), st.none(), hostile_text, st.sampled_from(
+            c["plugin"] = draw(st.one_of(st.none(), st.none(), hostile_text.filter(_harmless), st.sampled_from(
                 ["os", "sys", "nosuch_module_x", "os.path", "1abc", "a..b", "shieldpis.shields.sem"])))
         return c
 
     return case(), mutated, dump
+
+
+def _harmless(name: str) -> bool:
+    """Not a standard module whose import does something outside the process (opens a browser, a window)."""
+    return name.split(".")[0] not in {"antigravity", "this", "turtle", "tkinter", "idlelib", "webbrowser",
+                                      "turtledemo", "__hello__", "__phello__"}
 
 
 # ---------------------------------------------------------------------------------------- running one case
@@ -307,10 +313,12 @@ def run_cli(argv: list[str], env: dict) -> tuple[str, str]:
     return "bad-message", f"exit {rc}: {e.strip()[:300]}"
 
 
-def run_api(fn) -> tuple[str, str]:
+def run_api(fn, refusal_ok: bool = True) -> tuple[str, str]:
     try:
         fn()
     except ValueError as err:
+        if not refusal_ok:
+            return "traceback", f"{type(err).__name__}: {err}"[:300]
         text = str(err)
         return ("refused", "") if text and "\n" not in text else ("bad-message", repr(text[:300]))
     except BaseException as exc:  # noqa: BLE001
@@ -335,7 +343,10 @@ def run_case(c: dict, folder: Path, mutated, dump, data) -> tuple[str, str]:
         return run_cli(argv, env)
     if t in ("verify", "api-verify"):
         result = folder / "result.json"
-        result.write_bytes(_result_bytes(c, c["scene"], mutated, dump, data))
+        try:
+            result.write_bytes(_result_bytes(c, c["scene"], mutated, dump, data))
+        except Exception as exc:  # noqa: BLE001 - the sem shield failed on a scene Scene.from_json accepted
+            return "traceback", f"sem on an accepted scene: {type(exc).__name__}: {exc}"[:300]
         if t == "verify":
             argv = ["verify", scene, str(result)] + (["--kernel", c["kernel"]] if c["kernel"] else [])
             return run_cli(argv, env)
@@ -349,9 +360,12 @@ def run_case(c: dict, folder: Path, mutated, dump, data) -> tuple[str, str]:
         return run_api(api)
     if t == "api-scene":
         return run_api(lambda: Scene.from_json(scene))
-    if t == "api-shield":
-        return run_api(lambda: make_shield(c["shield"], **json.loads(c["config"])).correct(
-            s := Scene.from_json(scene), s.actions))
+    if t == "api-shield":  # a valid scene and config must give a result: any exception of correct() is a defect
+        try:
+            s, shield = Scene.from_json(scene), make_shield(c["shield"], **json.loads(c["config"]))
+        except ValueError as err:
+            return ("refused", "") if "\n" not in str(err) else ("bad-message", repr(str(err)[:300]))
+        return run_api(lambda: shield.correct(s, s.actions), refusal_ok=False)
     if t == "compare":
         plot = c["plot"] if not c["plot"].startswith("plot") else str(folder / c["plot"])
         return run_cli(["compare", "--episodes", "1", "--no-progress", "--shield", c["shield"], "--plot", plot], env)
@@ -393,7 +407,10 @@ def worker(seconds: float, status_path: Path, seed: int, workdir: Path) -> None:
             if time.monotonic() >= deadline:
                 return
             save(_describe(c))
-            kind, detail = run_case(c, workdir / "case", mutated, dump, data)
+            try:
+                kind, detail = run_case(c, workdir / "case", mutated, dump, data)
+            except Exception as exc:  # noqa: BLE001 - counted, and the run goes on
+                kind, detail = "traceback", f"{type(exc).__name__}: {exc}"[:300]
             row = counts.setdefault(c["target"], {})
             row[kind] = row.get(kind, 0) + 1
             if kind in BAD:

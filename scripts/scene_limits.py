@@ -4,7 +4,8 @@
 The scenes are made to be one interaction cluster, the costly case (cost grows with the cluster, not the road):
 every vehicle queued on a straight road, 7 m apart (2 m gaps between 5 m boxes), at 25 m/s behind a stopped
 leader, the CAVs proposing FASTER, so that every CAV conflicts and the shields search, repair and solve.
-``--layout`` picks where the CAVs are in the queue (front, back, spread) and on one or two lanes.
+``--layout`` picks where the CAVs are in the queue (front, back, spread) and on one or two lanes. Wall and
+CPU time per decision are printed (CPU time: of this process, less sensitive to other load on the machine).
 
     python scripts/scene_limits.py [--cavs N] [--vehicles N] [--repeats 3] [--shield sem ...]
 """
@@ -51,26 +52,28 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="decisions timed per shield and layout")
     parser.add_argument("--shield", action="append", help="shields (default: sem fcl qp)")
     parser.add_argument("--layout", action="append",
-                        help="front-one, back-one, spread-one, front-two, ... (default: front-one, spread-two)")
+                        help="front-one, back-one, spread-one, front-two, ... (default: all six)")
     parser.add_argument("--json", action="store_true", help="one JSON object")
     args = parser.parse_args()
     rows = []
-    for layout in args.layout or ("front-one", "spread-two"):
+    for layout in args.layout or [f"{w}-{n}" for w in ("front", "back", "spread") for n in ("one", "two")]:
         scene = queue_scene(args.cavs, args.vehicles, layout)
         for name in args.shield or ("sem", "fcl", "qp"):
             shield = make_shield(name)
-            times = []
+            times, cpu = [], []
             for _ in range(args.repeats):
-                start = time.perf_counter()
+                start, start_cpu = time.perf_counter(), time.process_time()
                 result = shield.correct(scene, scene.actions)
                 times.append(time.perf_counter() - start)
+                cpu.append(time.process_time() - start_cpu)
             rows.append({"layout": layout, "shield": name, "cavs": scene.n_cavs, "vehicles": scene.n_vehicles,
-                         "max_s": max(times), "min_s": min(times), "certified_cavs":
+                         "max_s": max(times), "min_s": min(times), "max_cpu_s": max(cpu), "certified_cavs":
                          sum(c.certified for c in result.certificates.values())})
             if not args.json:
                 r = rows[-1]
                 print(f"{layout:<11} {name:<4} {r['cavs']:>3} CAVs {r['vehicles']:>4} vehicles: decision "
-                      f"max {r['max_s']:.2f} s, min {r['min_s']:.2f} s ({r['certified_cavs']} certified)", flush=True)
+                      f"max {r['max_s']:.2f} s, min {r['min_s']:.2f} s, CPU max {r['max_cpu_s']:.2f} s "
+                      f"({r['certified_cavs']} certified)", flush=True)
     if args.json:
         print(json.dumps(rows))
 

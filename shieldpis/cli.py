@@ -11,7 +11,10 @@
 
 Exit status: 0 on success, 2 on bad input (one line on stderr naming the offending field), 1 on an
 internal error (one line; set ``SHIELDPIS_DEBUG=1`` for the traceback), and for ``verify`` 1 when it found
-violations. Never a traceback by default.
+violations; 141, silently, when standard output is closed early (``shieldpis ... | head``). Never a
+traceback by default. Every input is checked before any work starts: files (regular UTF-8 files only, see
+docs/formats.md), options, output paths, ``SHIELDPIS_KERNEL``, and ``--plugin MODULE`` (imported first, so
+that the shields it registers can be named).
 """
 
 from __future__ import annotations
@@ -126,7 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--traffic", choices=TRAFFIC, default="homogeneous", help="HV styles (default: homogeneous)")
     compare.add_argument("--shield", action="append", help="shields, repeat for several (default: none sem fcl qp)")
     compare.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    compare.add_argument("--plot", metavar="PATH", help="also write a bar chart (PNG, matplotlib) to PATH")
+    compare.add_argument("--plot", metavar="PATH",
+                         help="also write a bar chart (matplotlib) to PATH, a .png, .pdf or .svg file by its suffix; "
+                              "checked before any episode runs")
     compare.add_argument("--no-progress", action="store_true", help="no progress bar")
     sub.add_parser("doctor", help="versions, the kernel in use, and whether exact math holds (exit 1 when not)")
     for command in (demo, bench, certify, compare):  # also after the command: shieldpis certify --plugin m ...

@@ -52,7 +52,7 @@ SPEED_LIMIT = 50.0  # [m/s] largest |speed| accepted in a file (highway-env clip
 # Scene size limits, checked at load: a shield's decision on one interaction cluster grows faster than
 # linearly with its CAVs and vehicles, and a scene above these is refused at once instead of running for
 # minutes (or out of memory). Decision times measured at the limits: docs/guarantees.md, scripts/scene_limits.py.
-MAX_VEHICLES = 128  # [] vehicles (CAVs and HVs) in one scene
+MAX_VEHICLES = 64  # [] vehicles (CAVs and HVs) in one scene
 MAX_CAVS = 16  # [] CAVs in one scene
 
 _VEHICLE_KEYS = {"id", "kind", "style", "x", "y", "heading", "speed", "length", "width", "lane", "target_lane",
@@ -367,8 +367,9 @@ _RANGES = {
     "heading": {"lo": -1e3, "hi": 1e3},
     "speed": {"lo": -SPEED_LIMIT, "hi": SPEED_LIMIT},
     "target_speed": {"lo": -SPEED_LIMIT, "hi": SPEED_LIMIT},
-    "length": {"positive": True, "hi": 50.0},
-    "width": {"positive": True, "hi": 50.0},
+    # a box of at least 0.1 m: the kinematic bicycle divides by the length (a 5e-324 m vehicle gave NaN states)
+    "length": {"lo": 0.1, "hi": 50.0},
+    "width": {"lo": 0.1, "hi": 50.0},
     "lane_change_timer": {"lo": 0.0, "hi": 1e3},
     "delta": {"positive": True, "hi": 20.0},
     "impact_x": {"lo": -100.0, "hi": 100.0},

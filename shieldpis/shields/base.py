@@ -171,12 +171,17 @@ def register_shield(name: str):
 
 
 def load_plugin(module: str) -> None:
-    """Import ``module`` (e.g. one whose classes call :func:`register_shield`); any failure is a one-line
-    ``ValueError`` starting ``plugin:``. What ``shieldpis --plugin module`` does."""
+    """Import ``module`` (e.g. one whose classes call :func:`register_shield`), from the Python path or else
+    the current folder (searched last, so that a file there cannot shadow an installed module); any failure
+    is a one-line ``ValueError`` starting ``plugin:``. What ``shieldpis --plugin module`` does."""
     import importlib
+    import os
+    import sys
 
     if not isinstance(module, str) or not module or not all(part.isidentifier() for part in module.split(".")):
         raise ValueError(f"plugin: {module!r} is not a module name (dotted Python identifiers)")
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.append(os.getcwd())  # a console script's path has its own folder first, not the current one
     try:
         importlib.import_module(module)
     except Exception as err:  # a plugin's own failure, whatever it is, is reported, not raised through
