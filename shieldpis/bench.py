@@ -335,3 +335,139 @@ def format_parity_sim(reports: list[dict]) -> list[str]:
     from shieldpis.envs import fast_bench
 
     return fast_bench.format_parity_sim(reports)
+
+
+# ---------------------------------------------------------------------------------- bench scale
+
+SCALE_SIZES = (10, 30, 100, 300, 1000)  # [CAVs] (and as many HVs) of ``shieldpis bench scale``
+SCALE_SHIELDS = ("none", "sem", "fcl", "qp")
+SCALE_ROAD_LENGTH = 6000.0  # [m] the straight road, longer where the traffic needs it (30 m per vehicle per lane)
+SCALE_LANES = 4
+SCALE_SPACING = 30.0  # [m] between vehicles on a lane
+SCALE_SPEEDS = (22.0, 28.0)  # [m/s] initial speeds, uniform
+SCALE_SPEED_LIMIT = 30.0  # [m/s] of every lane (the HVs' IDM target speed is clipped to it)
+
+
+def scale_scene_dict(n: int, seed: int = 0) -> dict:
+    """The scene of ``bench scale``: a straight 4-lane road of 6 km (a custom road; longer when 2 n vehicles
+    30 m apart per lane need it), n CAVs and n HVs in random order filling the lanes from x = 50 m, 30 m apart
+    per lane (+-2 m), speeds uniform in 22-28 m/s, and a random proposal per CAV."""
+    rng = np.random.default_rng(seed)
+    total = 2 * n
+    per_lane = -(-total // SCALE_LANES)
+    length = max(SCALE_ROAD_LENGTH, 50.0 + per_lane * SCALE_SPACING + 200.0)
+    lanes = [{"from": "a", "to": "b", "id": k, "start": [0.0, 4.0 * k], "end": [length, 4.0 * k],
+              "speed_limit": SCALE_SPEED_LIMIT,
+              "line_types": [1 if k == 0 else 2, 1 if k == SCALE_LANES - 1 else 2]} for k in range(SCALE_LANES)]
+    kinds = np.array(["cav"] * n + ["hv"] * n)
+    rng.shuffle(kinds)
+    vehicles, counts = [], {"cav": 0, "hv": 0}
+    for j in range(total):
+        lane, slot = j % SCALE_LANES, j // SCALE_LANES
+        kind = str(kinds[j])
+        vid = f"{kind}{counts[kind]}"
+        counts[kind] += 1
+        vehicle = {"id": vid, "kind": kind, "x": 50.0 + slot * SCALE_SPACING + float(rng.uniform(-2.0, 2.0)),
+                   "y": 4.0 * lane, "heading": 0.0, "speed": float(rng.uniform(*SCALE_SPEEDS)),
+                   "lane": ["a", "b", lane]}
+        if kind == "cav":
+            vehicle["target_speed"] = 25.0
+        vehicles.append(vehicle)
+    actions = {v["id"]: int(rng.integers(0, 5)) for v in vehicles if v["kind"] == "cav"}
+    return {"schema": "shieldpis.scene/1", "road": {"lanes": lanes, "obstacles": []}, "vehicles": vehicles,
+            "actions": actions, "meta": {"bench": "scale", "n": n, "seed": seed, "road_length": length}}
+
+
+def scale_scene(n: int, seed: int = 0):
+    """:func:`scale_scene_dict` as a :class:`~shieldpis.Scene`. Scenes above the declared size limits
+    (``shieldpis.scene.MAX_VEHICLES``, ``MAX_CAVS``) are built all the same: measuring them is the point."""
+    from unittest import mock
+
+    import shieldpis.scene as scene_module
+
+    with mock.patch.object(scene_module, "_check_size", lambda n_vehicles, n_cavs: None):
+        return scene_module.Scene.from_dict(scale_scene_dict(n, seed))
+
+
+def _slope(ns, ts) -> float | None:
+    """Least-squares slope of log t over log N (the growth exponent), None with fewer than two sizes."""
+    pts = [(np.log(n), np.log(t)) for n, t in zip(ns, ts) if t and t > 0]
+    if len(pts) < 2:
+        return None
+    x, y = np.array(pts).T
+    return float(np.polyfit(x, y, 1)[0])
+
+
+def bench_scale(sizes=SCALE_SIZES, scenes: int = 3, repeats: int = 1, seed: int = 0, shields=SCALE_SHIELDS,
+                max_seconds: float = 30.0, progress=None) -> dict:
+    """``shieldpis bench scale``: every shield's decision time on :func:`scale_scene` for each N (CAVs and HVs
+    each), ``scenes`` seeded scenes x ``repeats`` runs, the shields interleaved on each scene so that machine
+    noise hits them alike. A shield whose median at some N exceeds ``max_seconds``, or would at the next N if
+    its time grew as N^2 (each candidate of each CAV a roll-out of the whole road), is not run at larger N
+    (reported as skipped, with the reason)."""
+    from shieldpis.shields import make_shield
+
+    out = {"sizes": list(sizes), "scenes": scenes, "repeats": repeats, "seed": seed, "lanes": SCALE_LANES,
+           "spacing_m": SCALE_SPACING, "shields": {name: {} for name in shields}, "skipped": {}, "road_m": {}}
+    stopped: dict[str, str] = {}
+    warm = scale_scene(4, seed + 10_000)
+    for name in shields:  # imports, the compiled kernel's tables, python-fcl: not part of a decision's time
+        make_shield(name).correct(warm, warm.actions)
+    for n in sizes:
+        samples = {name: [] for name in shields if name not in stopped}
+        built = {name: make_shield(name) for name in samples}  # one shield per N: each keeps its own state
+        for k in range(scenes):
+            scene = scale_scene(n, seed + k)
+            out["road_m"][str(n)] = scene.meta["road_length"]
+            names = list(samples)
+            for r in range(repeats):
+                shift = (k * repeats + r) % len(names)
+                for name in names[shift:] + names[:shift]:
+                    t = time.perf_counter()
+                    built[name].correct(scene, scene.actions)
+                    samples[name].append(time.perf_counter() - t)
+                    if progress:
+                        progress(n, name, samples[name][-1])
+        for name, ts in samples.items():
+            ms = 1000 * np.asarray(ts)
+            out["shields"][name][str(n)] = {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
+                                            "runs": len(ts)}
+            later = [m for m in sizes if m > n]
+            projected = np.median(ms) / 1000 * (later[0] / n) ** 2 if later else 0.0  # growth as measured before
+            if np.median(ms) > 1000 * max_seconds or projected > max_seconds:
+                stopped[name] = (f"median {np.median(ms) / 1000:.1f} s at N = {n}; at N = {later[0] if later else n} "
+                                 f"about {projected:.0f} s if it grows as N^2 > {max_seconds:g} s")
+        for name, why in stopped.items():
+            out["skipped"].setdefault(name, why)
+    for name, per_n in out["shields"].items():
+        ns = [int(n) for n in per_n]
+        per_n_list = [per_n[str(n)]["median_ms"] for n in ns]
+        out["shields"][name] = {"by_n": per_n, "exponent": _slope(ns, per_n_list),
+                                "t100_over_t10": (per_n["100"]["median_ms"] / per_n["10"]["median_ms"]
+                                                  if "100" in per_n and "10" in per_n else None)}
+    sem = out["shields"].get("sem", {}).get("by_n", {})
+    fcl = out["shields"].get("fcl", {}).get("by_n", {})
+    out["fcl_over_sem"] = {n: fcl[n]["median_ms"] / sem[n]["median_ms"] for n in fcl if n in sem}
+    return out
+
+
+def format_scale(figures: dict) -> list[str]:
+    sizes = [str(n) for n in figures["sizes"]]
+    roads = ", ".join(f"{figures['road_m'][n] / 1000:g} km at N = {n}" for n in sizes if n in figures["road_m"])
+    lines = [f"shieldpis bench scale: N CAVs + N HVs on a straight {figures['lanes']}-lane road ({roads}), "
+             f"{figures['spacing_m']:g} m apart per lane at 22-28 m/s, random proposals; {figures['scenes']} scene(s) "
+             f"x {figures['repeats']} run(s) per N, shields interleaved; median / p99 decision time [ms]",
+             f"{'shield':<8}" + "".join(f"{'N=' + n:>20}" for n in sizes) + f"{'exponent':>10}{'t100/t10':>10}"]
+    for name, fig in figures["shields"].items():
+        cells = []
+        for n in sizes:
+            s = fig["by_n"].get(n)
+            cells.append(f"{s['median_ms']:>10.1f} / {s['p99_ms']:<7.1f}" if s else f"{'skipped':>20}")
+        exp = f"{fig['exponent']:.2f}" if fig["exponent"] is not None else "-"
+        ratio = f"{fig['t100_over_t10']:.1f}" if fig["t100_over_t10"] is not None else "-"
+        lines.append(f"{name:<8}" + "".join(cells) + f"{exp:>10}{ratio:>10}")
+    if figures["fcl_over_sem"]:
+        lines.append("fcl / sem (median): " + "  ".join(f"N={n}: {r:.2f}x" for n, r in figures["fcl_over_sem"].items()))
+    for name, why in figures["skipped"].items():
+        lines.append(f"{name}: larger N skipped ({why})")
+    return lines

@@ -42,6 +42,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from shieldpis.geometry.near import NearSeparation, near_certificates, near_separation
 from shieldpis.geometry.sat import TOUCH_TOL
 from shieldpis.intent import DEFAULT_HORIZON, FRAMES_PER_DECISION, SIM_DT, available_actions
 from shieldpis.models import Simulator
@@ -77,6 +78,9 @@ class SEMShield:
     from the env's simulation and policy frequencies."""
 
     name = "sem"
+    # conflicts and certificates from the box pairs that can come within the safety distance
+    # (shieldpis.geometry.near: the same results, bit for bit, as every CAV against every box)
+    near_geometry = True
 
     def __init__(self, horizon: int = DEFAULT_HORIZON, safety_distance: float = 0.0, intent_model: str = "repeat",
                  prediction_model: str = "idm-mobil", fallback: str = "brake", alpha=(1.0, 1.0, 0.5),
@@ -143,7 +147,11 @@ class SEMShield:
                                  extra={"priority_order": [scene.cav_ids[c] for c in order], "rollouts": n_rollouts,
                                         "trace": [t.tolist() for t in getattr(self, "last_trace", [])],
                                         "repaired": list(getattr(self, "last_repaired", []))},
-                                 separation=separation)
+                                 separation=separation if not isinstance(separation, NearSeparation) else (
+                                     np.full((scene.n_cavs, 1, states.shape[1]), np.inf), np.array([""])))
+            if isinstance(separation, NearSeparation):  # the same certificates from the pairs that can matter
+                result = replace(result, certificates=near_certificates(scene, crashed, self.safety_distance,
+                                                                        separation, fallbacks))
         return replace(result, timing_ms=timer.ms)  # the certificate's own computation included
 
     def _rollouts(self, scene: Scene, sets: np.ndarray):
@@ -158,9 +166,20 @@ class SEMShield:
 
     def _conflicts(self, scene: Scene, states: np.ndarray, crashed: np.ndarray):
         """Per roll-out and CAV ``(E, C)``: in conflict anywhere over the horizon; and each roll-out's
-        :func:`pairwise_separation` (kept for the certificate of the one that becomes final)."""
+        separations (kept for the certificate of the one that becomes final): a
+        :class:`~shieldpis.geometry.near.NearSeparation` of the box pairs that can come within the safety
+        distance, which gives the same conflicts and certificates, bit for bit, as :func:`pairwise_separation`
+        of every CAV against every box at a cost linear in the traffic (``near_geometry = False``: the full
+        array)."""
         out = np.empty((states.shape[0], scene.n_cavs), dtype=bool)
         seps = []
+        if self.near_geometry and getattr(self, "hv_bounds", None) is None:  # only pairs that can conflict
+            threshold = self.safety_distance + TOUCH_TOL
+            for e in range(states.shape[0]):
+                near = near_separation(scene, states[e], threshold)
+                seps.append(near)
+                out[e] = near.conflicts(threshold) | crashed[e][scene.cav_indices].any(axis=1)
+            return out, seps
         for e in range(states.shape[0]):
             traj = Trajectories(scene.ids, states[e], crashed[e], crashed[e], crashed[e], self.dt, "")
             sep = pairwise_separation(scene, traj)
