@@ -205,6 +205,12 @@ TIE_SCENES = {
         _v("cav0", 350.0, 2.0, BC0, 20.0), _v("hv0", 360.0, 2.0, BC1, 20.0), _v("hv1", 340.0, 0.0, BC0, 20.0)],
     "midway between the main line and the ramp": [
         _v("hv0", 100.0, 5.25, AB, 20.0), _v("cav0", 110.0, 5.25, JK, 20.0), _v("hv1", 90.0, 5.25, JK, 20.0)],
+    # highway-env squares scalars with the C library's pow: LinearVehicle's feature not_zero(speed) ** 2 is an
+    # ulp above speed * speed at this speed (a snapshot of the reference env, released mix, seed 58)
+    "a linear HV at a speed whose square pow rounds up": [
+        _v("hv0", 323.7512156492479, 3.9562976720827314, BC1, 25.705298014924548, -0.0013841630890011457,
+           style="aggressive", target_speed=26.053144299320362, lane_change_timer=0.5333333333333333),
+        _v("cav0", 294.56663139705523, 0.0, AB, 18.38173667697033)],
     # lane changes into each other from coincident starts
     "coincident CAVs changing lanes": [
         _v("cav0", 350.0, 4.0, BC1, 20.0), _v("cav1", 350.0, 4.0, BC1, 20.0), _v("cav2", 350.0, 0.0, BC0, 20.0),
@@ -255,3 +261,26 @@ def test_the_ten_vehicle_stack_crashes_and_separates_as_highway_env():
     ours, ref = joint_rollout(scene, actions, HORIZON), rollout_highway_env(scene, actions, HORIZON)
     assert ref.crashed[:, -1].all()
     assert_bit_identical(ours, ref)
+
+
+def test_box_diagonals_and_squared_speeds_are_the_c_librarys_pow():
+    """highway-env raises Python floats (``LENGTH**2 + WIDTH**2``, ``not_zero(speed) ** 2``): the C library's
+    pow, which is not always x * x. The models take those powers as it does."""
+    import math
+
+    from shieldpis.models.collision import _pair_constants
+    from shieldpis.models.neighbours import Objects
+    from shieldpis.models.state import TrafficState, obstacle_lanes
+    from shieldpis.rounding import pow_scalar
+
+    lengths = np.round(np.random.default_rng(5).uniform(1.5, 6.0, 4000), 3)
+    assert np.any(lengths * lengths != pow_scalar(lengths, 2.0))  # the case exists on this machine
+    assert np.array_equal(pow_scalar(lengths, 2.0), [float(x) ** 2 for x in lengths.tolist()])
+    assert math.pow(25.705298014924548, 2) != 25.705298014924548 * 25.705298014924548
+    vehicles = [_v("cav0", 100.0, 0.0, AB, length=4.536, width=1.8), _v("hv0", 105.0, 0.0, AB, length=4.536)]
+    scene = Scene.from_dict({"schema": "shieldpis.scene/1", "road": "paper-merge", "vehicles": vehicles})
+    state = TrafficState.from_scene(scene)
+    objects = Objects.gather(scene.road, state, obstacle_lanes(scene.road), lanes=False)
+    half, _ = _pair_constants(objects, np.array([0]), np.array([1]))
+    diagonal = [float(np.sqrt(length**2 + width**2)) for length, width in ((4.536, 1.8), (4.536, 2.0))]
+    assert half[0, 0] == (diagonal[0] + diagonal[1]) / 2

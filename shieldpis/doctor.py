@@ -82,11 +82,13 @@ def check_scene():
 
     vehicles = [
         vehicle("cav0", "cav", 250.0, 9.5, ["k", "b", 0], 25.0, -0.05),
-        vehicle("hv0", "hv", 240.0, 0.3, ["a", "b", 0], 27.0, style="aggressive", lane_change_timer=0.0),
+        # a speed whose square the C library's pow rounds an ulp above speed * speed, off the lane centre
+        vehicle("hv0", "hv", 240.0, 0.3, ["a", "b", 0], 25.705298014924548, style="aggressive",
+                lane_change_timer=0.0),
         vehicle("hv1", "hv", 330.0, 0.0, ["b", "c", 0], 20.0, style="timid"),
         vehicle("hv2", "hv", 262.0, 0.4, ["a", "b", 0], 22.0, 0.05, style="normal"),
         vehicle("cav1", "cav", 260.5, 0.0, ["a", "b", 0], 24.0, -0.02),
-        vehicle("cav2", "cav", 405.0, 4.0, ["b", "c", 1], 15.0),
+        vehicle("cav2", "cav", 405.0, 4.0, ["b", "c", 1], 15.0, length=4.536),
         vehicle("hv3", "hv", 220.0, 10.5, ["j", "k", 0], 18.0, style="normal", lane_change_timer=0.0),
     ]
     scene = Scene.from_dict({"schema": "shieldpis.scene/1", "road": "paper-merge", "vehicles": vehicles})

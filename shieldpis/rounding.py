@@ -19,6 +19,8 @@ compiled kernel cannot call it; it computes either rounding and is told at load 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -33,6 +35,25 @@ def dot(a, b) -> np.ndarray:
         right[..., k, 0] = b[k]
     with np.errstate(all="ignore"):  # np.dot of 1-d arrays raises no floating-point warnings either
         return np.matmul(left, right)[..., 0, 0]
+
+
+def _scalar_pow(x: float, y: float) -> float:
+    try:
+        return math.pow(x, y)
+    except (OverflowError, ValueError):  # where the C library's pow gives inf or NaN, so does numpy's scalar power
+        with np.errstate(all="ignore"):
+            return float(np.float64(x) ** y)
+
+
+_POW = np.frompyfunc(_scalar_pow, 2, 1)
+
+
+def pow_scalar(x, y) -> np.ndarray:
+    """``x ** y`` elementwise as a Python float or a numpy float64 scalar computes it: the C library's ``pow``,
+    which is not always correctly rounded (``v ** 2`` differs from ``v * v`` in the last bit for about 0.1 % of
+    speeds here), where numpy's array power squares. highway-env raises scalars so in ``LinearVehicle``'s
+    steering feature (``not_zero(speed) ** 2``) and in ``RoadObject.diagonal`` (``LENGTH**2 + WIDTH**2``)."""
+    return _POW(x, y).astype(np.float64)
 
 
 def dot_plain(a, b) -> np.ndarray:

@@ -18,7 +18,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define ABI_VERSION 11
+#define ABI_VERSION 12
 #define NONE (-1)
 
 /* highway-env 1.12.1 constants (names as in shieldpis.models) */
@@ -163,6 +163,11 @@ static inline double dot3(const double a[3], const double b[3]) {
 }
 
 void shieldpis_set_dot(int64_t fused) { DOT_FUSED = fused != 0; }
+
+/* x ** y of a Python float or numpy float64 scalar: the C library's pow, not always correctly rounded, so not
+   x * x for y = 2 (highway-env's LinearVehicle steering feature and RoadObject.diagonal raise scalars so). Called
+   through a volatile pointer: the compiler would fold pow(x, 2.0) into x * x. */
+static double (*volatile scalar_pow)(double, double) = pow;
 
 /* the kernel's np.dot of two n-vectors (n = 2 or 3), for the load-time check against numpy's */
 double shieldpis_dot(int64_t n, const double *a, const double *b) {
@@ -466,7 +471,7 @@ static const double TAU_PURSUIT = 0.5 * 0.2;
 static inline double linear_steering_law(double r, double future_heading, double heading, double v, double length) {
     const double k_heading = 1 / 0.2, k_lateral = 1 / 0.2 * KP_LATERAL;
     double f_heading = wrap_to_pi(future_heading - heading) * length / v;
-    double f_lateral = -r * length / (v * v);
+    double f_lateral = -r * length / scalar_pow(v, 2.0);
     return dot2(k_heading, k_lateral, f_heading, f_lateral); /* np.dot(STEERING_PARAMETERS, features) */
 }
 
@@ -1161,7 +1166,7 @@ int64_t shieldpis_run(const RoadT *R, StateT *st, int64_t E, int64_t V, int64_t 
         for (int64_t n = 0; n < Ne; n++)
             if (w.present[n]) w.order[w.n_order++] = n;
         coordinates(R, &w, Ve, Ne);
-        for (int64_t n = 0; n < Ne; n++) w.diag[n] = sqrt(w.length[n] * w.length[n] + w.width[n] * w.width[n]);
+        for (int64_t n = 0; n < Ne; n++) w.diag[n] = sqrt(scalar_pow(w.length[n], 2.0) + scalar_pow(w.width[n], 2.0));
 
 #define RECORD(k)                                                                          \
     for (int64_t i = 0; i < V && recording; i++) {                                         \

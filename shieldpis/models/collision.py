@@ -25,7 +25,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from shieldpis.rounding import dot
+from shieldpis.rounding import dot, pow_scalar
 
 
 @lru_cache(maxsize=64)
@@ -169,7 +169,7 @@ def _pair_constants(objects, first: np.ndarray, second: np.ndarray) -> tuple[np.
     if hit is not None and hit[0] is objects.length and hit[1] is objects.width and hit[2] is objects.present \
             and hit[3] is first:
         return hit[4]
-    diag = np.sqrt(objects.length**2 + objects.width**2)
+    diag = np.sqrt(pow_scalar(objects.length, 2.0) + pow_scalar(objects.width, 2.0))  # RoadObject.diagonal
     value = ((diag[:, first] + diag[:, second]) / 2, objects.present[:, first] & objects.present[:, second])
     if len(_PAIR_CONSTANTS) > 16:  # (E, P) arrays: a few batches are live at once
         _PAIR_CONSTANTS.clear()

@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from shieldpis.road import VEHICLE_LENGTH, Road
-from shieldpis.rounding import dot
+from shieldpis.rounding import dot, pow_scalar
 
 TAU_ACC = 0.6  # [s]
 TAU_HEADING = 0.2  # [s]
@@ -98,7 +98,7 @@ def linear_steering_control(road: Road, lane, x, y, heading, speed, length, k_he
 def linear_steering_law(r, future_heading, heading, v, length, k_heading, k_lateral) -> np.ndarray:
     """The LinearVehicle law from :func:`lane_tracking`'s outputs (``v`` already passed through ``not_zero``)."""
     f_heading = wrap_to_pi(future_heading - heading) * length / v
-    f_lateral = -r * length / (v**2)
+    f_lateral = -r * length / pow_scalar(v, 2.0)  # not_zero(self.speed) ** 2 on a scalar: the C library's pow
     return dot((k_heading, k_lateral), (f_heading, f_lateral))  # np.dot(STEERING_PARAMETERS, features)
 
 
