@@ -1,4 +1,4 @@
-"""highway-env's dot products, rounded as highway-env rounds them.
+"""highway-env's dot products and scalar powers, rounded as highway-env rounds them.
 
 highway-env takes its projections with ``np.dot`` of 1-d arrays: ``StraightLane.local_coordinates``, the
 norms, edge normals, corner projections, velocity projection and centre test of the collision check
@@ -14,7 +14,8 @@ collision's translation takes (a 1.5 m difference a frame later) is settled by t
 projections. So the numpy models take these products as :func:`dot`, numpy's own: a ``(1, n) @ (n, 1)``
 matrix product, which numpy computes with the same ``dot`` function as ``np.dot`` of 1-d arrays. The
 compiled kernel cannot call it; it computes either rounding and is told at load which one numpy's is
-(``_ckernel`` checks it, ``shieldpis doctor`` reports it).
+(``_ckernel`` checks it, ``shieldpis doctor`` reports it). :func:`pow_scalar` is the other such rounding:
+highway-env squares Python floats with the C library's ``pow``.
 """
 
 from __future__ import annotations
@@ -53,12 +54,5 @@ def pow_scalar(x, y) -> np.ndarray:
     which is not always correctly rounded (``v ** 2`` differs from ``v * v`` in the last bit for about 0.1 % of
     speeds here), where numpy's array power squares. highway-env raises scalars so in ``LinearVehicle``'s
     steering feature (``not_zero(speed) ** 2``) and in ``RoadObject.diagonal`` (``LENGTH**2 + WIDTH**2``)."""
-    return _POW(x, y).astype(np.float64)
+    return np.asarray(_POW(x, y), dtype=np.float64)
 
-
-def dot_plain(a, b) -> np.ndarray:
-    """The same sum, unfused: ``((0 + a_0 b_0) + a_1 b_1) + ...`` (numpy's own loop without a BLAS)."""
-    out = 0.0 + np.asarray(a[0], dtype=np.float64) * b[0]
-    for x, y in zip(a[1:], b[1:]):
-        out = out + x * y
-    return out
