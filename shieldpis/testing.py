@@ -339,8 +339,9 @@ def assert_sound(shield, scene: Scene, actions=None, result=None):
     a motion the vehicle model can make (overrides within the result's declared acceleration bounds, speeds
     within highway-env's, speed, heading and position changes that the controllers and clipped steering
     can produce); and they *are* the declared prediction of the result's final actions and overrides,
-    re-derived from the scene with the numpy kernel (not the compiled one shields run), to 1e-9 (the two
-    kernels differ by a few ulps at times: :data:`shieldpis.verify.RERUN_TOL`), crash flags included. A
+    re-derived from the scene with the numpy kernel (not the compiled one shields run), bit for bit (1e-9
+    where the compiled kernel runs the C library's transcendentals: :func:`shieldpis.verify.rederive_tolerance`),
+    crash flags included. A
     shield that fakes, freezes, shortens or shifts its trajectories fails here, and so does a result that
     certifies a CAV relative to a prediction model that cannot be re-run.
 

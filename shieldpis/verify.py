@@ -21,11 +21,11 @@ What is checked, each failure one :class:`Violation`:
 - with ``rerun=True`` (default) the trajectories are the declared prediction of the final actions
   (:func:`rederive`): the roll-out is re-run from the scene with the numpy kernel, independent of the
   compiled one the shields run (``idm-mobil``: the joint roll-out, accelerations applied;
-  ``constant-velocity``: that model) and must equal it to :data:`RERUN_TOL` (1e-9, a few ulps of the
-  kernels' difference; the reason is beside it); its crash flags (highway-env's collision rule) must equal
-  the result's when it carries them (a ``ShieldResult``) and are then checked for every certified CAV
-  (without the re-run, a JSON result has no crash flags, and only the certified CAVs' displacements are
-  checked: an HV's may hold a collision impact);
+  ``constant-velocity``: that model) and must equal it bit for bit (to :data:`RERUN_TOL`, 1e-9, where the
+  compiled kernel runs the C library's transcendentals: :func:`rederive_tolerance`); its crash flags
+  (highway-env's collision rule) must equal the result's when it carries them (a ``ShieldResult``) and are
+  then checked for every certified CAV (without the re-run, a JSON result has no crash flags, and only the
+  certified CAVs' displacements are checked: an HV's may hold a collision impact);
 - for every certified CAV, at every sample, the distance from its box to every other vehicle's box and to
   every obstacle of the scene's road (the road's, not the result's list) exceeds the declared safety
   distance (``<=`` is a violation; touching is one at distance 0);
@@ -51,11 +51,12 @@ from shieldpis._validate import _show
 from shieldpis.geometry.sat import boxes_from_states, separation
 from shieldpis.scene import Scene
 
-# [m, rad, m/s] how far a re-derived state may be from a reported one. Not 0: the compiled kernel the shields
-# run and the numpy one the re-derivation runs compute the same formulas in the same order, but on random
-# scenes they differ by a few ulps at times (up to 8.9e-16 measured, numpy's own transcendentals in use;
-# proofs_tests/test_kernel.py's bound is 1e-9 where the C library's are). A faked, frozen or shifted
-# trajectory is off by centimetres at least: a vehicle at 1 m/s moves 6.7 cm per sample.
+# [m, rad, m/s] how far a re-derived state may be from a reported one where the compiled kernel runs the C
+# library's transcendentals (within an ulp or so of numpy's; proofs_tests/test_kernel.py's bound). Where it
+# runs numpy's own (``_ckernel.EXACT_MATH``), or is not in use, the re-derivation must match bit for bit: the
+# two kernels then compute the same formulas in the same order and round alike (no difference in 2,400
+# results of sem, fcl, qp, none and sem under constant velocity on 400 scenes, JSON round trips included).
+# A faked, frozen or shifted trajectory is off by centimetres at least.
 RERUN_TOL = 1e-9
 DEFAULT_ACCELERATION_BOUNDS = (-9.0, 6.0)  # [m/s2] override limits of a result that declares none (the qp's)
 MOTION_TOL = 1e-9  # [m, m/s, rad] per sample: rounding of the model's own arithmetic in the motion checks
@@ -535,9 +536,12 @@ def physical_violations(scene: Scene, states: np.ndarray, dt: float, crashed: np
 
 
 def rederive_tolerance() -> float:
-    """How far [m, rad, m/s] a re-derived state may be from a reported one: :data:`RERUN_TOL` (the reason is
-    beside it)."""
-    return RERUN_TOL
+    """How far [m, rad, m/s] a re-derived state may be from a reported one: 0 (bit for bit) where the compiled
+    kernel rounds as numpy or is not in use, :data:`RERUN_TOL` where it runs the C library's transcendentals."""
+    from shieldpis.models import _ckernel
+
+    inexact = _ckernel.resolve(None) == "c" and not _ckernel.EXACT_MATH
+    return RERUN_TOL if inexact else 0.0
 
 
 @contextmanager
