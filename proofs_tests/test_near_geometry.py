@@ -67,7 +67,8 @@ def test_near_pairs_hold_every_conflict_and_the_certificate(scene, codes, safety
     left_out[near.cav, near.other] = False
     left_out[np.arange(len(cav)), cav] = False
     assert (full[left_out] > threshold).all()
-    assert near_certificates(scene, crashed[0], safety, near) == certify_trajectories(scene, traj, safety)
+    dense = certify_trajectories(scene, traj, safety, separation=pairwise_separation(scene, traj))
+    assert near_certificates(scene, crashed[0], safety, near) == dense == certify_trajectories(scene, traj, safety)
 
 
 def _scale_scene(n, seed):
