@@ -84,7 +84,8 @@ def test_scene_command_to_stdout_is_a_valid_scene(capsys):
 
 
 def test_demo_prints_its_table(capsys):
-    assert main(["demo", "--episodes", "2", "--seed", "1", "--traffic", "homogeneous", "--no-progress"]) == 0
+    assert main(["demo", "--policy", "random", "--episodes", "2", "--seed", "1", "--traffic", "homogeneous",
+                 "--shield", "none", "--shield", "sem", "--workers", "1", "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "collision rate" in out and "mean CAV speed" in out and "steps/s" in out
     rows = [line.split() for line in out.strip().splitlines()[-2:]]

@@ -268,13 +268,24 @@ def _lookahead(env, scene, proposal: dict) -> None:
             rollout_env_deepcopy(env, actions, HORIZON)
 
 
-def bench_shield(n_scenes: int = 50, seed: int = 0, shields=("sem", "fcl", "qp")) -> dict:
-    """Decision time of each shield and of the paper-style look-ahead on the same scenes, interleaved."""
+def bench_shield(n_scenes: int = 50, seed: int = 0, shields=("sem", "fcl", "qp"), predictions=("idm-mobil",)) -> dict:
+    """Decision time of each shield and of the paper-style look-ahead on the same scenes, interleaved; with
+    several ``predictions``, each shield under each prediction model (``sem (bounded)``), in the same loop."""
     from shieldpis.shields import make_shield
 
     states = _decision_scenes(n_scenes, seed)
-    built = {name: make_shield(name) for name in shields}
-    times = {name: [] for name in shields}
+    built = {}
+    for pm in predictions:
+        for name in shields:
+            label = name if pm == "idm-mobil" else f"{name} ({pm})"
+            try:
+                built[label] = make_shield(name, prediction_model=pm)
+            except ValueError as err:  # a shield that does not offer the model says so; the rest run
+                if not str(err).startswith("prediction_model"):
+                    raise
+    if not built:
+        raise ValueError(f"prediction: no shield of {list(shields)} offers {list(predictions)}")
+    times = {name: [] for name in built}
     look = []
     for env, scene, proposal, _ in states:
         for name, shield in built.items():
@@ -301,8 +312,10 @@ def format_shield(figures: dict) -> list[str]:
              f"{'':<28} {'median [ms]':>12} {'p99 [ms]':>10} {'median speed-up':>16}",
              f"{'look-ahead (highway-env)':<28} {look['median_ms']:>12.2f} {look['p99_ms']:>10.2f}"]
     for name, s in figures["shields"].items():
+        base = figures["shields"].get(name.split(" (")[0])
+        versus = f"   {s['median_ms'] / base['median_ms']:.2f}x its idm-mobil median" if " (" in name and base else ""
         lines.append(f"{name:<28} {s['median_ms']:>12.2f} {s['p99_ms']:>10.2f} "
-                     f"{look['median_ms'] / s['median_ms']:>15.1f}x")
+                     f"{look['median_ms'] / s['median_ms']:>15.1f}x{versus}")
     return lines
 
 

@@ -74,8 +74,14 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--traffic", choices=TRAFFIC, action="append",
                       help="HV styles: all normal, random per HV, or the released code's fixed mix; repeat for "
                            "several rows (default: homogeneous and heterogeneous)")
-    demo.add_argument("--episodes", type=_positive, default=20, help="episodes per row (default: 20)")
-    demo.add_argument("--shield", action="append", help="shields to compare, repeat for several (default: none, sem)")
+    demo.add_argument("--episodes", type=_positive, default=3, help="episodes per row (default: 3)")
+    demo.add_argument("--shield", action="append",
+                      help="shields to compare, repeat for several (default: none, sem, fcl, qp)")
+    demo.add_argument("--policy", default=None,
+                      help="a shipped policy (python -m trainers.policy list) or 'random' (default: the shipped "
+                           "hard-mode MAPPO-PIS policy, seed 0)")
+    demo.add_argument("--out", metavar="DIR", help="also write episode.gif, compare.png and table.txt into DIR")
+    demo.add_argument("--workers", type=_positive, default=None, help="processes for the rows (default: up to 2)")
     demo.add_argument("--seed", type=_seed, default=0, help="first episode seed (default: 0)")
     demo.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -86,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     scene.add_argument("-o", "--output", metavar="FILE", help="output file (default: standard output)")
 
     bench = sub.add_parser("bench", help="rerunnable benchmarks: models, parity, shield, episodes, sim, parity-sim")
-    bench.add_argument("what", choices=("models", "parity", "shield", "episodes", "sim", "parity-sim"),
+    bench.add_argument("what", choices=("models", "parity", "shield", "episodes", "sim", "parity-sim", "scale"),
                        help="which benchmark")
     bench.add_argument("--shield", action="append",
                        help="episodes: shields to compare (default: none and sem); sim: the shield (default: sem); "
@@ -95,7 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--no-progress", action="store_true", help="no progress bar")
     bench.add_argument("--scenes", type=_positive, default=None,
                        help="models / shield: hard-mode scenes (default: 5 / 50)")
-    bench.add_argument("--repeats", type=_positive, default=15, help="models: runs per scene (default: 15)")
+    bench.add_argument("--repeats", type=_positive, default=None,
+                       help="models / scale: runs per scene (default: 15 / 1)")
+    bench.add_argument("--n", type=_positive, action="append",
+                       help="scale: CAVs (and as many HVs) per scene, repeatable (default: 10 30 100 300 1000)")
+    bench.add_argument("--max-seconds", type=_positive, default=30,
+                       help="scale: a shield slower than this median at some N is not run at larger N (default: 30)")
     bench.add_argument("--episodes", type=_positive, default=100,
                        help="parity / parity-sim: episodes (per mode and traffic mix for parity-sim; default: 100)")
     bench.add_argument("--steps", type=_positive, default=None,
@@ -103,6 +114,8 @@ def build_parser() -> argparse.ArgumentParser:
                             "for this many env-steps")
     bench.add_argument("--seconds", type=_positive, default=3, help="sim: timing per figure [s] (default: 3)")
     bench.add_argument("--seed", type=_seed, default=0, help="first seed (default: 0)")
+    bench.add_argument("--prediction", action="append", choices=("idm-mobil", "constant-velocity", "bounded"),
+                       help="shield: also time each shield under this HV prediction model, beside idm-mobil")
 
     certify = sub.add_parser("certify", help="correct a scene's proposed actions with a shield; print the result")
     certify.add_argument("scene", metavar="SCENE.json", help="a shieldpis.scene/1 file")
@@ -141,15 +154,32 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_demo(args) -> int:
+    from shieldpis.demo import DEFAULT_POLICY
     from shieldpis.demo import main as demo_main
     from shieldpis.shields import registered_shields
 
     traffic = tuple(args.traffic or ("homogeneous", "heterogeneous"))
-    shields = tuple(args.shield or ("none", "sem"))
+    shields = tuple(args.shield or ("none", "sem", "fcl", "qp"))
     for name in shields:
         if name not in registered_shields():
             raise BadInput(f"shield: unknown shield {name!r} (known: {registered_shields()})")
-    print(demo_main(args.mode, traffic, args.episodes, args.seed, progress=not args.no_progress, shields=shields))
+    policy = args.policy or DEFAULT_POLICY
+    if policy != "random":
+        from shieldpis.policy import read
+
+        try:
+            read(policy)
+        except ValueError as err:
+            raise BadInput(f"{err}; or --policy random") from None
+    if args.out:  # a writable folder, or one that can be made in a writable folder, before anything runs
+        folder = os.path.abspath(args.out)
+        if os.path.exists(folder) and not os.path.isdir(folder):
+            raise BadInput(f"out: {args.out} exists and is not a folder")
+        parent = folder if os.path.isdir(folder) else os.path.dirname(folder)
+        if not os.path.isdir(parent) or not os.access(parent, os.W_OK):
+            raise BadInput(f"out: cannot write into {args.out}: no writable folder {parent}")
+    print(demo_main(args.mode, traffic, args.episodes, args.seed, progress=not args.no_progress, shields=shields,
+                    policy=policy, out=args.out, workers=args.workers))
     return 0
 
 
@@ -218,7 +248,16 @@ def _cmd_bench(args) -> int:
     from shieldpis import bench
 
     if args.what == "models":
-        lines = bench.bench_models(args.scenes or 5, args.repeats, args.seed)
+        lines = bench.bench_models(args.scenes or 5, args.repeats or 15, args.seed)
+    elif args.what == "scale":
+        from shieldpis.shields import registered_shields
+
+        unknown = [name for name in args.shield or () if name not in registered_shields()]
+        if unknown:
+            raise BadInput(f"shield: unknown shield(s) {unknown} (known: {registered_shields()})")
+        figures = bench.bench_scale(tuple(args.n or bench.SCALE_SIZES), args.scenes or 3, args.repeats or 1, args.seed,
+                                    tuple(args.shield or bench.SCALE_SHIELDS), args.max_seconds)
+        lines = [json.dumps(figures)] if args.json else bench.format_scale(figures)
     elif args.what == "parity":
         lines = bench.bench_parity(args.episodes, args.seed)
     elif args.what == "sim":
@@ -242,7 +281,8 @@ def _cmd_bench(args) -> int:
         reports = bench.bench_parity_sim(args.episodes, args.seed, shield=shield)
         lines = [json.dumps(reports)] if args.json else bench.format_parity_sim(reports)
     elif args.what == "shield":
-        figures = bench.bench_shield(args.scenes or 50, args.seed)
+        figures = bench.bench_shield(args.scenes or 50, args.seed, tuple(args.shield or ("sem", "fcl", "qp")),
+                                     ("idm-mobil",) + tuple(p for p in (args.prediction or []) if p != "idm-mobil"))
         lines = [json.dumps(figures)] if args.json else bench.format_shield(figures)
     else:
         from shieldpis.shields import registered_shields

@@ -287,6 +287,19 @@ def occupancy(scene: Scene, bounds: HVBounds, n_samples: int, dt: float) -> Occu
                 offsets.append(float(road.lane_coordinates(np.array(lane), ox, oy)[1]))
         ra = min(offsets) - bounds.lateral_tolerance
         rb = max(offsets) + bounds.lateral_tolerance
+        sa_all, sb_all = s0[j] + s_lo[j, :-1], s0[j] + s_hi[j, 1:]  # (T,) the intervals' s-ranges
+        if road.amplitude[lane] == 0 and sb_all[-1] <= road.length[lane]:  # one straight piece per interval
+            ux, uy = road.direction[lane]
+            nx, ny = road.lateral[lane]
+            x0, y0 = road.start[lane]
+            sc, rc = (sa_all + sb_all) / 2, (ra + rb) / 2
+            t_int = n_samples - 1
+            boxes += np.stack([x0 + sc * ux + rc * nx, y0 + sc * uy + rc * ny,
+                               np.full(t_int, float(road.heading[lane])), (sb_all - sa_all) + 2 * grow[j],
+                               np.full(t_int, (rb - ra) + 2 * grow[j])], axis=-1).tolist()
+            owner += [i] * t_int
+            interval += list(range(t_int))
+            continue
         for k in range(n_samples - 1):
             sa, sb = float(s0[j] + s_lo[j, k]), float(s0[j] + s_hi[j, k + 1])
             for piece_lane, pa, pb in _pieces(road, lane, sa, sb):
@@ -326,10 +339,15 @@ def clearances(occ: Occupancy, cav_states: np.ndarray, length: np.ndarray, width
         mid, rho = interval_boxes(cav_states, length, width)  # (..., C, T, 5), (..., C, T)
         sel_mid = mid[..., occ.interval, :]  # (..., C, N, 5)
         gap = separation(sel_mid, occ.boxes) - rho[..., occ.interval]  # (..., C, N)
-        flat = out.reshape(-1, n_vehicles * (t1 - 1))
-        cols = occ.hv * (t1 - 1) + occ.interval
-        for row, g in zip(flat, gap.reshape(-1, gap.shape[-1])):
-            np.minimum.at(row, cols, g)
+        cols = occ.hv * (t1 - 1) + occ.interval  # grouped: occupancy() emits the boxes HV by HV, interval by interval
+        starts = np.flatnonzero(np.r_[True, cols[1:] != cols[:-1]])
+        if np.all(np.diff(cols[starts]) > 0):
+            flat = out.reshape(lead + (n_vehicles * (t1 - 1),))
+            flat[..., cols[starts]] = np.minimum.reduceat(gap, starts, axis=-1)
+        else:  # boxes in another order: one minimum at a time
+            flat = out.reshape(-1, n_vehicles * (t1 - 1))
+            for row, g in zip(flat, gap.reshape(-1, gap.shape[-1])):
+                np.minimum.at(row, cols, g)
     per_sample = np.full(lead + (n_vehicles, t1), np.inf)
     per_sample[..., :-1] = out
     per_sample[..., 1:] = np.minimum(per_sample[..., 1:], out)

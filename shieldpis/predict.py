@@ -10,6 +10,9 @@ HV prediction models, behind one small interface (:class:`PredictionModel`, :fun
   predicted motion; the CAVs follow their intents. This *is* the joint roll-out.
 - ``constant-velocity``: each HV keeps its speed and heading, x += v cos(psi) dt, y += v sin(psi) dt; the
   CAVs follow their intents (:mod:`shieldpis.intent`); nobody interacts.
+- ``bounded``: every HV behaviour within declared acceleration and speed bounds (an occupancy set per HV,
+  :mod:`shieldpis.occupancy`); the trajectories report one member of each HV's set, and the CAVs' intents
+  interacting with each other and the obstacles only.
 
 Trajectories have ``T + 1 = horizon * frames_per_decision + 1`` samples, sample 0 the scene's state.
 """
@@ -191,7 +194,58 @@ class ConstantVelocityPrediction:
         return Trajectories(scene.ids, states, crashed, lanes, targets, dt, self.name)
 
 
-PREDICTION_MODELS: dict[str, type] = {"idm-mobil": IdmMobilPrediction, "constant-velocity": ConstantVelocityPrediction}
+def _without_hvs(state: TrafficState, scene: Scene) -> TrafficState:
+    """``state`` with the scene's HVs absent (the CAVs then interact with each other and the obstacles only)."""
+    from dataclasses import replace as _replace
+
+    active = state.active.copy()
+    active[:, scene.hv_indices] = False
+    return _replace(state, active=active)
+
+
+def bounded_rollouts(scene: Scene, schedule: np.ndarray, frames_per_decision: int, dt: float,
+                     simulator: Simulator | None = None, accelerations: np.ndarray | None = None):
+    """The ``bounded`` model's trajectories of roll-outs ``schedule (E, H, V)``: the CAVs by the joint roll-out
+    of the scene without its HVs (their intents, their collisions with each other and the obstacles under the
+    simulator's rule), the HVs at their nominal member of the occupancy (:func:`shieldpis.occupancy.
+    nominal_hv_states`). Returns states ``(E, V, T + 1, 4)``, crashed, lanes and target lanes ``(E, V, T + 1)``."""
+    from shieldpis.occupancy import nominal_hv_states
+
+    e, horizon = schedule.shape[:2]
+    sim = simulator or Simulator(scene.road, scene.cav_target_speeds, dt)
+    state = _without_hvs(TrafficState.from_scenes([scene] * e), scene)
+    states, crashed, lanes, targets, _ = joint_rollout_state(sim, state, schedule, frames_per_decision,
+                                                             accelerations)
+    hv = scene.hv_indices
+    if len(hv):
+        t1 = states.shape[2]
+        states[:, hv] = nominal_hv_states(scene, t1, dt)[None]
+        crashed[:, hv] = scene.crashed[hv][None, :, None]
+        targets[:, hv] = scene.target_lane[hv][None, :, None]
+        lanes[:, hv] = scene.lane[hv][None, :, None]
+    return states, crashed, lanes, targets
+
+
+class BoundedPrediction:
+    """HVs anywhere within declared bounds (:mod:`shieldpis.occupancy`): the reported HV trajectories are
+    one member of their occupancy (along the lane at constant speed); the CAVs follow their intents,
+    interacting with each other and the obstacles only (no HV can touch a certified CAV)."""
+
+    name = "bounded"
+
+    def predict(self, scene, actions=None, horizon=DEFAULT_HORIZON, intent_model="repeat",
+                frames_per_decision=FRAMES_PER_DECISION, dt=SIM_DT, accelerations=None) -> Trajectories:
+        _check_horizon(horizon, frames_per_decision)
+        schedule = np.full((1, horizon, scene.n_vehicles), -1, dtype=np.int64)
+        schedule[0][:, scene.cav_indices] = cav_schedule(scene, actions, horizon, intent_model)
+        acc = _accelerations(scene, accelerations, horizon * frames_per_decision)
+        states, crashed, lanes, targets = bounded_rollouts(scene, schedule, frames_per_decision, dt,
+                                                           accelerations=acc)
+        return Trajectories(scene.ids, states[0], crashed[0], lanes[0], targets[0], dt, self.name)
+
+
+PREDICTION_MODELS: dict[str, type] = {"idm-mobil": IdmMobilPrediction, "constant-velocity": ConstantVelocityPrediction,
+                                      "bounded": BoundedPrediction}
 
 
 def make_prediction_model(name: str = "idm-mobil") -> PredictionModel:
@@ -221,6 +275,11 @@ def rollout_action_sets(scene: Scene, action_sets: np.ndarray, model: str = "idm
         schedule[:, :, cav] = np.swapaxes(action_schedule(action_sets, horizon, intent_model), 1, 2)
         states, crashed, _, targets, _ = joint_rollout_state(sim, TrafficState.from_scenes([scene] * e), schedule,
                                                              frames_per_decision)
+        return states, crashed, targets
+    if model == "bounded":
+        schedule = np.full((e, horizon, v), -1, dtype=np.int64)
+        schedule[:, :, cav] = np.swapaxes(action_schedule(action_sets, horizon, intent_model), 1, 2)
+        states, crashed, _, targets = bounded_rollouts(scene, schedule, frames_per_decision, dt, simulator)
         return states, crashed, targets
     if model != "constant-velocity":
         raise ValueError(f"prediction_model: must be one of {sorted(PREDICTION_MODELS)}, got {model!r}")

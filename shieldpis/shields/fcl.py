@@ -40,7 +40,7 @@ from shieldpis.intent import DEFAULT_HORIZON, FRAMES_PER_DECISION, SIM_DT
 from shieldpis.predict import Trajectories, cav_actions
 from shieldpis.scene import Scene
 from shieldpis.shields.base import Certificate, ShieldResult, Timer, register_shield
-from shieldpis.shields.sem import SEMShield
+from shieldpis.shields.sem import SEMShield, bounds_extra
 
 
 @dataclass(frozen=True)
@@ -70,6 +70,7 @@ class _Check:
     sample_conflict: np.ndarray
     interval_conflict: np.ndarray | None
     crashed: np.ndarray
+    settled: np.ndarray | None = None  # (C, V + O) pairs whose sep is an occupancy clearance (bounded model)
 
     def cav_conflicts(self) -> np.ndarray:
         bad = self.sample_conflict.any(axis=(1, 2)) | self.crashed.any(axis=1)
@@ -82,7 +83,13 @@ class _Check:
         a = np.broadcast_to(self.cav_boxes[c][None], self.others.shape)
         lower = self.lower[c]
         mask = np.isfinite(lower)  # its own row is +inf
-        return gfcl.min_distance(a[mask], self.others[mask], lower[mask])[0]
+        settled = np.inf
+        if self.settled is not None and self.settled[c].any():  # the occupancy's clearance, not a box's
+            settled = float(self.sep[c][self.settled[c]].min())
+            mask &= ~self.settled[c][:, None]
+        if not mask.any():
+            return settled
+        return min(gfcl.min_distance(a[mask], self.others[mask], lower[mask])[0], settled)
 
 
 @register_shield("fcl")
@@ -96,11 +103,13 @@ class FCLShield(SEMShield):
     def __init__(self, continuous: bool = True, horizon: int = DEFAULT_HORIZON, safety_distance: float = 0.0,
                  intent_model: str = "repeat", prediction_model: str = "idm-mobil", fallback: str = "brake",
                  alpha=(1.0, 1.0, 0.5), noise_std: float = 0.001, headway_time: float = 1.2, seed: int = 0,
-                 frames_per_decision: int = FRAMES_PER_DECISION, dt: float = SIM_DT) -> None:
+                 frames_per_decision: int = FRAMES_PER_DECISION, dt: float = SIM_DT, hv_acceleration=None,
+                 hv_speed=None, hv_lane_changes=None) -> None:
         if not isinstance(continuous, (bool, np.bool_)):
             raise ValueError(f"continuous: must be true or false, got {continuous!r}")
         super().__init__(horizon, safety_distance, intent_model, prediction_model, fallback, alpha, noise_std,
-                         headway_time, seed, frames_per_decision, dt)
+                         headway_time, seed, frames_per_decision, dt, hv_acceleration=hv_acceleration,
+                         hv_speed=hv_speed, hv_lane_changes=hv_lane_changes)
         self.continuous = bool(continuous)
         self._geometry_ms = 0.0
 
@@ -124,13 +133,21 @@ class FCLShield(SEMShield):
         sep[:, np.arange(c), cav] = np.inf
         lower[:, np.arange(c), cav] = np.inf
         thr = self.threshold
+        settled = np.zeros(sep.shape[1:3], dtype=bool)  # (C, V + O) pairs the occupancy settles (bounded)
+        if self.hv_bounds is not None:  # against each HV its whole occupancy, every instant of every interval
+            hv = scene.hv_indices
+            clear = self.occupancy_clearances(scene, states)  # (E, C, V, T + 1)
+            sep[:, :, hv] = clear[:, :, hv]
+            lower[:, :, hv] = clear[:, :, hv]
+            settled[:, hv] = True
         conflict = sep < -TOUCH_TOL  # overlap, by SAT's exact penetration
+        conflict[:, settled] = sep[:, settled] <= thr
         # FCL settles the pairs in the band, at samples before the CAV's first certain conflict (overlap or
         # crash): after it the CAV is in conflict whatever the band holds, and the first conflict is known
         known = conflict.any(axis=2) | crashed[:, cav]  # (E, C, T + 1)
         first_known = np.where(known.any(axis=2), known.argmax(axis=2), t1)  # (E, C)
         before = np.arange(t1)[None, None, None, :] <= first_known[:, :, None, None]
-        near = np.argwhere((sep >= -TOUCH_TOL) & (sep <= thr) & before)
+        near = np.argwhere((sep >= -TOUCH_TOL) & (sep <= thr) & before & ~settled[None, :, :, None])
         if len(near):
             en, cn, on, kn = near.T
             d = gfcl.distances(cav_boxes[en, cn, kn], others[en, on, kn])
@@ -143,6 +160,7 @@ class FCLShield(SEMShield):
             n_o = others.shape[1]
             own = np.zeros((c, n_o), dtype=bool)
             own[np.arange(c), cav] = True
+            own |= settled  # the occupancy clearances hold over the intervals already
             pick = (~own)[None, :, :, None] & (np.arange(1, t1)[None, None, None, :] < first[:, :, None, None])
             en, cn, on, kn = np.nonzero(pick)  # (E, C, V + O, T) intervals to check
             intervals = np.zeros((e, c, n_o, t1 - 1), dtype=bool)
@@ -151,7 +169,8 @@ class FCLShield(SEMShield):
                                                     others[en, on, kn], others[en, on, kn + 1], thr)
                 intervals[en, cn, on, kn] = ~proved
         return [_Check(cav_boxes[k], others[k], sep[k], lower[k], conflict[k],
-                       None if intervals is None else intervals[k], crashed[k][cav]) for k in range(e)]
+                       None if intervals is None else intervals[k], crashed[k][cav],
+                       settled if settled.any() else None) for k in range(e)]
 
     # ------------------------------------------------------------------ hooks of the SEM's procedure
 
@@ -220,7 +239,8 @@ class FCLShield(SEMShield):
                      "trace": [t.tolist() for t in getattr(self, "last_trace", [])],
                      "repaired": list(getattr(self, "last_repaired", [])), "kernel": "fcl",
                      "continuous": self.continuous, "continuous_time": self.continuous and len(covered) == len(certs),
-                     "continuous_time_certified": covered, "geometry_ms": self._geometry_ms}
+                     "continuous_time_certified": covered, "geometry_ms": self._geometry_ms,
+                     **bounds_extra(self.hv_bounds)}
             ids = scene.cav_ids
             result = FCLResult(
                 shield=self.name, actions={cid: int(a) for cid, a in zip(ids, final)},

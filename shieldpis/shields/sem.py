@@ -72,7 +72,9 @@ class SEMShield:
     """The paper's SEM with a certificate; see the module docstring. Config keys:
 
     ``horizon`` (decisions, 8), ``safety_distance`` (m, 0), ``intent_model`` ("repeat" | "once"),
-    ``prediction_model`` ("idm-mobil" | "constant-velocity"), ``fallback`` ("brake" | "max-margin"),
+    ``prediction_model`` ("idm-mobil" | "constant-velocity" | "bounded", with ``hv_acceleration`` (a_min, a_max),
+    ``hv_speed`` (v_min, v_max) and ``hv_lane_changes``: :mod:`shieldpis.occupancy`), ``fallback`` ("brake" |
+    "max-margin"),
     ``alpha`` (1, 1, 0.5), ``noise_std`` (0.001), ``headway_time`` (1.2 s), ``seed`` (0), and the timing
     ``frames_per_decision`` (3) and ``dt`` (1/15 s), which :class:`~shieldpis.wrappers.ShieldWrapper` sets
     from the env's simulation and policy frequencies."""
@@ -85,8 +87,11 @@ class SEMShield:
     def __init__(self, horizon: int = DEFAULT_HORIZON, safety_distance: float = 0.0, intent_model: str = "repeat",
                  prediction_model: str = "idm-mobil", fallback: str = "brake", alpha=(1.0, 1.0, 0.5),
                  noise_std: float = 0.001, headway_time: float = 1.2, seed: int = 0,
-                 frames_per_decision: int = FRAMES_PER_DECISION, dt: float = SIM_DT) -> None:
+                 frames_per_decision: int = FRAMES_PER_DECISION, dt: float = SIM_DT, hv_acceleration=None,
+                 hv_speed=None, hv_lane_changes=None) -> None:
         check_common_config(horizon, safety_distance, intent_model, prediction_model)
+        self.hv_bounds = hv_bounds(prediction_model, hv_acceleration, hv_speed, hv_lane_changes)
+        self._occupancy_cache = None  # (scene, n_samples, dt, Occupancy) of the last decision
         if isinstance(frames_per_decision, bool) or not isinstance(frames_per_decision, (int, np.integer)) or not (
                 1 <= frames_per_decision <= 100):
             raise ValueError(f"frames_per_decision: must be an integer in 1-100, got {frames_per_decision!r}")
@@ -146,7 +151,8 @@ class SEMShield:
                                  self.prediction_model, self.horizon, 0.0, fallbacks,
                                  extra={"priority_order": [scene.cav_ids[c] for c in order], "rollouts": n_rollouts,
                                         "trace": [t.tolist() for t in getattr(self, "last_trace", [])],
-                                        "repaired": list(getattr(self, "last_repaired", []))},
+                                        "repaired": list(getattr(self, "last_repaired", [])),
+                                        **bounds_extra(self.hv_bounds)},
                                  separation=separation if not isinstance(separation, NearSeparation) else (
                                      np.full((scene.n_cavs, 1, states.shape[1]), np.inf), np.array([""])))
             if isinstance(separation, NearSeparation):  # the same certificates from the pairs that can matter
@@ -156,7 +162,7 @@ class SEMShield:
 
     def _rollouts(self, scene: Scene, sets: np.ndarray):
         sim = None
-        if self.prediction_model == "idm-mobil":
+        if self.prediction_model in ("idm-mobil", "bounded"):
             sim = self._simulator
             if sim is None or sim.dt != self.dt or tuple(sim.grid) != scene.cav_target_speeds or not (
                     sim.road is scene.road or sim.road == scene.road):
@@ -180,13 +186,37 @@ class SEMShield:
                 seps.append(near)
                 out[e] = near.conflicts(threshold) | crashed[e][scene.cav_indices].any(axis=1)
             return out, seps
+        clear = self.occupancy_clearances(scene, states) if self.hv_bounds is not None else None
         for e in range(states.shape[0]):
             traj = Trajectories(scene.ids, states[e], crashed[e], crashed[e], crashed[e], self.dt, "")
             sep = pairwise_separation(scene, traj)
+            if clear is not None:  # against each HV: its whole occupancy, not the one member reported
+                hv = scene.hv_indices
+                sep[0][:, hv] = clear[e][:, hv]
             seps.append(sep)
             out[e] = ((sep[0] <= self.safety_distance + TOUCH_TOL).any(axis=(1, 2))
                       | crashed[e][scene.cav_indices].any(axis=1))
         return out, seps
+
+    def occupancy(self, scene: Scene, n_samples: int):
+        """The HVs' occupancy under ``hv_bounds`` (:mod:`shieldpis.occupancy`), computed once per decision."""
+        from shieldpis.occupancy import occupancy
+
+        hit = self._occupancy_cache
+        if hit is not None and hit[0] is scene and hit[1] == n_samples and hit[2] == self.dt:
+            return hit[3]
+        occ = occupancy(scene, self.hv_bounds, n_samples, self.dt)
+        self._occupancy_cache = (scene, n_samples, self.dt, occ)
+        return occ
+
+    def occupancy_clearances(self, scene: Scene, states: np.ndarray) -> np.ndarray:
+        """Lower bounds on each CAV's distance to each vehicle's occupancy ``(E, C, V, T + 1)`` for roll-outs
+        ``states (E, V, T + 1, 4)`` (+inf for the CAVs' own columns: they are judged on their intents)."""
+        from shieldpis.occupancy import clearances
+
+        cav = scene.cav_indices
+        occ = self.occupancy(scene, states.shape[2])
+        return clearances(occ, states[:, cav], scene.length[cav], scene.width[cav], scene.n_vehicles)
 
     def _margins(self, scene: Scene, c: int, cands: np.ndarray, states: np.ndarray, targets: np.ndarray,
                  checks: list) -> np.ndarray:
@@ -273,6 +303,28 @@ class SEMShield:
 
 
 # ---------------------------------------------------------------------------------- helpers
+
+
+def hv_bounds(prediction_model: str, hv_acceleration=None, hv_speed=None, hv_lane_changes=None):
+    """The :class:`~shieldpis.occupancy.HVBounds` of a shield's config (None unless ``bounded``); the bound keys
+    are refused by name under another prediction model."""
+    from shieldpis.occupancy import HVBounds
+
+    given = {k: v for k, v in (("hv_acceleration", hv_acceleration), ("hv_speed", hv_speed),
+                               ("hv_lane_changes", hv_lane_changes)) if v is not None}
+    if prediction_model != "bounded":
+        if given:
+            key = next(iter(given))
+            raise ValueError(f"{key}: only with prediction_model='bounded' (got {prediction_model!r})")
+        return None
+    default = HVBounds()
+    return HVBounds(given.get("hv_acceleration", default.acceleration), given.get("hv_speed", default.speed),
+                    given.get("hv_lane_changes", default.lane_changes))
+
+
+def bounds_extra(bounds) -> dict:
+    """What a result records of the bounded model (``extra["hv_bounds"]``), nothing under the others."""
+    return {} if bounds is None else {"hv_bounds": bounds.to_dict()}
 
 
 def set_points(scene: Scene, c: int, cands: np.ndarray) -> np.ndarray:
