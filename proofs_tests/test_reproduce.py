@@ -254,3 +254,30 @@ def test_demo_refuses_a_bad_policy_or_folder_in_one_line(argv, field):
     p = subprocess.run([sys.executable, "-m", "shieldpis.cli", "demo", *argv], capture_output=True, text=True,
                        cwd=ROOT)
     assert p.returncode == 2 and field in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+# ------------------------------------------------------------------ correctors compared in training
+
+
+def test_the_corrector_grid_reuses_the_paper_runs_and_cross_evaluates(tmp_path):
+    from trainers.compare_shields import cross_evaluate, report
+    from trainers.reproduce import corrector_manifest, corrector_of
+    from trainers.reproduce import main as reproduce_main
+    from trainers.train import load_run_config
+
+    runs = corrector_manifest()
+    assert len(runs) == 5 * 2 * 3 and len({r.name for r in runs}) == len(runs)
+    assert {corrector_of(r) for r in runs} == {"none", "sem", "sem-1m", "fcl", "qp"}
+    assert {r.name for r in runs if corrector_of(r) == "sem"} <= {r.name for r in manifest()}
+    assert reproduce_main(["--grid", "correctors", "--root", str(tmp_path), "--only", "cs-sem-1m-easy-s0",
+                           "--steps", "50", "--n-envs", "2", "--n-steps", "25", "--test-episodes", "1"]) == 0
+    layout = Layout.at(tmp_path)
+    cfg = load_run_config(layout.results / "cs-sem-1m-easy-s0")
+    assert (cfg.shield, cfg.safety_distance) == ("sem", 1.0)
+    assert cross_evaluate(layout, runs, episodes=1, correctors=("none", "sem-1m")) == 2
+    cell = json.loads((layout.results / "cs-sem-1m-easy-s0" / "cross" / "sem-1m.json").read_text())
+    assert (cell["trained_with"], cell["evaluated_with"], cell["episodes"]) == ("sem-1m", "sem-1m", 1)
+    assert cross_evaluate(layout, runs, episodes=1, correctors=("none", "sem-1m")) == 0  # resumes: nothing left
+    text = report(layout, tmp_path / "docs" / "correctors.md", tmp_path / "docs" / "img")
+    assert "| sem-1m | easy |" in text and "1 / 3 |" in text
+    assert (tmp_path / "docs" / "img" / "correctors-cross-easy.png").is_file()

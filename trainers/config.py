@@ -58,6 +58,8 @@ class TrainConfig:
     """observe neighbours' shared intents (IGM); default by algo"""
     agent_id: bool = True
     """slot one-hot in the actor input"""
+    safety_distance: float = 0.0
+    """the shield's safety distance [m] (boxes grown by it; 0: the shield's default)"""
     intervention_penalty: float = 0.0
     """reward penalty per shield intervention (before reward_scale)"""
     reward: str = "global"
@@ -164,6 +166,10 @@ class TrainConfig:
         for name in ("entropy_coef", "value_coef", "intervention_penalty", "kfac_damping"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}: must be non-negative, got {getattr(self, name)}")
+        if not 0 <= self.safety_distance <= 50:
+            raise ValueError(f"safety_distance: must be in [0, 50] m, got {self.safety_distance}")
+        if self.safety_distance and self.shield in ("off", "none"):
+            raise ValueError(f"safety_distance: needs a correcting shield, got shield {self.shield!r}")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError(f"hidden: must be positive layer widths, got {self.hidden}")
         if self.resume and self.init_from:

@@ -292,7 +292,8 @@ def evaluate(run: str | Path, episodes: int = 30, macro: bool = True, macro_step
     seeds = [20 * i for i in range(episodes)]
     results, tms = {}, None
     for shield_name in (shield, "off"):
-        cond_spec = dataclasses.replace(spec, shield=shield_name)
+        cond_spec = dataclasses.replace(spec, shield=shield_name,
+                                        shield_config=spec.shield_config if shield_name == cfg.shield else {})
         env = make_env(cond_spec, 0)
         for deterministic in (True, False):
             name = f"{'shield ' + shield_name if shield_name != 'off' else 'no shield'}, " \

@@ -101,6 +101,52 @@ def manifest(seeds=SEEDS) -> list[Run]:
     return runs
 
 
+# the correctors compared inside MAPPO-PIS training (trainers.compare_shields); "sem" is the paper grid's own
+# MAPPO-PIS runs, so it is trained once
+CORRECTORS = (("none", {"shield": "none"}), ("sem", {}), ("sem-1m", {"shield": "sem", "safety_distance": 1.0}),
+              ("fcl", {"shield": "fcl"}), ("qp", {"shield": "qp"}))
+
+
+def corrector_manifest(seeds=SEEDS) -> list[Run]:
+    """MAPPO-PIS trained behind each corrector (easy, then hard by curriculum), 3 seeds; the ``sem`` cells
+    are the paper grid's ``t1-mappo-pis-*`` runs."""
+    paper = {r.name: r for r in manifest(seeds)}
+    runs = []
+    for seed in seeds:
+        for name, options in CORRECTORS:
+            if name == "sem":
+                runs += [paper[f"t1-mappo-pis-easy-s{seed}"], paper[f"t1-mappo-pis-hard-s{seed}"]]
+                continue
+            label = f"MAPPO-PIS behind {name}"
+            easy = Run(f"cs-{name}-easy-s{seed}", "correctors", "mappo-pis", "easy", "homogeneous", seed, None,
+                       dict(options), label)
+            runs += [easy, Run(f"cs-{name}-hard-s{seed}", "correctors", "mappo-pis", "hard", "homogeneous", seed,
+                               easy.name, dict(options), label)]
+    return runs
+
+
+GRIDS = {"paper": manifest, "correctors": corrector_manifest}
+
+
+def all_runs() -> list[Run]:
+    """Every run of every grid, once."""
+    seen, out = set(), []
+    for grid in GRIDS.values():
+        for r in grid():
+            if r.name not in seen:
+                seen.add(r.name)
+                out.append(r)
+    return out
+
+
+def corrector_of(run: Run) -> str:
+    """The corrector a MAPPO-PIS run was trained behind (``off`` without a shield)."""
+    shield = run.options.get("shield", "sem" if run.algo == "mappo-pis" else "off")
+    if shield == "sem" and run.options.get("safety_distance"):
+        return f"sem-{run.options['safety_distance']:g}m"
+    return shield
+
+
 @dataclass
 class Layout:
     """Where a grid lives: checkpoints (``runs``), committed results (``results``) and actors (``policies``)."""
@@ -237,7 +283,7 @@ def finish(layout: Layout, run: Run, steps: int, train_s: float, test_episodes: 
         if (src / name).is_file():
             shutil.copyfile(src / name, dst / name)
     (dst / "eval.json").write_text((src / "eval" / "results.json").read_text())
-    if any(r.init_from == run.name for r in manifest()):  # a curriculum parent: what its child starts from
+    if any(r.init_from == run.name for r in all_runs()):  # a curriculum parent: what its child starts from
         state = load_checkpoint(src)
         torch.save({"learner": state["learner"]}, dst / "learner.pt")
     export_policy(src, layout.policies / run.name, label=run.label, group=run.group)
@@ -311,6 +357,8 @@ class _Parser(argparse.ArgumentParser):
 
 def main(argv: list[str] | None = None) -> int:
     p = _Parser(prog="python -m trainers.reproduce", description=__doc__.split("\n\n")[0])
+    p.add_argument("--grid", choices=sorted(GRIDS), default="paper",
+                   help="paper: Tables 1-2, curriculum, ablations; correctors: trainers.compare_shields' runs")
     p.add_argument("--only", help="comma-separated fnmatch patterns of run names")
     p.add_argument("--steps", type=int, default=STEPS, help="env steps of every run (scale down for a smoke test)")
     p.add_argument("--test-episodes", type=int, default=TEST_EPISODES, help="final test episodes per run")
@@ -333,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
                 if value < 1:
                     raise ValueError(f"{name.replace('_', '-')}: must be a positive integer, got {value}")
                 overrides[name] = value
-        runs = select(manifest(), args.only)
+        runs = select(GRIDS[args.grid](), args.only)
         layout = Layout.at(args.root)
         if args.list:
             for r in runs:
@@ -345,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
             print(status(layout, runs, args.steps))
             return 0
         missing = [r for r in runs if r.init_from and r.init_from not in {x.name for x in runs}
-                   and not is_done(layout, next(x for x in manifest() if x.name == r.init_from))]
+                   and not is_done(layout, next(x for x in all_runs() if x.name == r.init_from))]
         if missing:
             raise ValueError(f"only: {missing[0].name} continues from {missing[0].init_from}, which is neither "
                              "done nor selected")

@@ -35,9 +35,11 @@ EVAL_SEED = 1_000_000  # the periodic evaluations' episodes: seeds EVAL_SEED + i
 
 
 def env_spec(cfg: TrainConfig) -> EnvSpec:
+    shield_config = {"safety_distance": cfg.safety_distance} if cfg.safety_distance else {}
     return EnvSpec(seed=cfg.seed, mode=cfg.mode, traffic=cfg.traffic, shield=cfg.shield, intents=cfg.intents,
                    agent_id=cfg.agent_id, reward=cfg.reward, reward_scale=cfg.reward_scale,
-                   intervention_penalty=cfg.intervention_penalty, hidden=tuple(cfg.hidden), sim=cfg.sim)
+                   intervention_penalty=cfg.intervention_penalty, hidden=tuple(cfg.hidden), sim=cfg.sim,
+                   shield_config=shield_config)
 
 
 def checkpoints(run: str | Path) -> list[Path]:

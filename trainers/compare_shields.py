@@ -1,0 +1,226 @@
+"""Correctors compared inside MAPPO-PIS training, and each trained policy under every corrector.
+
+    python -m trainers.compare_shields train [--only PATTERN] [--steps N] ...   # the runs (trainers.reproduce)
+    python -m trainers.compare_shields cross-eval [--episodes 30]              # every policy x every corrector
+    python -m trainers.compare_shields report                                  # docs/correctors.md + figures
+    python -m trainers.compare_shields status
+
+The runs: MAPPO-PIS (intents shared) trained behind each corrector of ``trainers.reproduce.CORRECTORS``:
+``none`` (intents shared, nothing corrected), ``sem``, ``sem`` with a 1 m safety distance, ``fcl``, ``qp``;
+easy, then hard by curriculum; seeds 0, 1000, 2024; 2,000,000 env steps each, under the reproduction grid's
+protocol and in its run manifest (the ``sem`` cells are its ``t1-mappo-pis-*`` runs, trained once). Every
+run resumes from its last checkpoint and a finished run is skipped.
+
+The cross-evaluation: every finished run's final actor on 30 seeded reference-env episodes (seeds 0, 20, ...,
+the same as the final test), deterministic, under every corrector and under ``none`` (no correction; the
+IGM's intents still shared), one JSON per (run, corrector) in ``results/reproduce/<run>/cross/``, so it too
+resumes. Does a policy trained behind corrector X rely on it? Does it transfer to Y?
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from trainers.reproduce import CORRECTORS, Layout, corrector_manifest, corrector_of, is_done
+
+ROOT = Path(__file__).resolve().parents[1]
+EVAL_CORRECTORS = ("none", "sem", "sem-1m", "fcl", "qp")
+
+
+def _shield_of(corrector: str) -> tuple[str, dict]:
+    options = dict(CORRECTORS)[corrector]
+    if corrector == "sem":
+        return "sem", {}
+    return options["shield"], ({"safety_distance": options["safety_distance"]} if "safety_distance" in options
+                               else {})
+
+
+def cross_evaluate(layout: Layout, runs, episodes: int = 30, correctors=EVAL_CORRECTORS, log=sys.stdout) -> int:
+    """Evaluate every done run under every corrector (skipping what is already written); returns how many
+    (run, corrector) cells were computed."""
+    import torch
+
+    from trainers.evaluate import Policy, run_episode, summarise
+    from trainers.nets import Actor
+    from trainers.rollouts import make_env
+    from trainers.train import env_spec, load_run_config
+
+    done = 0
+    for run in runs:
+        if not is_done(layout, run):
+            continue
+        src = layout.results / run.name
+        cfg = load_run_config(src).resolved()
+        spec = dataclasses.replace(env_spec(cfg), sim="reference")
+        actor = Actor(spec.obs_dim, spec.hidden)
+        actor.load_state_dict(_actor_from_policy(layout, run.name))  # the shipped final actor
+        actor.eval()
+        torch.set_num_threads(1)
+        for corrector in correctors:
+            out = src / "cross" / f"{corrector}.json"
+            if out.is_file():
+                continue
+            shield, config = _shield_of(corrector)
+            cond = dataclasses.replace(spec, shield=shield, shield_config=config)
+            env = make_env(cond, 0)
+            t0 = time.perf_counter()
+            seeds = [20 * i for i in range(episodes)]
+            eps = [run_episode(env, Policy(actor, cond, True, s), s) for s in seeds]
+            summary = {k: v for k, v in summarise(eps).items() if k not in ("pet", "pet_code")}
+            summary.update({"run": run.name, "trained_with": corrector_of(run), "evaluated_with": corrector,
+                            "seconds": time.perf_counter() - t0})
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(summary, indent=1))
+            log.write(f"cross-eval: {run.name} under {corrector}: reward {summary['reward_mean']:.2f}, crash "
+                      f"episodes {summary['crash_episodes']:.3f}\n")
+            log.flush()
+            done += 1
+    return done
+
+
+def _actor_from_policy(layout: Layout, name: str) -> dict:
+    import torch
+
+    with np.load(layout.policies / name / "actor.npz") as data:
+        return {k: torch.from_numpy(data[k]) for k in data.files}
+
+
+def report(layout: Layout, doc: Path, img: Path) -> str:
+    """docs/correctors.md: the training table, the curves per mode, the cross-evaluation heat map."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from trainers.report import _band, _cell, _curve
+    from trainers.train import read_jsonl
+
+    runs = corrector_manifest()
+    index = {r.name: r for r in runs}
+    img.mkdir(parents=True, exist_ok=True)
+    doc.parent.mkdir(parents=True, exist_ok=True)
+    lines = ["# Correctors compared inside MAPPO-PIS training", "",
+             "Generated by `python -m trainers.compare_shields report` from the committed results "
+             "(`results/reproduce/`); the protocol is in `trainers/compare_shields.py`'s docstring. A cell is the "
+             "mean ± std over the seeds done (their count in brackets), `pending` where none is.", "",
+             "## Trained behind each corrector, tested behind it (30 reference-env episodes)", "",
+             "| corrector | mode | reward | collision rate (paper's) | crash episodes | CAV speed [m/s] | "
+             "interventions | uncertified (training) | wall time per run [min] | runs done |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for corrector, _ in CORRECTORS:
+        for mode in ("easy", "hard"):
+            cell = [r for r in runs if corrector_of(r) == corrector and r.mode == mode]
+            infos = [json.loads((layout.results / r.name / "run.json").read_text()) for r in cell
+                     if is_done(layout, r)]
+            t = [i["test"] for i in infos]
+            unc = []
+            for r in cell:
+                rows = read_jsonl(layout.results / r.name / "metrics.jsonl")
+                if rows and is_done(layout, r):
+                    tail = rows[-max(1, len(rows) // 5):]
+                    unc.append(float(np.mean([x.get("uncertified_rate", np.nan) for x in tail])))
+            lines.append(f"| {corrector} | {mode} | {_cell([x['reward_mean'] for x in t], '{:.2f}')} | "
+                         f"{_cell([x['collision_rate_code'] for x in t], '{:.4f}')} | "
+                         f"{_cell([x['crash_episodes'] for x in t], '{:.3f}')} | "
+                         f"{_cell([x['speed'] for x in t], '{:.2f}')} | "
+                         f"{_cell([x['intervention_rate'] for x in t], '{:.4f}')} | {_cell(unc, '{:.4f}')} | "
+                         f"{_cell([i['train_s'] / 60 for i in infos], '{:.1f}')} | {len(infos)} / {len(cell)} |")
+    lines.append("")
+    # curves
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    drew = False
+    for ax, mode in zip(axes, ("easy", "hard")):
+        for corrector, _ in CORRECTORS:
+            curves = [_curve(layout, r, index) for r in runs if corrector_of(r) == corrector and r.mode == mode]
+            if any(c is not None for c in curves):
+                drew = True
+                _band(ax, curves, "reward", corrector)
+        ax.set_title(f"{mode} mode")
+        ax.set_xlabel("env steps [M]")
+        ax.set_ylabel("evaluation reward")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    if drew:
+        fig.savefig(img / "correctors-curves.png", dpi=90)
+        lines += ["## Training curves", "", "![training curves](img/correctors-curves.png)", ""]
+    plt.close(fig)
+    # cross-evaluation heat map, per mode: trained with (rows) x evaluated with (columns)
+    for mode in ("easy", "hard"):
+        grid = np.full((len(CORRECTORS), len(EVAL_CORRECTORS), 2), np.nan)  # reward, crash episodes
+        for a, (trained, _) in enumerate(CORRECTORS):
+            for b, evaluated in enumerate(EVAL_CORRECTORS):
+                cells = []
+                for r in runs:
+                    if corrector_of(r) != trained or r.mode != mode:
+                        continue
+                    path = layout.results / r.name / "cross" / f"{evaluated}.json"
+                    if path.is_file():
+                        d = json.loads(path.read_text())
+                        cells.append((d["reward_mean"], d["crash_episodes"]))
+                if cells:
+                    grid[a, b] = np.mean(cells, axis=0)
+        if np.isnan(grid).all():
+            continue
+        fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+        for ax, k, title in ((axes[0], 0, "evaluation reward"), (axes[1], 1, "crash episodes")):
+            im = ax.imshow(grid[:, :, k], cmap="viridis" if k == 0 else "magma_r")
+            ax.set_xticks(range(len(EVAL_CORRECTORS)), EVAL_CORRECTORS)
+            ax.set_yticks(range(len(CORRECTORS)), [c for c, _ in CORRECTORS])
+            ax.set_xlabel("evaluated with")
+            ax.set_ylabel("trained with")
+            ax.set_title(f"{mode}: {title}")
+            for (i, j), v in np.ndenumerate(grid[:, :, k]):
+                if np.isfinite(v):
+                    ax.text(j, i, f"{v:.2f}", ha="center", va="center", color="w", fontsize=8)
+            fig.colorbar(im, ax=ax)
+        fig.tight_layout()
+        fig.savefig(img / f"correctors-cross-{mode}.png", dpi=90)
+        plt.close(fig)
+        lines += [f"## Cross-evaluation, {mode} mode", "",
+                  f"![cross-evaluation {mode}](img/correctors-cross-{mode}.png)", ""]
+    text = "\n".join(lines)
+    doc.write_text(text)
+    return text
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] not in ("train", "cross-eval", "report", "status"):
+        sys.stderr.write("usage: python -m trainers.compare_shields train|cross-eval|report|status [options]\n")
+        return 2
+    command, rest = argv[0], argv[1:]
+    if command in ("train", "status"):
+        from trainers.reproduce import main as reproduce_main
+
+        return reproduce_main(["--grid", "correctors", *(["--status"] if command == "status" else []), *rest])
+    p = argparse.ArgumentParser(prog=f"python -m trainers.compare_shields {command}")
+    p.add_argument("--root", help="folder of runs/, results/, policies/ (default: the repository's)")
+    if command == "cross-eval":
+        p.add_argument("--episodes", type=int, default=30)
+    args = p.parse_args(rest)
+    layout = Layout.at(args.root)
+    if command == "cross-eval":
+        if args.episodes < 1:
+            sys.stderr.write(f"compare_shields: error: episodes: must be a positive integer, got {args.episodes}\n")
+            return 2
+        n = cross_evaluate(layout, corrector_manifest(), args.episodes)
+        print(f"cross-eval: {n} cells computed")
+        return 0
+    root = Path(args.root) if args.root else ROOT
+    report(layout, root / "docs" / "correctors.md", root / "docs" / "img")
+    print(f"wrote {root / 'docs' / 'correctors.md'}")
+    return 0
+
+
+__all__ = ["EVAL_CORRECTORS", "cross_evaluate", "report"]
+
+if __name__ == "__main__":
+    raise SystemExit(main())
