@@ -71,7 +71,8 @@ def _strategies():
     junk = st.one_of(st.none(), st.booleans(), st.text(max_size=8), hostile_numbers,
                      st.lists(st.integers(), max_size=3), st.dictionaries(st.text(max_size=3), st.integers(),
                                                                           max_size=2),
-                     st.just("\n\x1b[31m\u2028"), st.just([[[[[[[[[[]]]]]]]]]]))
+                     st.just("\n\x1b[31m\u2028"),
+                     st.builds(lambda: [[[[[[[[[[]]]]]]]]]]))  # a fresh list each time: mutations edit in place
 
     @st.composite
     def mutated(draw, base):
@@ -390,10 +391,12 @@ def worker(seconds: float, status_path: Path, seed: int, workdir: Path) -> None:
     deadline = time.monotonic() + seconds
     counts: dict[str, dict[str, int]] = {}  # target -> kind -> inputs
     failures: list[dict] = []
+    harness: list[str] = []  # errors of the fuzzer itself (its strategies), reported apart from the findings
 
     def save(current):
         tmp = status_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"counts": counts, "failures": failures, "current": current}, default=repr))
+        tmp.write_text(json.dumps({"counts": counts, "failures": failures, "current": current,
+                                   "harness": harness}, default=repr))
         os.replace(tmp, status_path)
 
     save(None)
@@ -417,7 +420,11 @@ def worker(seconds: float, status_path: Path, seed: int, workdir: Path) -> None:
                 failures.append({"kind": kind, "detail": detail, "case": _describe(c)})
             save(None)
 
-        one()
+        try:
+            one()
+        except Exception as exc:  # noqa: BLE001 - a failure of this script's own strategies, not of an input
+            harness.append(f"{type(exc).__name__}: {exc}"[:300])
+            save(None)
         batch += 1
 
 
@@ -433,6 +440,7 @@ def parent(seconds: float, timeout: float, as_json: bool, seed: int | None = Non
     workdir = Path(tempfile.mkdtemp(prefix="shieldpis-fuzz-"))
     totals = {k: 0 for k in KINDS}
     by_target: dict[str, dict[str, int]] = {}
+    harness: list[str] = []
     failures: list[dict] = []
     seed = int.from_bytes(os.urandom(4), "little") if seed is None else seed
     restarts = 0
@@ -470,6 +478,7 @@ def parent(seconds: float, timeout: float, as_json: bool, seed: int | None = Non
                 totals[k] += n
                 by_target.setdefault(target, {k: 0 for k in KINDS})[k] += n
         failures += state["failures"]
+        harness += state.get("harness", [])
         if outcome is None and proc.returncode != 0:
             outcome = "crash" if proc.returncode < 0 else ("crash" if state["current"] is not None else None)
             if outcome is None:  # the worker itself failed (e.g. an import error): not an input's fault
@@ -488,7 +497,7 @@ def parent(seconds: float, timeout: float, as_json: bool, seed: int | None = Non
     saved.write_text(json.dumps(failures, indent=1, default=repr))
     if as_json:
         print(json.dumps({"seconds": round(elapsed, 1), "inputs": tried, "outcomes": totals,
-                          "by_target": by_target, "worker_runs": restarts,
+                          "by_target": by_target, "worker_runs": restarts, "harness_errors": harness,
                           "failures": str(saved) if failures else None}))
     else:
         print(f"shieldpis fuzz: {tried} hostile inputs in {elapsed:.0f} s ({restarts} worker run(s))")
@@ -496,6 +505,8 @@ def parent(seconds: float, timeout: float, as_json: bool, seed: int | None = Non
         for target in sorted(by_target):
             print(f"  {target:<11}" + "".join(f"{by_target[target][k]:>15}" for k in KINDS))
         print(f"  {'all':<11}" + "".join(f"{totals[k]:>15}" for k in KINDS))
+        if harness:
+            print(f"errors of the fuzzer's own strategies (not findings): {len(harness)}; first: {harness[0]}")
         if failures:
             print(f"failing inputs: {saved}")
             for f in failures[:10]:
