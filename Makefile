@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 # torch first, pinned: pip then takes the CPU build; a looser requirement can pull a multi-GB CUDA build.
 TORCH  := torch==2.13.0
-EXTRAS := train,ray,dev
+EXTRAS := train,ray,dev,sb3
 PYTEST_WORKERS ?= 2
 
 .PHONY: demo test test-latest lock proofs mutation mutation-sample plants fuzz lint install clean
