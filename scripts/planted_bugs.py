@@ -93,8 +93,8 @@ PLANTS = [
           ("proofs_tests/test_qp.py", *SUITE)),
     Plant("batch-drops-obstacles", "the batched SEM (fast env path) leaves the obstacles out of its check",
           "shieldpis/shields/batch.py",
-          "        present = np.concatenate([state.active[rows], np.ones((k, o), dtype=bool)], axis=1)  # (K, V + O)",
-          "        present = np.concatenate([state.active[rows], np.zeros((k, o), dtype=bool)], axis=1)  # (K, V + O)",
+          "    present = np.concatenate([state.active[rows], np.ones((k, o), dtype=bool)], axis=1)  # (K, V + O)",
+          "    present = np.concatenate([state.active[rows], np.zeros((k, o), dtype=bool)], axis=1)  # (K, V + O)",
           ("proofs_tests/test_shield_details.py", "proofs_tests/test_fast_merge.py")),
     # three shields that report something other than their prediction, each certifying honestly on what it
     # reports: caught by assert_sound alone (it re-derives the trajectories), in the file whose shield tests
