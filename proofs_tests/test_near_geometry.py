@@ -1,6 +1,8 @@
 """The SEM's conflicts and certificates from the box pairs that can come near (shieldpis.geometry.near) equal
 those of every CAV against every box, bit for bit: decisions, certificates, trajectories and records."""
 
+from unittest import mock
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -23,6 +25,11 @@ class WholeRoadSEM(SEMShield):
     near_geometry = False
 
 
+def _near_always():
+    """The sweep on every scene (it takes over only above NEAR_MIN_PAIRS pairs, where it is cheaper)."""
+    return mock.patch("shieldpis.shields.sem.worth_it", lambda scene: True)
+
+
 def _same_result(a, b) -> None:
     assert a.actions == b.actions
     assert a.certificates == b.certificates
@@ -43,7 +50,8 @@ def _proposal(scene, codes):
        safety=st.sampled_from([0.0, 0.5, 3.0]), seed=st.integers(0, 3))
 def test_near_geometry_decides_as_the_whole_road(scene, codes, safety, seed):
     proposal = _proposal(scene, codes)
-    near = SEMShield(safety_distance=safety, seed=seed).correct(scene, proposal)
+    with _near_always():
+        near = SEMShield(safety_distance=safety, seed=seed).correct(scene, proposal)
     whole = WholeRoadSEM(safety_distance=safety, seed=seed).correct(scene, proposal)
     _same_result(near, whole)
 
@@ -82,7 +90,8 @@ def test_near_geometry_on_the_long_road(n, seed):
     """The scale benchmark's road (4 lanes, 6 km, vehicles 30 m apart): the same decisions as the whole road,
     with interventions and repairs happening (random proposals in dense traffic)."""
     scene = _scale_scene(n, seed)
-    near = SEMShield(seed=seed).correct(scene, scene.actions)
+    with _near_always():
+        near = SEMShield(seed=seed).correct(scene, scene.actions)
     whole = WholeRoadSEM(seed=seed).correct(scene, scene.actions)
     _same_result(near, whole)
     assert near.intervened
@@ -101,7 +110,8 @@ def test_near_geometry_certifies_a_lone_cav():
     scene = Scene.from_dict({"schema": "shieldpis.scene/1", "road": "paper-merge", "vehicles": [
         {"id": "cav0", "kind": "cav", "x": 100.0, "y": 0.0, "heading": 0.0, "speed": 25.0, "lane": ["a", "b", 0],
          "target_speed": 25.0}]})
-    near = SEMShield().correct(scene, {"cav0": 3})
+    with _near_always():
+        near = SEMShield().correct(scene, {"cav0": 3})
     whole = WholeRoadSEM().correct(scene, {"cav0": 3})
     _same_result(near, whole)
 
@@ -111,3 +121,24 @@ def test_fcl_and_qp_keep_their_geometry():
     assert FCLShield._conflicts is not SEMShield._conflicts
     qp = make_shield("qp")
     assert type(qp._sem) is SEMShield and qp._sem.near_geometry
+
+
+def test_the_sweep_takes_over_only_where_it_is_cheaper():
+    """The paper road runs the full array, as before; the long road at N = 30 and above the sweep."""
+    from shieldpis.geometry.near import worth_it
+
+    assert not worth_it(Scene.from_dict({"schema": "shieldpis.scene/1", "road": "paper-merge", "vehicles": [
+        {"id": f"cav{k}", "kind": "cav", "x": 20.0 * k, "y": 0.0, "heading": 0.0, "speed": 25.0,
+         "lane": ["a", "b", 0], "target_speed": 25.0} for k in range(6)] + [
+        {"id": f"hv{k}", "kind": "hv", "x": 10.0 + 20.0 * k, "y": 0.0, "heading": 0.0, "speed": 25.0,
+         "lane": ["a", "b", 0]} for k in range(6)]}))
+    assert worth_it(_scale_scene(30, 0))
+
+
+def test_the_sweep_decides_as_the_whole_road_where_it_takes_over():
+    """N = 30 on the long road, where the shield itself picks the sweep."""
+    scene = _scale_scene(30, 4)
+    near = SEMShield(seed=4).correct(scene, scene.actions)
+    whole = WholeRoadSEM(seed=4).correct(scene, scene.actions)
+    _same_result(near, whole)
+    assert near.intervened

@@ -43,6 +43,14 @@ from shieldpis.geometry.sat import TOUCH_TOL, boxes_from_states, separation
 SQRT2 = float(np.sqrt(2.0))
 NEAR_PAD = 1.0  # [m] kept beyond the exact bound: far above any rounding of box corners (1e-13 m)
 BLOCK = 5  # [samples] per block of centre ranges (a block spans about 1/3 s: a few metres of travel)
+# [pairs] C x (V + O) below which the full array is cheaper than the sweep (numpy's per-call overhead: the
+# paper road's 6 x 13 pairs take 1.1 ms a decision in full, 2.6 ms by the sweep); the results are the same
+NEAR_MIN_PAIRS = 1024
+
+
+def worth_it(scene) -> bool:
+    """Whether the sweep is cheaper than the full array for this scene (:data:`NEAR_MIN_PAIRS`)."""
+    return scene.n_cavs * (scene.n_vehicles + len(scene.road.obstacle_boxes)) > NEAR_MIN_PAIRS
 
 
 @dataclass(frozen=True)

@@ -269,15 +269,15 @@ def certify_trajectories(scene: Scene, traj: Trajectories, safety_distance: floa
     """The certificate of every CAV on final trajectories ``traj`` (see the module docstring).
 
     ``separation``: :func:`pairwise_separation` of exactly these trajectories, when already computed; without
-    it, only the box pairs that can come near are computed (:mod:`shieldpis.geometry.near`: the same
-    certificates, bit for bit, at a cost linear in the traffic)."""
+    it, on scenes of more than ``NEAR_MIN_PAIRS`` CAV-box pairs, only the pairs that can come near are computed
+    (:mod:`shieldpis.geometry.near`: the same certificates, bit for bit, at a cost linear in the traffic)."""
     fallbacks = fallbacks or {}
-    if separation is None:
-        from shieldpis.geometry.near import near_certificates, near_separation
+    from shieldpis.geometry.near import near_certificates, near_separation, worth_it
 
+    if separation is None and worth_it(scene):
         near = near_separation(scene, traj.states, safety_distance + TOUCH_TOL)
         return near_certificates(scene, traj.crashed, safety_distance, near, fallbacks)
-    sep, ids = separation
+    sep, ids = separation if separation is not None else pairwise_separation(scene, traj)
     margin = sep - safety_distance  # (C, V + O, T + 1)
     out = {}
     for c, i in enumerate(scene.cav_indices):

@@ -42,7 +42,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from shieldpis.geometry.near import NearSeparation, near_certificates, near_separation
+from shieldpis.geometry.near import NearSeparation, near_certificates, near_separation, worth_it
 from shieldpis.geometry.sat import TOUCH_TOL
 from shieldpis.intent import DEFAULT_HORIZON, FRAMES_PER_DECISION, SIM_DT, available_actions
 from shieldpis.models import Simulator
@@ -179,7 +179,8 @@ class SEMShield:
         array)."""
         out = np.empty((states.shape[0], scene.n_cavs), dtype=bool)
         seps = []
-        if self.near_geometry and getattr(self, "hv_bounds", None) is None:  # only pairs that can conflict
+        if self.near_geometry and worth_it(scene) and getattr(self, "hv_bounds", None) is None:
+            # only the pairs that can conflict (the same results; the full array on small scenes)
             threshold = self.safety_distance + TOUCH_TOL
             for e in range(states.shape[0]):
                 near = near_separation(scene, states[e], threshold)
