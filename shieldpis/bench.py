@@ -428,6 +428,8 @@ def bench_scale(sizes=SCALE_SIZES, scenes: int = 3, repeats: int = 1, seed: int 
         make_shield(name).correct(warm, warm.actions)
     for n in sizes:
         samples = {name: [] for name in shields if name not in stopped}
+        if not samples:
+            break
         built = {name: make_shield(name) for name in samples}  # one shield per N: each keeps its own state
         for k in range(scenes):
             scene = scale_scene(n, seed + k)
