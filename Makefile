@@ -8,7 +8,7 @@ TORCH  := torch==2.13.0
 EXTRAS := train,ray,dev,sb3
 PYTEST_WORKERS ?= 2
 
-.PHONY: demo test test-latest lock proofs mutation mutation-sample plants fuzz lint install clean
+.PHONY: demo test test-latest lock reproduce proofs mutation mutation-sample plants fuzz lint install clean
 
 install: $(STAMP)
 
@@ -82,6 +82,11 @@ plants: $(STAMP)
 FUZZ_SECONDS ?= 600
 fuzz: $(STAMP)
 	$(BIN)/python scripts/fuzz.py --seconds $(FUZZ_SECONDS)
+
+# the paper's experiment grid, resumable, each finished run committed (hours; see docs/reproduction.md)
+reproduce: $(STAMP)
+	nice $(BIN)/python -m trainers.reproduce --commit
+	$(BIN)/python -m trainers.report
 
 lint: $(STAMP)
 	$(BIN)/ruff check shieldpis trainers proofs_tests examples scripts
