@@ -281,3 +281,15 @@ def test_the_corrector_grid_reuses_the_paper_runs_and_cross_evaluates(tmp_path):
     text = report(layout, tmp_path / "docs" / "correctors.md", tmp_path / "docs" / "img")
     assert "| sem-1m | easy |" in text and "1 / 3 |" in text
     assert (tmp_path / "docs" / "img" / "correctors-cross-easy.png").is_file()
+
+
+def test_evaluate_takes_a_shipped_policy_as_well_as_a_run(exported, tmp_path, monkeypatch):
+    from trainers.evaluate import evaluate
+
+    monkeypatch.chdir(tmp_path)
+    results = evaluate(str(exported), episodes=1, macro=False)
+    assert set(results) == {"shield sem, deterministic", "shield sem, stochastic", "no shield, deterministic",
+                            "no shield, stochastic"}
+    assert (tmp_path / "runs" / "eval" / exported.name / "results.md").is_file()
+    with pytest.raises(ValueError, match="neither a run folder"):
+        evaluate(str(tmp_path / "nothing"), episodes=1, macro=False)

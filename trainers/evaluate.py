@@ -2,6 +2,7 @@
 
     python -m trainers.evaluate runs/pis                 # 30 test episodes, seeds 0, 20, ..., 580
     python -m trainers.evaluate runs/pis --episodes 2    # quick look
+    python -m trainers.evaluate t1-mappo-pis-hard-s0     # a shipped policy (python -m trainers.policy list)
 
 Writes ``RUN/eval/``: ``results.md`` (the table), ``results.json`` (every number), ``pet_box.png`` (PET box
 plots), ``tms_contour.png`` (the macro analysis' virtual-coil time-mean speed). The shield of the "with"
@@ -276,17 +277,38 @@ def _table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _source(run: str | Path):
+    """(run folder or policy folder, its TrainConfig, the actor's weights, where eval/ goes) for a run folder
+    (its last checkpoint) or a shipped policy (a name from ``python -m trainers.policy list``, or its folder:
+    the table goes to ``runs/eval/<name>/``)."""
+    from trainers.config import TrainConfig
+
+    path = Path(run)
+    if (path / "config.json").is_file():
+        state = load_checkpoint(path)
+        return path, load_run_config(path).resolved(), state["learner"]["actor"], path / "eval"
+    from shieldpis.policy import read
+
+    try:
+        name, weights, meta = read(run)
+    except ValueError:
+        raise ValueError(f"run: {run} is neither a run folder (config.json) nor a shipped policy") from None
+    cfg = TrainConfig(algo=meta["algo"], mode=meta["mode"], traffic=meta["traffic"], seed=meta["seed"],
+                      shield=meta["shield"], intents=meta["intents"], agent_id=meta["agent_id"],
+                      hidden=list(meta["hidden"]), safety_distance=float(meta.get("safety_distance", 0.0)))
+    weights = {k: torch.from_numpy(v) for k, v in weights.items()}
+    return path, cfg.resolved(), weights, Path("runs") / "eval" / name
+
+
 def evaluate(run: str | Path, episodes: int = 30, macro: bool = True, macro_steps: int = MACRO_STEPS) -> dict:
     """Evaluate ``run`` (its last checkpoint); writes ``RUN/eval/`` and returns the summaries by condition."""
     if macro and macro_steps < MACRO_DISCARD + 2:
         raise ValueError(f"macro_steps: must be at least {MACRO_DISCARD + 2}, got {macro_steps}")
     torch.set_num_threads(1)
-    run = Path(run)
-    cfg = load_run_config(run).resolved()
-    state = load_checkpoint(run)
+    run, cfg, actor_state, out = _source(run)
     spec = dataclasses.replace(env_spec(cfg), sim="reference")
     actor = Actor(spec.obs_dim, spec.hidden)
-    actor.load_state_dict(state["learner"]["actor"])
+    actor.load_state_dict(actor_state)
     actor.eval()
     shield = cfg.shield if cfg.shield not in ("off", "none") else "sem"
     seeds = [20 * i for i in range(episodes)]
@@ -303,8 +325,7 @@ def evaluate(run: str | Path, episodes: int = 30, macro: bool = True, macro_step
         if macro and shield_name != "off":
             macro_env = make_env(dataclasses.replace(cond_spec, duration=macro_steps), 0)
             tms = macro_tms(macro_env, Policy(actor, cond_spec, True, 0), steps=macro_steps)
-    out = run / "eval"
-    out.mkdir(exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps({"run": str(run), "seeds": seeds, "results": results,
                                                   "tms": None if tms is None else tms.tolist(),
                                                   "coils": COILS}, indent=1))
@@ -321,7 +342,7 @@ class _Parser(argparse.ArgumentParser):
 
 def main(argv: list[str] | None = None) -> int:
     p = _Parser(prog="python -m trainers.evaluate", description="Evaluate a run on the reference env.")
-    p.add_argument("run", help="run folder (config.json and checkpoints/)")
+    p.add_argument("run", help="run folder (config.json and checkpoints/) or a shipped policy's name")
     p.add_argument("--episodes", type=int, default=30, help="test episodes (seeds 0, 20, 40, ...)")
     p.add_argument("--no-macro", action="store_true", help="skip the virtual-coil macro analysis")
     p.add_argument("--macro-steps", type=int, default=MACRO_STEPS, help="decisions of the macro run (from 57)")

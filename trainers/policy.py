@@ -37,7 +37,7 @@ def export_policy(run: str | Path, dest: str | Path, **extra) -> Path:
     meta = {"schema": SCHEMA, "algo": cfg.algo, "mode": cfg.mode, "traffic": cfg.traffic, "seed": cfg.seed,
             "shield": cfg.shield, "intents": bool(cfg.intents), "agent_id": cfg.agent_id, "n_slots": spec.n_slots,
             "hidden": list(cfg.hidden), "obs_dim": spec.obs_dim, "env_steps": counters.get("global_step"),
-            "init_from": cfg.init_from, **extra}
+            "init_from": cfg.init_from, "safety_distance": cfg.safety_distance, **extra}
     (dest / META_FILE).write_text(json.dumps(meta, indent=1))
     return dest
 
