@@ -189,3 +189,42 @@ def test_bound_keys_are_checked_and_refused_under_other_models():
         make_shield("sem", prediction_model="bounded", hv_lane_changes="yes")
     with pytest.raises(ValueError, match="hv_acceleration: must be two finite numbers"):
         make_shield("sem", prediction_model="bounded", hv_acceleration=5)
+
+
+def test_the_exact_fallback_takes_an_action_the_hvs_own_model_certifies_and_stays_uncertified():
+    """Under ``bounded`` (default fallback ``exact``), a CAV no action certifies against the whole occupancy
+    takes, where there is one, an action the exact model (the HVs' own IDM / MOBIL) finds conflict-free
+    given the actions decided before it, and says so; its certificate stays the bounded model's: none."""
+    from shieldpis.predict import joint_rollout
+    from shieldpis.shields.base import pairwise_separation
+
+    rng = np.random.default_rng(3)
+    env = gym.make("shieldpis/Merge-v0", config={"mode": "hard"})
+    seen = 0
+    for seed in range(8):
+        _, info = env.reset(seed=seed)
+        for _ in range(30):
+            scene = shieldpis.Scene.from_highway_env(env)
+            actions = {cid: int(rng.integers(0, 5)) for cid in scene.cav_ids}
+            shield = make_shield("sem", prediction_model="bounded", seed=seed)
+            result = shield.correct(scene, actions)
+            for c, cid in enumerate(scene.cav_ids):
+                cert = result.certificates[cid]
+                if cert.fallback and cert.fallback.startswith("exact"):
+                    seen += 1
+                    assert not cert.certified
+                    # the actions just after this CAV was decided (the trace, in priority order): under the
+                    # exact model it is conflict-free with them
+                    step = result.extra["priority_order"].index(cid)
+                    decided = np.array(result.extra["trace"][step])
+                    assert decided[c] == result.actions[cid]
+                    traj = joint_rollout(scene, decided)
+                    sep, _ = pairwise_separation(scene, traj)
+                    assert (sep[c] > shield.safety_distance).all() and not traj.crashed[scene.cav_indices[c]].any()
+            _, _, terminated, truncated, info = env.step(tuple(int(result.actions[c]) for c in scene.cav_ids))
+            if terminated or truncated:
+                break
+    assert seen > 0
+    with pytest.raises(ValueError, match="fallback: 'exact' is the bounded model's"):
+        make_shield("sem", fallback="exact")
+    assert make_shield("sem", prediction_model="bounded", fallback="brake").fallback == "brake"

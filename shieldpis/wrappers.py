@@ -251,8 +251,8 @@ class ShieldWrapper(gym.Wrapper):
         braked = [False] * len(ids)
         if self.brake_override:
             for k in range(len(ids)):
-                if certified[k] or fallbacks[k] is None or k in overrides:
-                    continue
+                if certified[k] or fallbacks[k] is None or k in overrides or str(fallbacks[k]).startswith("exact"):
+                    continue  # (an exact fallback is certified under the HVs' own model: it is not braked)
                 profile = self._brake_profile(scene, k, executed[k])
                 if profile is not None:
                     overrides[k], braked[k] = profile, True

@@ -101,7 +101,7 @@ class FCLShield(SEMShield):
     name = "fcl"
 
     def __init__(self, continuous: bool = True, horizon: int = DEFAULT_HORIZON, safety_distance: float = 0.0,
-                 intent_model: str = "repeat", prediction_model: str = "idm-mobil", fallback: str = "brake",
+                 intent_model: str = "repeat", prediction_model: str = "idm-mobil", fallback: str | None = None,
                  alpha=(1.0, 1.0, 0.5), noise_std: float = 0.001, headway_time: float = 1.2, seed: int = 0,
                  frames_per_decision: int = FRAMES_PER_DECISION, dt: float = SIM_DT, hv_acceleration=None,
                  hv_speed=None, hv_lane_changes=None) -> None:

@@ -60,7 +60,7 @@ from shieldpis.shields.base import (
     register_shield,
 )
 
-FALLBACKS = ("brake", "max-margin")
+FALLBACKS = ("brake", "max-margin", "exact")
 CANDIDATE_ORDER = (IDLE, LANE_LEFT, LANE_RIGHT, FASTER, SLOWER)  # the released code's available-action order
 MARGIN_CAP = 100.0  # [m] safety margin when no neighbour bounds it (the released code's initial "room")
 HEADWAY_DEFAULT = 60.0  # [m] headway distance with no vehicle ahead (the reward's)
@@ -74,7 +74,8 @@ class SEMShield:
     ``horizon`` (decisions, 8), ``safety_distance`` (m, 0), ``intent_model`` ("repeat" | "once"),
     ``prediction_model`` ("idm-mobil" | "constant-velocity" | "bounded", with ``hv_acceleration`` (a_min, a_max),
     ``hv_speed`` (v_min, v_max) and ``hv_lane_changes``: :mod:`shieldpis.occupancy`), ``fallback`` ("brake" |
-    "max-margin"),
+    "max-margin" | "exact": under ``bounded``, and its default, the action the exact ``idm-mobil`` model
+    certifies, else ``brake``),
     ``alpha`` (1, 1, 0.5), ``noise_std`` (0.001), ``headway_time`` (1.2 s), ``seed`` (0), and the timing
     ``frames_per_decision`` (3) and ``dt`` (1/15 s), which :class:`~shieldpis.wrappers.ShieldWrapper` sets
     from the env's simulation and policy frequencies."""
@@ -85,7 +86,7 @@ class SEMShield:
     near_geometry = True
 
     def __init__(self, horizon: int = DEFAULT_HORIZON, safety_distance: float = 0.0, intent_model: str = "repeat",
-                 prediction_model: str = "idm-mobil", fallback: str = "brake", alpha=(1.0, 1.0, 0.5),
+                 prediction_model: str = "idm-mobil", fallback: str | None = None, alpha=(1.0, 1.0, 0.5),
                  noise_std: float = 0.001, headway_time: float = 1.2, seed: int = 0,
                  frames_per_decision: int = FRAMES_PER_DECISION, dt: float = SIM_DT, hv_acceleration=None,
                  hv_speed=None, hv_lane_changes=None) -> None:
@@ -98,8 +99,13 @@ class SEMShield:
         if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (np.isfinite(dt) and 0 < dt <= 1):
             raise ValueError(f"dt: must be a simulation step in (0, 1] s, got {dt!r}")
         self.frames_per_decision, self.dt = int(frames_per_decision), float(dt)
+        if fallback is None:  # the bounded model falls back on the exact one first
+            fallback = "exact" if prediction_model == "bounded" else "brake"
         if fallback not in FALLBACKS:
             raise ValueError(f"fallback: must be one of {list(FALLBACKS)}, got {fallback!r}")
+        if fallback == "exact" and prediction_model != "bounded":
+            raise ValueError(f"fallback: 'exact' is the bounded model's (the exact model is idm-mobil), got "
+                             f"prediction_model {prediction_model!r}")
         alpha = tuple(alpha) if isinstance(alpha, (list, tuple)) else alpha
         if not isinstance(alpha, tuple) or len(alpha) != 3 or not all(
                 isinstance(a, (int, float)) and not isinstance(a, bool) and np.isfinite(a) and a >= 0 for a in alpha):
@@ -199,6 +205,27 @@ class SEMShield:
                       | crashed[e][scene.cav_indices].any(axis=1))
         return out, seps
 
+    def _exact_pick(self, scene: Scene, current: np.ndarray, c: int, cands: np.ndarray, keep: list) -> int | None:
+        """The ``exact`` fallback of the bounded model: among ``cands`` (none certified under the bounded
+        model), the index of the one of largest margin that the exact model (``idm-mobil``: the HVs' own
+        IDM / MOBIL) finds conflict-free for CAV ``c`` and the CAVs ``keep``; None when there is none. The CAV
+        stays uncertified: its certificate is the bounded model's."""
+        sets = np.repeat(current[None], len(cands), axis=0)
+        sets[:, c] = cands
+        states, crashed, targets = rollout_action_sets(scene, sets, "idm-mobil", self.horizon, self.intent_model,
+                                                       self.frames_per_decision, self.dt, self._simulator)
+        ok = np.empty(len(cands), dtype=bool)
+        for e in range(len(cands)):
+            traj = Trajectories(scene.ids, states[e], crashed[e], crashed[e], crashed[e], self.dt, "")
+            sep = pairwise_separation(scene, traj)[0]
+            bad = (sep <= self.safety_distance + TOUCH_TOL).any(axis=(1, 2)) | crashed[e][scene.cav_indices].any(
+                axis=1)
+            ok[e] = not bad[c] and not bad[keep].any()
+        if not ok.any():
+            return None
+        margins = safety_margins(scene, c, cands, states, targets)
+        return int(np.flatnonzero(ok)[np.argmax(margins[ok])])
+
     def occupancy(self, scene: Scene, n_samples: int):
         """The HVs' occupancy under ``hv_bounds`` (:mod:`shieldpis.occupancy`), computed once per decision."""
         from shieldpis.occupancy import occupancy
@@ -264,11 +291,15 @@ class SEMShield:
                 if acceptable.any():
                     pick = int(np.flatnonzero(acceptable)[np.argmax(margins[acceptable])])
                 else:
-                    if self.fallback == "max-margin":
-                        pick = int(np.argmax(margins))
+                    exact = self._exact_pick(scene, current, c, cands, keep) if self.fallback == "exact" else None
+                    if exact is not None:
+                        pick = exact
+                        label = "exact (certified under idm-mobil only)"
+                    elif self.fallback == "max-margin":
+                        pick, label = int(np.argmax(margins)), "max-margin"
                     else:
-                        pick = int(np.argmin(set_points(scene, c, cands)))
-                    fallbacks[scene.cav_ids[c]] = f"{self.fallback}: {ACTIONS[cands[pick]]}"
+                        pick, label = int(np.argmin(set_points(scene, c, cands))), "brake"
+                    fallbacks[scene.cav_ids[c]] = f"{label}: {ACTIONS[cands[pick]]}"
                 current[c] = cands[pick]
                 state, crash, target = b_states[pick], b_crashed[pick], b_targets[pick]
                 conflict, separation = b_conflict[pick], b_seps[pick]
