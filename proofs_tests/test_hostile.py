@@ -89,8 +89,8 @@ def test_verify_api_reports_a_trajectory_beyond_the_kernels_range_before_calling
 def test_an_integer_of_5000_digits_is_refused_in_one_line(tmp_path):
     path = tmp_path / "scene.json"
     path.write_text(json.dumps(EXAMPLE).replace('"speed": 25.0', '"speed": ' + "9" * 5000))
-    line = one_line_error(*run("validate", str(path)), "scene")
-    assert "5000 digits" in line and "line 1" in line
+    line = one_line_error(*run("validate", str(path)), "vehicles[0].speed")  # named by its field
+    assert "5000 digits" in line
     assert len(line) < 300
 
 

@@ -49,7 +49,25 @@ def _huge(value: int) -> bool:
 
 def _digits(value: int) -> int:
     """Decimal digits of ``|value|``, without converting it to a string (an estimate within one digit)."""
+    if isinstance(value, HugeJSONInteger):
+        return value.digits
     return max(1, int(abs(value).bit_length() * 0.30103) + 1)
+
+
+class HugeJSONInteger(int):
+    """What a JSON integer of more than :data:`MAX_INT_DIGITS` digits parses to: an int just past the limit
+    (so every field check refuses it, naming its field) that remembers how many digits the text had. Python
+    never converts the text itself (its 4300-digit limit, and the time a huge conversion takes)."""
+
+    digits: int
+
+    def __new__(cls, negative: bool, digits: int):
+        obj = super().__new__(cls, -(10 ** MAX_INT_DIGITS) if negative else 10 ** MAX_INT_DIGITS)
+        obj.digits = digits
+        return obj
+
+    def __repr__(self) -> str:
+        return f"<an integer of {self.digits} digits>"
 
 
 def number(value: Any, field: str, *, lo: float | None = None, hi: float | None = None,
@@ -90,8 +108,9 @@ def read_json(path: Any, field: str) -> Any:
     opened without blocking and refused by its type before any byte is read), of at most
     :data:`MAX_FILE_BYTES`. The text must be UTF-8, with or without a byte-order mark; a UTF-16 or UTF-32 file
     (by its byte-order mark), a binary file (NUL bytes) and any other encoding (Latin-1, ...) are refused by
-    name. JSON numbers: integers of more than :data:`MAX_INT_DIGITS` digits are refused here, before Python
-    converts them; ``NaN`` and ``Infinity`` parse, and are refused by the field they are in."""
+    name. JSON numbers: integers of more than :data:`MAX_INT_DIGITS` digits are never converted: they parse
+    to :class:`HugeJSONInteger`, which every field check refuses by the field's name, as it refuses ``NaN``
+    and ``Infinity``."""
     try:
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0))
     except OSError as err:
@@ -181,24 +200,12 @@ def _wide_encoding(data: bytes) -> str:
 
 
 def _int_of_reasonable_size(text: str) -> int:
-    if len(text.lstrip("-")) > MAX_INT_DIGITS:
-        raise _HugeInt(len(text.lstrip("-")))
+    digits = len(text.lstrip("-"))
+    if digits > MAX_INT_DIGITS:  # refused by the field it is in (HugeJSONInteger)
+        return HugeJSONInteger(text.startswith("-"), digits)
     return int(text)
 
 
-class _HugeInt(Exception):
-    pass
-
-
-def _locate_digits(text: str, n: int) -> str:
-    """`` (line L, column C)`` of the first run of exactly ``n`` digits in ``text`` (the number json refused)."""
-    import re
-
-    match = re.search(rf"(?<![0-9.])-?[0-9]{{{n}}}(?![0-9.eE])", text)
-    if match is None:
-        return ""
-    line = text.count("\n", 0, match.start()) + 1
-    return f" (line {line}, column {match.start() - text.rfind(chr(10), 0, match.start())})"
 
 
 def parse_json(text: str, field: str, where: str) -> Any:
@@ -209,9 +216,6 @@ def parse_json(text: str, field: str, where: str) -> Any:
     except json.JSONDecodeError as err:
         raise SceneError(field, f"invalid JSON in {where} ({err.msg} at line {err.lineno}, column {err.colno})") \
             from None
-    except _HugeInt as err:
-        raise SceneError(field, f"an integer of {err.args[0]} digits in {where}{_locate_digits(text, err.args[0])}; "
-                                "numbers that large are refused") from None
     except RecursionError:
         raise SceneError(field, f"JSON nested too deeply in {where}") from None
     except ValueError as err:  # anything else json refuses
