@@ -79,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="shields to compare, repeat for several (default: none, sem, fcl, qp)")
     demo.add_argument("--policy", default=None,
                       help="a shipped policy (python -m trainers.policy list) or 'random' (default: the shipped "
-                           "hard-mode MAPPO-PIS policy, seed 0)")
+                           "hard-mode MAPPO-PIS policy, seed 0; the easy-mode one until it is shipped)")
     demo.add_argument("--out", metavar="DIR", help="also write episode.gif, compare.png and table.txt into DIR")
     demo.add_argument("--workers", type=_positive, default=None, help="processes for the rows (default: up to 2)")
     demo.add_argument("--seed", type=_seed, default=0, help="first episode seed (default: 0)")
@@ -154,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_demo(args) -> int:
-    from shieldpis.demo import DEFAULT_POLICY
+    from shieldpis.demo import default_policy
     from shieldpis.demo import main as demo_main
     from shieldpis.shields import registered_shields
 
@@ -163,7 +163,7 @@ def _cmd_demo(args) -> int:
     for name in shields:
         if name not in registered_shields():
             raise BadInput(f"shield: unknown shield {name!r} (known: {registered_shields()})")
-    policy = args.policy or DEFAULT_POLICY
+    policy = args.policy or default_policy()
     if policy != "random":
         from shieldpis.policy import read
 

@@ -1,7 +1,10 @@
 """The main job of ``make demo``: a shipped policy on the paper scenario with and without each shield.
 
-    shieldpis demo --out demo/                    # the shipped hard-mode MAPPO-PIS policy (seed 0)
+    shieldpis demo --out demo/                    # the shipped hard-mode MAPPO-PIS policy (seed 0)*
     shieldpis demo --policy random                # uniformly random available actions instead
+
+(*) or, until that one is shipped, the first of :data:`DEFAULT_POLICIES` that is (the easy-mode one), the
+table's title naming it; random actions when none is.
 
 Every row plays the same seeded episodes (episode ``k`` is ``reset(seed=seed + k)``) of the reference env
 (highway-env) with the row's shield in :class:`~shieldpis.wrappers.ShieldWrapper`; the ``none`` row runs the
@@ -114,6 +117,17 @@ def format_table(results: list[BatchResult], policy: str = "random") -> str:
 
 
 DEFAULT_POLICY = "t1-mappo-pis-hard-s0"  # the shipped hard-mode MAPPO-PIS policy, seed 0
+# what the demo plays when no policy is named: the first of these that is shipped (the grid trains the hard
+# policy from the easy one), else random actions
+DEFAULT_POLICIES = (DEFAULT_POLICY, "t1-mappo-pis-easy-s0")
+
+
+def default_policy() -> str:
+    """The first shipped policy of :data:`DEFAULT_POLICIES`, else ``random``."""
+    from shieldpis.policy import available
+
+    shipped = set(available())
+    return next((name for name in DEFAULT_POLICIES if name in shipped), "random")
 REPLACED_COLOUR = (255, 140, 0)  # a CAV whose action the shield replaced, in the GIF
 INTENT_COLOUR = (40, 40, 200)
 
@@ -273,17 +287,20 @@ def main(mode: str = "hard", traffic: tuple[str, ...] = ("homogeneous", "heterog
     import os
     from pathlib import Path
 
+    trained_on = ""
     if policy != "random":
         from shieldpis.policy import read
 
-        read(policy)  # a ValueError naming the policy before anything runs
+        meta = read(policy)[2]  # a ValueError naming the policy before anything runs
+        trained_on = f"{meta['algo']} trained on {meta['mode']}/{meta['traffic']}, "
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
     workers = workers if workers is not None else min(2, os.cpu_count() or 1)
     jobs = [(policy, mode, t, episodes, seed, sh, progress) for t in traffic for sh in shields]
     results = run_rows(jobs, workers)
-    who = "random available CAV actions" if policy == "random" else f"shipped policy {policy} (deterministic)"
+    who = "random available CAV actions" if policy == "random" else \
+        f"shipped policy {policy} ({trained_on}deterministic)"
     title = (f"shieldpis demo: paper-merge road, {mode} mode, {episodes} episodes per row "
              f"(seeds {seed}-{seed + episodes - 1}), {who}; collision rate = fraction of episodes with a CAV "
              "crash; interventions / uncertified = fraction of decisions")
