@@ -27,10 +27,11 @@ Shapes, with C = the largest CAV count of the configured episodes (3 easy, 6 har
 - ``terminated (E,)``: some CAV crashed; ``truncated (E,)``: ``duration`` decisions taken;
 - ``info``: per env (leading axis E) the reference env's keys ``speed``, ``crashed``, ``action``,
   ``rewards`` (dict of the mean reward terms), ``agents_rewards``, ``agents_terminated``,
-  ``agents_crashed``, ``agents_speeds``, ``agents_positions (E, C, 2)``, ``action_mask (E, C, 5)`` int8, ``average_speed``, ``n_cavs``,
-  ``n_hvs``; plus ``agents_mask (E, C)`` (True for the slots of real CAVs; padded slots have only IDLE
-  available in ``action_mask``), ``decisions (E,)`` and, with a shield, ``shield`` (``proposed``,
-  ``executed``, ``intervened``, ``certified`` ``(E, C)``, ``all_certified (E,)``, ``time_ms``).
+  ``agents_crashed``, ``agents_speeds``, ``agents_positions (E, C, 2)``, ``action_mask (E, C, 5)`` int8,
+  ``average_speed``, ``n_cavs``, ``n_hvs``; plus ``agents_mask (E, C)`` (True for the slots of real CAVs;
+  padded slots have only IDLE available in ``action_mask``), ``decisions (E,)`` and, with a shield,
+  ``shield`` (``proposed``, ``executed``, ``intervened``, ``certified`` ``(E, C)``, ``all_certified (E,)``,
+  ``time_ms``).
 
 Autoreset: ``metadata["autoreset_mode"]`` is ``AutoresetMode.SAME_STEP`` (default) or ``NEXT_STEP``
 (``autoreset_mode=`` argument). SAME_STEP: an env whose episode ends at this step is reset in the same
