@@ -27,7 +27,7 @@ lock:
 	$(PYTHON) -m venv $(LOCK_VENV)
 	$(LOCK_VENV)/bin/python -m pip install --quiet $(TORCH)
 	$(LOCK_VENV)/bin/python -m pip install --quiet -e ".[$(EXTRAS)]"
-	$(LOCK_VENV)/bin/python scripts/write_lock.py $(LOCK_VENV)/bin/python requirements.lock
+	$(LOCK_VENV)/bin/python scripts/write_lock.py $(LOCK_VENV)/bin/python requirements.lock $(EXTRAS)
 	rm -rf $(LOCK_VENV)
 
 # the suite against the newest versions the metadata allows (the lock ignored), in its own environment, so

@@ -29,15 +29,18 @@ def lock_lines(python: str) -> list[str]:
 
 
 def main(argv: list[str]) -> int:
-    if len(argv) != 2:
-        sys.stderr.write("usage: python scripts/write_lock.py PYTHON LOCKFILE\n")
+    if len(argv) not in (2, 3):
+        sys.stderr.write("usage: python scripts/write_lock.py PYTHON LOCKFILE [EXTRAS]\n")
         return 2
-    python, path = argv
+    python, path = argv[:2]
+    extras = argv[2] if len(argv) == 3 else ""
     version = subprocess.run([python, "-c", "import sys; print(sys.version.split()[0])"], capture_output=True,
                              text=True, check=True).stdout.strip()
     header = [f"# The exact versions `make demo` and `make test` install (resolved on Python {version}, "
               f"{platform.system()} {platform.machine()}).",
               "# Regenerate with `make lock`; `make test-latest` runs the suite without it."]
+    if extras:
+        header.append(f"# The project with its extras [{extras}].")
     Path(path).write_text("\n".join(header + lock_lines(python)) + "\n")
     print(f"write_lock: {path}: {len(lock_lines(python))} packages")
     return 0
