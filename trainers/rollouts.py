@@ -214,28 +214,7 @@ class EnvWorker:
         self.slots = [pickle.loads(b) for b in states]
 
     @torch.no_grad()
-    def play(self, actor_state: dict, seeds: list[int]) -> list[dict]:
-        """One episode per scene from ``seeds`` (as many as this worker's scenes) with the deterministic
-        (argmax) policy; the scenes' statistics, as :meth:`collect`'s ``episodes``. The worker's training state
-        (env, generators, intents) is left as it was."""
-        if len(seeds) != len(self.indices):
-            raise ValueError(f"seeds: {len(seeds)} seeds for {len(self.indices)} scenes")
-        saved = pickle.dumps((self.env, self.rngs, self.intent_xy, self.cur, self.stats))
-        try:
-            obs, info = self.env.reset(seed=[int(s) for s in seeds])
-            self.intent_xy = None
-            self.cur = self._encode(obs, info["agents_mask"], info["action_mask"])
-            self.stats = [self._fresh_stats() for _ in self.indices]
-            finished: dict[int, dict] = {}
-            while len(finished) < len(seeds):
-                for ep in self.collect(actor_state, 1, deterministic=True)["episodes"]:
-                    finished.setdefault(self.indices.index(ep["env"]), ep)
-            return [finished[j] for j in range(len(seeds))]
-        finally:
-            self.env, self.rngs, self.intent_xy, self.cur, self.stats = pickle.loads(saved)
-
-    @torch.no_grad()
-    def collect(self, actor_state: dict, n_steps: int, deterministic: bool = False) -> dict:
+    def collect(self, actor_state: dict, n_steps: int) -> dict:
         s = self.spec
         self.actor.load_state_dict(actor_state)
         e = len(self.slots)
