@@ -71,22 +71,30 @@ def run_random_batch(mode: str = "hard", traffic: str = "homogeneous", episodes:
     if shield != "none":
         env = ShieldWrapper(env, shield)
     rng = np.random.default_rng(seed)
+
+    def choose(obs, info):
+        return tuple(int(rng.choice(np.flatnonzero(m))) for m in info["action_mask"])
+
+    return _play_batch(env, choose, mode, traffic, episodes, seed, shield, progress)
+
+
+def _play_batch(env, choose, mode: str, traffic: str, episodes: int, seed: int, shield: str,
+                progress: bool) -> BatchResult:
+    """Episode ``k`` = ``env.reset(seed=seed + k)``, actions from ``choose(obs, info)``; the row's counts."""
     decisions = crashed_episodes = interventions = uncertified = 0
     speeds: list[float] = []
     bar = _progress(episodes, f"{mode}/{traffic} {shield}", progress)
     start = time.perf_counter()
     for k in range(episodes):
-        _, info = env.reset(seed=seed + k)
+        obs, info = env.reset(seed=seed + k)
         crashed = False
         while True:
-            masks = info["action_mask"]
-            action = tuple(int(rng.choice(np.flatnonzero(m))) for m in masks)
-            _, _, terminated, truncated, info = env.step(action)
+            obs, _, terminated, truncated, info = env.step(choose(obs, info))
             decisions += 1
-            if "shield" in info:
+            if shield != "none" and "shield" in info:
                 interventions += any(info["shield"]["intervened"])
                 uncertified += not info["shield"]["all_certified"]
-            speeds.extend(float(s) for s in info["agents_speeds"])
+            speeds.extend(float(v) for v in info["agents_speeds"])
             crashed = crashed or any(info["agents_crashed"])
             if terminated or truncated:
                 break
@@ -151,34 +159,7 @@ def run_policy_batch(policy_name: str, mode: str = "hard", traffic: str = "homog
     from shieldpis.policy import load
 
     policy = load(policy_name)
-    env = _make_env(mode, traffic, shield)
-    decisions = crashed_episodes = interventions = uncertified = 0
-    speeds: list[float] = []
-    bar = _progress(episodes, f"{mode}/{traffic} {shield}", progress)
-    start = time.perf_counter()
-    for k in range(episodes):
-        obs, info = env.reset(seed=seed + k)
-        crashed = False
-        while True:
-            obs, _, terminated, truncated, info = env.step(policy(obs, info))
-            decisions += 1
-            sh = info["shield"]
-            if shield != "none":
-                interventions += any(sh["intervened"])
-                uncertified += not sh["all_certified"]
-            speeds.extend(float(v) for v in info["agents_speeds"])
-            crashed = crashed or any(info["agents_crashed"])
-            if terminated or truncated:
-                break
-        crashed_episodes += crashed
-        if bar is not None:
-            bar.update(1)
-    seconds = time.perf_counter() - start
-    if bar is not None:
-        bar.close()
-    env.close()
-    return BatchResult(f"{mode}/{traffic}", episodes, decisions, crashed_episodes,
-                       float(np.mean(speeds)) if speeds else float("nan"), seconds, shield, interventions, uncertified)
+    return _play_batch(_make_env(mode, traffic, shield), policy, mode, traffic, episodes, seed, shield, progress)
 
 
 def _row(job: tuple) -> BatchResult:
