@@ -257,12 +257,36 @@ def _train(layout: Layout, run: Run, steps: int, log, overrides: dict | None = N
     out.mkdir(parents=True, exist_ok=True)
     (out / "reproduce.pid").write_text(str(os.getpid()))
     t0 = time.perf_counter()
+    prior = _wall_s(out)
     with open(out / "train.log", "a") as f:
-        proc = subprocess.run([sys.executable, "-m", "trainers.train", *argv], stdout=f, stderr=subprocess.STDOUT,
-                              cwd=ROOT)
+        proc = subprocess.Popen([sys.executable, "-m", "trainers.train", *argv], stdout=f, stderr=subprocess.STDOUT,
+                                cwd=ROOT)
+        while proc.poll() is None:  # the time so far, kept every 30 s, so an interrupted run loses none of it
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                _write_wall(out, prior + time.perf_counter() - t0)
     if proc.returncode != 0:
         raise RuntimeError(f"{run.name}: training failed (exit {proc.returncode}); see {out / 'train.log'}")
     return time.perf_counter() - t0
+
+
+def _wall_s(out: Path) -> float:
+    """[s] the training time a run folder has recorded: ``wall.json``'s, or what its TensorBoard event files
+    span (one file per training process, named by its start time, last written at its end) where that is
+    more (a process ended by an interruption before it could record its time)."""
+    recorded = json.loads((out / "wall.json").read_text())["train_s"] if (out / "wall.json").is_file() else 0.0
+    spans = 0.0
+    for f in (out / "tb").glob("events.out.tfevents.*"):
+        try:
+            spans += max(0.0, f.stat().st_mtime - int(f.name.split(".")[3]))
+        except (IndexError, ValueError, OSError):
+            continue
+    return max(recorded, spans)
+
+
+def _write_wall(out: Path, train_s: float) -> None:
+    (out / "wall.json").write_text(json.dumps({"train_s": train_s}))
 
 
 def finish(layout: Layout, run: Run, steps: int, train_s: float, test_episodes: int) -> dict:
@@ -335,12 +359,10 @@ def reproduce(runs: list[Run], layout: Layout, steps: int, test_episodes: int, c
             continue
         log.write(f"reproduce: {run.name} ({run.algo}, {run.mode}, {run.traffic}, seed {run.seed})\n")
         log.flush()
-        prior = 0.0
-        prev = layout.runs / run.name / "wall.json"
-        if prev.is_file():
-            prior = json.loads(prev.read_text())["train_s"]
-        train_s = prior + _train(layout, run, steps, log, overrides)
-        (layout.runs / run.name / "wall.json").write_text(json.dumps({"train_s": train_s}))
+        out = layout.runs / run.name
+        prior = _wall_s(out)
+        train_s = max(prior + _train(layout, run, steps, log, overrides), _wall_s(out))
+        _write_wall(out, train_s)
         info = finish(layout, run, steps, train_s, test_episodes)
         log.write(f"reproduce: {run.name} done in {train_s / 60:.1f} min, test reward "
                   f"{info['test']['reward_mean']:.2f}, crash episodes {info['test']['crash_episodes']:.3f}\n")
