@@ -10,7 +10,8 @@ uncertified, the CAV's mean speed, and the shield's time per step (median, p99, 
 to the env exactly as ``model.predict`` returns them (0-d numpy arrays).
 
     pip install -e '.[sb3]'
-    python examples/sb3_dropin.py [--episodes 50] [--shields none,sem,fcl,qp] [--horizon-s 1.6] [--json out.json]
+    python examples/sb3_dropin.py [--episodes 50] [--shields none,sem,fcl,qp] [--horizon-s 1.6]
+                                  [--time-budget-ms 10] [--json out.json]
 """
 
 from __future__ import annotations
@@ -70,12 +71,14 @@ def agents(models: Path, highway_steps: int, merge_steps: int, seed: int = 0) ->
     return {env_id: DQN.load(p) for env_id, p in paths.items()}
 
 
-def evaluate(model, env_id: str, shield: str, episodes: int, seed: int = 0, horizon_s: float | None = None) -> dict:
+def evaluate(model, env_id: str, shield: str, episodes: int, seed: int = 0, horizon_s: float | None = None,
+             time_budget_ms: float | None = None) -> dict:
     """One table row: ``episodes`` seeded episodes (seeds ``seed``, ``seed + 1``, ...) of ``model`` on the
-    stock ``env_id``, bare (``shield="none"`` still goes through the wrapper, which changes nothing)."""
-    config = {"rollout": False} if shield == "none" else {}  # the baseline predicts nothing
+    stock ``env_id``, bare (``shield="none"`` still goes through the wrapper, which changes nothing), the
+    shield with a per-decision ``time_budget_ms`` when given."""
+    config = {"rollout": False} if shield == "none" else {"time_budget_ms": time_budget_ms}
     env = ShieldWrapper(gym.make(env_id), shield, horizon_s=horizon_s, **config)
-    crashes = certified_crashes = steps = changed = overridden = uncertified = 0
+    crashes = certified_crashes = steps = changed = overridden = uncertified = out_of_time = 0
     speeds, times = [], []
     for k in range(episodes):
         obs, info = env.reset(seed=seed + k)
@@ -88,6 +91,7 @@ def evaluate(model, env_id: str, shield: str, episodes: int, seed: int = 0, hori
             changed += report["changed"][0]
             overridden += report["overridden"][0]
             uncertified += not report["certified"][0]
+            out_of_time += report["out_of_time"]
             speeds.append(info["speed"])
             times.append(report["time_ms"])
             if info["crashed"]:
@@ -96,7 +100,10 @@ def evaluate(model, env_id: str, shield: str, episodes: int, seed: int = 0, hori
                 done = True
     env.close()
     t = np.array(times)
+    budget = None if shield == "none" else time_budget_ms
     return {"env": env_id, "shield": shield, "horizon_s": env.horizon_s, "horizon": env.horizon,
+            "time_budget_ms": budget, "out_of_time": out_of_time / steps,
+            "late": int((t > budget).sum()) if budget is not None else None,
             "episodes": episodes, "steps": steps, "crash_rate": crashes / episodes,
             "certified_crashes": certified_crashes, "changed": changed / steps, "overridden": overridden / steps,
             "uncertified": uncertified / steps, "speed": float(np.mean(speeds)),
@@ -106,13 +113,25 @@ def evaluate(model, env_id: str, shield: str, episodes: int, seed: int = 0, hori
 def print_table(rows: list[dict]) -> None:
     head = (f"{'env':<16} {'shield':<6} {'horizon':>9} {'episodes':>8} {'crash rate':>10} {'cert. crashes':>13} "
             f"{'changed':>8} {'overridden':>10} {'uncertified':>11} {'speed':>6} {'ms p50':>7} {'ms p99':>7} "
-            f"{'ms max':>7}")
+            f"{'ms max':>7} {'budget':>6} {'out of time':>11} {'late':>4}")
     print(head)
     for r in rows:
         horizon = f"{r['horizon_s']:.1f}s/{r['horizon']}"
         print(f"{r['env']:<16} {r['shield']:<6} {horizon:>9} {r['episodes']:>8} {r['crash_rate']:>10.2f} "
               f"{r['certified_crashes']:>13} {r['changed']:>8.3f} {r['overridden']:>10.3f} {r['uncertified']:>11.3f} "
-              f"{r['speed']:>6.2f} {r['ms_p50']:>7.2f} {r['ms_p99']:>7.2f} {r['ms_max']:>7.2f}")
+              f"{r['speed']:>6.2f} {r['ms_p50']:>7.2f} {r['ms_p99']:>7.2f} {r['ms_max']:>7.2f} "
+              f"{'-' if r['time_budget_ms'] is None else format(r['time_budget_ms'], 'g'):>6} "
+              f"{r['out_of_time']:>11.3f} {'-' if r['late'] is None else r['late']:>4}")
+
+
+def _budget(text: str) -> float | None:
+    """A ``--time-budget-ms`` value: a number of milliseconds, or ``none``."""
+    if text.lower() == "none":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of milliseconds or 'none': {text!r}") from None
 
 
 def main() -> None:
@@ -125,6 +144,8 @@ def main() -> None:
     parser.add_argument("--envs", default=",".join(ENVS))
     parser.add_argument("--horizon-s", type=float, nargs="+", default=[None],
                         help="shield horizons [s] (default: the wrapper's, 1.6 s)")
+    parser.add_argument("--time-budget-ms", type=_budget, nargs="+", default=[None],
+                        help="per-decision time budgets of the shields [ms], 'none' for none (default: none)")
     parser.add_argument("--seed", type=int, default=0, help="training seed; evaluation seeds start at 1000")
     parser.add_argument("--json", type=Path, help="also write the rows here")
     args = parser.parse_args()
@@ -140,12 +161,13 @@ def main() -> None:
     rows = []
     for env_id in args.envs.split(","):
         for horizon_s in args.horizon_s:
-            for shield in args.shields.split(","):
-                if shield == "none" and horizon_s != args.horizon_s[0]:
-                    continue  # the horizon does not change the bare agent
-                rows.append(evaluate(models[env_id], env_id, shield, args.episodes, 1000, horizon_s))
-                if args.json:  # row by row, so that a long run leaves what it measured
-                    args.json.write_text(json.dumps(rows, indent=1))
+            for budget in args.time_budget_ms:
+                for shield in args.shields.split(","):
+                    if shield == "none" and (horizon_s, budget) != (args.horizon_s[0], args.time_budget_ms[0]):
+                        continue  # neither the horizon nor the budget changes the bare agent
+                    rows.append(evaluate(models[env_id], env_id, shield, args.episodes, 1000, horizon_s, budget))
+                    if args.json:  # row by row, so that a long run leaves what it measured
+                        args.json.write_text(json.dumps(rows, indent=1))
     print_table(rows)
 
 

@@ -60,7 +60,7 @@ KP_A = 1 / 0.6  # [1/s] highway-env ControlledVehicle.KP_A, the speed controller
 # info["shield"] keys, in order (docs/shields.md, "What the wrapper reports")
 INFO_KEYS = ("name", "horizon", "horizon_s", "proposed", "executed", "changed", "overridden", "intervened",
              "certified", "all_certified", "fell_back", "fallbacks", "brake_override", "reasons", "min_margins",
-             "accelerations", "intents", "time_ms", "decision_ms")
+             "accelerations", "intents", "time_ms", "decision_ms", "out_of_time")
 
 
 def _meta_action_types(env) -> tuple[bool, list]:
@@ -195,6 +195,9 @@ class ShieldWrapper(gym.Wrapper):
         obs, info = self.env.reset(**kwargs)
         check_env_state(self.env.unwrapped)
         self.last_scene, self.last_result = None, None
+        prepare = getattr(self.shield, "prepare", None)
+        if prepare is not None:  # the shield's workspaces for this road, outside every decision's time
+            prepare(Scene.from_highway_env(self.env))
         info = dict(info)
         info["shield"] = self._report(None)
         return obs, info
@@ -260,7 +263,8 @@ class ShieldWrapper(gym.Wrapper):
         return {"proposed": proposed, "executed": executed, "certified": certified, "reasons": reasons,
                 "fallbacks": fallbacks, "fell_back": [c.fallback is not None for c in certs], "braked": braked,
                 "overrides": overrides, "min_margins": [float(c.min_margin) for c in certs],
-                "intents": self._intents(result, ids), "time_ms": float(result.timing_ms)}
+                "intents": self._intents(result, ids), "time_ms": float(result.timing_ms),
+                "out_of_time": bool(result.extra.get("time_budget", {}).get("exhausted", False))}
 
     @staticmethod
     def _intents(result, ids: list[str]) -> np.ndarray:
@@ -299,7 +303,7 @@ class ShieldWrapper(gym.Wrapper):
                     "executed": none, "changed": false, "overridden": false, "intervened": false, "certified": none,
                     "all_certified": None, "fell_back": false, "fallbacks": none, "brake_override": false,
                     "reasons": none, "min_margins": none, "accelerations": none, "intents": None, "time_ms": 0.0,
-                    "decision_ms": 0.0}
+                    "decision_ms": 0.0, "out_of_time": False}
         changed = tuple(e != p for e, p in zip(d["executed"], d["proposed"]))
         overridden = tuple(k in d["overrides"] for k in range(n))
         return {
@@ -323,6 +327,7 @@ class ShieldWrapper(gym.Wrapper):
             "intents": d["intents"],
             "time_ms": d["time_ms"],
             "decision_ms": d["decision_ms"],
+            "out_of_time": d["out_of_time"],
         }
 
     # ------------------------------------------------------------------ stepping

@@ -296,6 +296,51 @@ def certify_trajectories(scene: Scene, traj: Trajectories, safety_distance: floa
     return out
 
 
+class Deadline:
+    """A decision's time budget: ``time_budget_ms`` [ms] of wall-clock time from construction (None: no budget).
+
+    A shield asks :meth:`allows` before each piece of work whose cost it can estimate (a batch of candidate
+    roll-outs, a QP solve) whether that piece *and* what it must still do afterwards to give an honest answer
+    (a final roll-out, the certificate) fit in what is left. When they do not, it stops searching and returns
+    what it has: its best certified answer so far, or its fallback with the certificate the final roll-out
+    has (:attr:`exhausted` is then set and the result's ``extra["time_budget"]`` says so). The estimates are
+    measured in the decision itself (the first joint roll-out), so a decision overruns its budget only when its
+    first roll-out and certificate alone do, or a piece takes far longer than the same piece did just before
+    (``extra["time_budget"]["late"]`` records every overrun)."""
+
+    def __init__(self, time_budget_ms: float | None) -> None:
+        self.time_budget_ms = time_budget_ms
+        self.start = time.perf_counter()
+        self.exhausted = False
+
+    def allows(self, cost_s: float) -> bool:
+        """Whether ``cost_s`` more seconds of work end within the budget (always, without one)."""
+        if self.time_budget_ms is None:
+            return True
+        if (time.perf_counter() - self.start + cost_s) * 1000.0 <= self.time_budget_ms:
+            return True
+        self.exhausted = True
+        return False
+
+    def report(self, timing_ms: float, undecided=()) -> dict:
+        """``extra["time_budget"]`` of a result (empty without a budget)."""
+        if self.time_budget_ms is None:
+            return {}
+        return {"time_budget": {"time_budget_ms": self.time_budget_ms, "exhausted": self.exhausted,
+                                "undecided": list(undecided), "late": bool(timing_ms > self.time_budget_ms)}}
+
+
+def check_time_budget(time_budget_ms) -> float | None:
+    """``time_budget_ms``: None, or a number of milliseconds in (0, 60000]; ValueError naming the key."""
+    if time_budget_ms is None:
+        return None
+    if isinstance(time_budget_ms, bool) or not isinstance(time_budget_ms, (int, float, np.integer, np.floating)) or \
+            not (np.isfinite(time_budget_ms) and 0 < time_budget_ms <= 60_000):
+        raise ValueError(f"time_budget_ms: must be None or a number of milliseconds in (0, 60000], "
+                         f"got {time_budget_ms!r}")
+    return float(time_budget_ms)
+
+
 class Timer:
     def __enter__(self):
         self.start = time.perf_counter()
@@ -344,5 +389,5 @@ def check_common_config(horizon, safety_distance, intent_model, prediction_model
         raise ValueError(f"prediction_model: must be one of {sorted(PREDICTION_MODELS)}, got {prediction_model!r}")
 
 
-__all__ = ["Certificate", "Shield", "ShieldResult", "certify_trajectories", "load_plugin", "make_shield",
+__all__ = ["Certificate", "Deadline", "Shield", "ShieldResult", "certify_trajectories", "load_plugin", "make_shield",
            "register_shield", "registered_shields"]

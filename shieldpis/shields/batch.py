@@ -71,10 +71,12 @@ class BatchDecision:
 
 
 def batchable(shield) -> bool:
-    """Whether :func:`correct_batch` has a batched path for this shield (the SEM itself, ``idm-mobil``)."""
+    """Whether :func:`correct_batch` has a batched path for this shield (the SEM itself, ``idm-mobil``, without
+    a per-decision ``time_budget_ms``: a budget is kept scene by scene, by ``correct``)."""
     from shieldpis.shields.sem import SEMShield
 
-    return type(shield) is SEMShield and shield.prediction_model == "idm-mobil"
+    return (type(shield) is SEMShield and shield.prediction_model == "idm-mobil"
+            and getattr(shield, "time_budget_ms", None) is None)
 
 
 def correct_batch(shield, scenes: Sequence[Scene], actions_list: Sequence | None = None) -> list[ShieldResult]:

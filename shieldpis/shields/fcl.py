@@ -30,7 +30,8 @@ covers; ``extra["geometry_ms"]`` the time spent on geometry (the rest is the rol
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -39,7 +40,7 @@ from shieldpis.geometry.sat import TOUCH_TOL, boxes_from_states
 from shieldpis.intent import DEFAULT_HORIZON, FRAMES_PER_DECISION, SIM_DT
 from shieldpis.predict import Trajectories, cav_actions
 from shieldpis.scene import Scene
-from shieldpis.shields.base import Certificate, ShieldResult, Timer, register_shield
+from shieldpis.shields.base import Certificate, Deadline, ShieldResult, Timer, register_shield
 from shieldpis.shields.sem import SEMShield, bounds_extra
 
 
@@ -104,12 +105,12 @@ class FCLShield(SEMShield):
                  intent_model: str = "repeat", prediction_model: str = "idm-mobil", fallback: str | None = None,
                  alpha=(1.0, 1.0, 0.5), noise_std: float = 0.001, headway_time: float = 1.2, seed: int = 0,
                  frames_per_decision: int = FRAMES_PER_DECISION, dt: float = SIM_DT, hv_acceleration=None,
-                 hv_speed=None, hv_lane_changes=None) -> None:
+                 hv_speed=None, hv_lane_changes=None, time_budget_ms=None) -> None:
         if not isinstance(continuous, (bool, np.bool_)):
             raise ValueError(f"continuous: must be true or false, got {continuous!r}")
         super().__init__(horizon, safety_distance, intent_model, prediction_model, fallback, alpha, noise_std,
                          headway_time, seed, frames_per_decision, dt, hv_acceleration=hv_acceleration,
-                         hv_speed=hv_speed, hv_lane_changes=hv_lane_changes)
+                         hv_speed=hv_speed, hv_lane_changes=hv_lane_changes, time_budget_ms=time_budget_ms)
         self.continuous = bool(continuous)
         self._geometry_ms = 0.0
 
@@ -221,11 +222,13 @@ class FCLShield(SEMShield):
             out[cid] = Certificate(False, min_margin, (k, other), fallbacks.get(cid), reason)
         return out
 
-    def correct(self, scene: Scene, actions=None) -> FCLResult:
+    def correct(self, scene: Scene, actions=None, *, deadline: Deadline | None = None) -> FCLResult:
+        self._deadline = Deadline(self.time_budget_ms) if deadline is None else deadline
         self._geometry_ms = 0.0  # time in the geometry (checks, margins, certificates) of this decision
         with Timer() as timer:
             proposed = cav_actions(scene, actions)
             final, states, crashed, targets, fallbacks, order, n_rollouts, check = self._correct(scene, proposed)
+            decided = time.perf_counter()
             # (check is None without CAVs: there is nothing to certify)
             lanes = np.empty(crashed.shape, dtype=np.int64)  # highway-env's lane_index: the closest lane
             lanes[:, 0] = scene.lane
@@ -248,4 +251,5 @@ class FCLShield(SEMShield):
                 obstacles=scene.road.obstacle_boxes, prediction_model=self.prediction_model,
                 intent_model=self.intent_model, horizon=self.horizon, safety_distance=self.safety_distance,
                 timing_ms=0.0, extra=extra)
-        return replace(result, timing_ms=timer.ms)  # the certificate's own computation included
+            self._certificate_s = time.perf_counter() - decided
+        return self._timed(result, timer.ms)  # the certificate's own computation included

@@ -63,6 +63,15 @@ current actions and overrides (the CAVs of higher priority with their decided pr
    the result (``extra["fallback"] = "alternative"``, ``extra["alternative"]``): a discrete action the SEM
    rejects under its speed controller can be safe with a profile.
 
+With ``time_budget_ms`` (:class:`~shieldpis.shields.base.Deadline`), each piece of work (a CAV's QP, a start of
+step 5 or 6, the SEM's fallback) is begun only when it and a final roll-out fit in what is left of the budget,
+as measured on the decision's first joint roll-out. When the procedure has to stop, the answer is the first of:
+a certified outcome found so far; the SEM's fallback with the rest of the budget (which brakes the CAVs it has
+no time to search for); or, when not even that fits, the proposal on its own joint roll-out, with the
+certificates that roll-out has (``fallback``: ``time budget``). The OSQP workspace and the simulator are built
+by :meth:`QPShield.prepare` (the wrapper calls it at every reset), so the first decision of an episode does
+not pay for them.
+
 The profile is applied as a continuous acceleration override (``ShieldResult.accelerations``: one value per
 sample interval, replacing the CAV's speed controller; steering stays with its lateral controller), which
 both envs accept for the next decision step (:mod:`shieldpis.envs.overrides`).
@@ -70,6 +79,7 @@ both envs accept for the next decision step (:mod:`shieldpis.envs.overrides`).
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
@@ -90,10 +100,12 @@ from shieldpis.models.control import IDLE, LANE_LEFT, LANE_RIGHT
 from shieldpis.predict import Trajectories, cav_actions, joint_rollout_state
 from shieldpis.scene import ACTIONS, Scene
 from shieldpis.shields.base import (
+    Deadline,
     ShieldResult,
     Timer,
     base_result,
     check_common_config,
+    check_time_budget,
     pairwise_separation,
     register_shield,
 )
@@ -366,9 +378,9 @@ class QPShield:
     ``horizon`` (decisions, 8), ``safety_distance`` (m, 0), ``intent_model`` ("repeat" | "once"),
     ``prediction_model`` ("idm-mobil" only: the profile is checked on the joint roll-out), ``time_headway``
     (s, 1.0), ``standstill_distance`` (m, 2.0), ``hard_gap`` (m, 0.5), ``a_min`` / ``a_max`` (m/s2, -9 / 6),
-    ``max_passes`` (2), ``seed`` (0, the priority noise and the SEM fallback's), and the timing
+    ``max_passes`` (2), ``seed`` (0, the priority noise and the SEM fallback's), the timing
     ``frames_per_decision`` (3) and ``dt`` (1/15 s), which :class:`~shieldpis.wrappers.ShieldWrapper` sets
-    from the env."""
+    from the env, and ``time_budget_ms`` (None: none; see the module docstring)."""
 
     name = "qp"
 
@@ -376,8 +388,11 @@ class QPShield:
                  prediction_model: str = "idm-mobil", time_headway: float = TIME_HEADWAY,
                  standstill_distance: float = STANDSTILL_DISTANCE, hard_gap: float = HARD_GAP,
                  a_min: float = A_MIN, a_max: float = A_MAX, max_passes: int = 2, seed: int = 0,
-                 frames_per_decision: int = FRAMES_PER_DECISION, dt: float = SIM_DT) -> None:
+                 frames_per_decision: int = FRAMES_PER_DECISION, dt: float = SIM_DT,
+                 time_budget_ms: float | None = None) -> None:
         check_common_config(horizon, safety_distance, intent_model, prediction_model)
+        self.time_budget_ms = check_time_budget(time_budget_ms)
+        self._deadline, self._unit = Deadline(None), 0.0  # the current decision's budget; [s] one joint roll-out
         if prediction_model != "idm-mobil":
             raise ValueError("prediction_model: the qp shield checks its profiles on the joint roll-out and "
                              f"supports 'idm-mobil' only, got {prediction_model!r}")
@@ -423,6 +438,17 @@ class QPShield:
         self._dt = self._sem.dt = float(value)
 
     # ------------------------------------------------------------------ pieces
+
+    def prepare(self, scene: Scene) -> None:
+        """Build what decisions on ``scene``'s road and timing use (the OSQP workspace, the simulator, the SEM
+        fallback's simulator) and run one solve, so that no decision pays for it; decisions are the same with
+        or without it."""
+        n = self.horizon * self.frames_per_decision
+        solver = self._solver_for(n, scene)
+        self._sim(scene)
+        self._sem.prepare(scene)
+        solver.prob.warm_start(x=np.zeros(n))
+        solver.prob.solve(raise_error=False)
 
     def _solver_for(self, n: int, scene: Scene) -> OSQPSolver:
         key = (n, self.dt, self.time_headway, stop_headway(max(scene.cav_target_speeds), self.a_bounds[0]))
@@ -472,16 +498,33 @@ class QPShield:
         per sample interval, as in :attr:`ShieldResult.accelerations`) are proposed profiles that replace
         those CAVs' speed controllers. A proposal whose joint roll-out is conflict-free, profiles included,
         is returned as it is; so a certified result, proposed again with its accelerations, is a fixed point."""
+        self._deadline = deadline = Deadline(self.time_budget_ms)
         with Timer() as timer:
             proposed = cav_actions(scene, actions)
             acc0 = self._proposed_profiles(scene, accelerations)
+            self._unit = 0.0
             outcome = self._correct(scene, proposed, acc0)
             result = self._result(scene, proposed, outcome, acc0)
             if result is None:
                 result = self._keeping(scene, proposed, acc0)
             if result is None:
-                result = self._improve(scene, proposed, acc0, self._fallback(scene, proposed, acc0, outcome))
-        return replace(result, timing_ms=timer.ms, acceleration_bounds=self.a_bounds)
+                if deadline.allows(3 * self._unit):
+                    result = self._improve(scene, proposed, acc0, self._fallback(scene, proposed, acc0, outcome))
+                else:
+                    result = self._out_of_time(scene, proposed, acc0, outcome)
+        extra = {**result.extra, **deadline.report(timer.ms)}
+        return replace(result, timing_ms=timer.ms, acceleration_bounds=self.a_bounds, extra=extra)
+
+    def _out_of_time(self, scene: Scene, proposed: np.ndarray, acc0: np.ndarray, outcome: dict) -> ShieldResult:
+        """No time left for the SEM's fallback: the proposal (with its proposed profiles) on its own joint
+        roll-out, which the first step of :meth:`_correct` computed, with the certificates it has."""
+        first = outcome["first"]
+        fallbacks = {cid: "time budget" for cid, bad in zip(scene.cav_ids, first["conflict"]) if bad}
+        extra = {**outcome["extra"], "fallback": "time budget", "fallback_reason": outcome["fallback_reason"]}
+        return base_result(self.name, scene, proposed, proposed, first["traj"], self.safety_distance,
+                           self.intent_model, self.prediction_model, self.horizon, 0.0, fallbacks,
+                           accelerations=_profiles(scene, acc0) or None, extra=extra, separation=first["separation"],
+                           proposed_accelerations=_profiles(scene, acc0) or None)
 
     def _proposed_profiles(self, scene: Scene, accelerations) -> np.ndarray:
         """The proposed profiles as overrides ``(N, V)`` (NaN: none); ValueError naming the field.
@@ -548,6 +591,8 @@ class QPShield:
         for c in cavs:
             for a in np.flatnonzero(mask[c]):
                 if a != base[c]:
+                    if not self._deadline.allows(4 * self._unit):  # a start and the fallback after it
+                        return
                     start, start_acc = base.copy(), acc0.copy()
                     start[c] = a
                     start_acc[:, scene.cav_indices[c]] = np.nan
@@ -588,7 +633,7 @@ class QPShield:
         return result
 
     def _fallback(self, scene: Scene, proposed: np.ndarray, acc0: np.ndarray, outcome: dict) -> ShieldResult:
-        sem = self._sem.correct(scene, proposed)
+        sem = self._sem.correct(scene, proposed, deadline=self._deadline)
         certs = {cid: replace(c, fallback="sem" if c.fallback is None else f"sem, {c.fallback}")
                  for cid, c in sem.certificates.items()}
         extra = dict(outcome["extra"])
@@ -603,12 +648,15 @@ class QPShield:
         cav = scene.cav_indices
         current = proposed.copy()
         acc = acc0.copy()  # overrides per sample interval and vehicle (NaN: none), from the proposed profiles
+        start = time.perf_counter()
         traj = self._joint(scene, current, acc)
         rollouts = 1
         conflict, separation = self._conflicts(scene, traj)
+        self._unit = max(self._unit, time.perf_counter() - start)  # [s] one joint roll-out: the budget's unit
         reports: dict[str, dict] = {}
         out = {"actions": current, "traj": traj, "accelerations": _profiles(scene, acc), "separation": separation,
-               "fallback_reason": None, "extra": {}}
+               "fallback_reason": None, "extra": {},
+               "first": {"traj": traj, "conflict": conflict, "separation": separation}}
         order = list(np.argsort(-self._sem.priorities(scene), kind="stable")) if len(cav) else []
         out["extra"] = {"priority_order": [scene.cav_ids[c] for c in order], "qp": reports}
         if not conflict.any():
@@ -628,6 +676,10 @@ class QPShield:
                 if not conflict[c] or scene.crashed[cav[c]]:
                     continue  # a crashed CAV brakes with a = -v whatever it is told
                 i, cid = int(cav[c]), scene.cav_ids[c]
+                if not self._deadline.allows(4 * self._unit):  # its QP, the joint roll-out, the fallback
+                    out["fallback_reason"] = f"{cid}: the time budget ran out before its QP"
+                    out["extra"].update(rollouts=rollouts, passes=passes)
+                    return out
                 report = reports.setdefault(cid, {})
                 report.setdefault("solves", [])
                 tried = [int(current[c])]

@@ -38,6 +38,7 @@ Differences from the paper and from its released code are listed in docs/diverge
 
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -52,10 +53,12 @@ from shieldpis.models.state import TrafficState, obstacle_lanes
 from shieldpis.predict import Trajectories, cav_actions, rollout_action_sets
 from shieldpis.scene import ACTIONS, Scene
 from shieldpis.shields.base import (
+    Deadline,
     ShieldResult,
     Timer,
     base_result,
     check_common_config,
+    check_time_budget,
     pairwise_separation,
     register_shield,
 )
@@ -76,9 +79,12 @@ class SEMShield:
     ``hv_speed`` (v_min, v_max) and ``hv_lane_changes``: :mod:`shieldpis.occupancy`), ``fallback`` ("brake" |
     "max-margin" | "exact": under ``bounded``, and its default, the action the exact ``idm-mobil`` model
     certifies, else ``brake``),
-    ``alpha`` (1, 1, 0.5), ``noise_std`` (0.001), ``headway_time`` (1.2 s), ``seed`` (0), and the timing
+    ``alpha`` (1, 1, 0.5), ``noise_std`` (0.001), ``headway_time`` (1.2 s), ``seed`` (0), the timing
     ``frames_per_decision`` (3) and ``dt`` (1/15 s), which :class:`~shieldpis.wrappers.ShieldWrapper` sets
-    from the env's simulation and policy frequencies."""
+    from the env's simulation and policy frequencies, and ``time_budget_ms`` (None: none), the wall-clock
+    time a decision may take (:class:`~shieldpis.shields.base.Deadline`: when the next CAV's candidates do
+    not fit, it and every CAV after it in priority order that is in conflict brake, ``fallbacks`` says
+    ``time budget: brake: ...``, and the certificate is the final roll-out's, as always)."""
 
     name = "sem"
     # conflicts and certificates from the box pairs that can come within the safety distance
@@ -89,8 +95,12 @@ class SEMShield:
                  prediction_model: str = "idm-mobil", fallback: str | None = None, alpha=(1.0, 1.0, 0.5),
                  noise_std: float = 0.001, headway_time: float = 1.2, seed: int = 0,
                  frames_per_decision: int = FRAMES_PER_DECISION, dt: float = SIM_DT, hv_acceleration=None,
-                 hv_speed=None, hv_lane_changes=None) -> None:
+                 hv_speed=None, hv_lane_changes=None, time_budget_ms=None) -> None:
         check_common_config(horizon, safety_distance, intent_model, prediction_model)
+        self.time_budget_ms = check_time_budget(time_budget_ms)
+        self._deadline = Deadline(None)  # the current decision's
+        self._undecided: list[str] = []  # CAVs the current decision's budget left without a search
+        self._certificate_s = 0.0  # [s] the last decision's certificate (what the budget keeps for it)
         self.hv_bounds = hv_bounds(prediction_model, hv_acceleration, hv_speed, hv_lane_changes)
         self._occupancy_cache = None  # (scene, n_samples, dt, Occupancy) of the last decision
         if isinstance(frames_per_decision, bool) or not isinstance(frames_per_decision, (int, np.integer)) or not (
@@ -145,10 +155,14 @@ class SEMShield:
 
     # ------------------------------------------------------------------ correction
 
-    def correct(self, scene: Scene, actions=None) -> ShieldResult:
+    def correct(self, scene: Scene, actions=None, *, deadline: Deadline | None = None) -> ShieldResult:
+        """The paper's procedure on ``scene`` for the proposed ``actions`` (``deadline``: a budget already
+        running, e.g. the rest of the qp shield's; default: ``time_budget_ms`` from now)."""
+        self._deadline = Deadline(self.time_budget_ms) if deadline is None else deadline
         with Timer() as timer:
             proposed = cav_actions(scene, actions)
             final, states, crashed, targets, fallbacks, order, n_rollouts, separation = self._correct(scene, proposed)
+            decided = time.perf_counter()
             lanes = np.empty(crashed.shape, dtype=np.int64)  # highway-env's lane_index: the closest lane
             lanes[:, 0] = scene.lane
             lanes[:, 1:] = scene.road.closest_lane(states[:, 1:, :2], states[:, 1:, 2])
@@ -164,15 +178,31 @@ class SEMShield:
             if isinstance(separation, NearSeparation):  # the same certificates from the pairs that can matter
                 result = replace(result, certificates=near_certificates(scene, crashed, self.safety_distance,
                                                                         separation, fallbacks))
-        return replace(result, timing_ms=timer.ms)  # the certificate's own computation included
+            self._certificate_s = time.perf_counter() - decided
+        return self._timed(result, timer.ms)
+
+    def _timed(self, result: ShieldResult, ms: float) -> ShieldResult:
+        """``result`` with its time (the certificate's own computation included) and the budget's report."""
+        extra = {**result.extra, **self._deadline.report(ms, self._undecided)}
+        return replace(result, timing_ms=ms, extra=extra)
+
+    def prepare(self, scene: Scene) -> None:
+        """Build the simulator that decisions on ``scene``'s road and timing use, so that no decision pays for
+        it (:class:`~shieldpis.wrappers.ShieldWrapper` calls it at every reset); decisions are the same with or
+        without it."""
+        self._sim_for(scene)
+
+    def _sim_for(self, scene: Scene) -> Simulator | None:
+        if self.prediction_model not in ("idm-mobil", "bounded"):
+            return None
+        sim = self._simulator
+        if sim is None or sim.dt != self.dt or tuple(sim.grid) != scene.cav_target_speeds or not (
+                sim.road is scene.road or sim.road == scene.road):
+            sim = self._simulator = Simulator(scene.road, scene.cav_target_speeds, self.dt)
+        return sim
 
     def _rollouts(self, scene: Scene, sets: np.ndarray):
-        sim = None
-        if self.prediction_model in ("idm-mobil", "bounded"):
-            sim = self._simulator
-            if sim is None or sim.dt != self.dt or tuple(sim.grid) != scene.cav_target_speeds or not (
-                    sim.road is scene.road or sim.road == scene.road):
-                sim = self._simulator = Simulator(scene.road, scene.cav_target_speeds, self.dt)
+        sim = self._sim_for(scene)
         return rollout_action_sets(scene, sets, self.prediction_model, self.horizon, self.intent_model,
                                    self.frames_per_decision, self.dt, sim)
 
@@ -265,6 +295,8 @@ class SEMShield:
     def _correct(self, scene: Scene, proposed: np.ndarray):
         c_count = scene.n_cavs
         current = proposed.copy()
+        deadline, self._undecided = self._deadline, []
+        start = time.perf_counter()
         states, crashed, targets = self._rollouts(scene, current[None])
         state, crash, target = states[0], crashed[0], targets[0]
         n_rollouts = 1
@@ -276,14 +308,27 @@ class SEMShield:
         order = list(np.argsort(-self.priorities(scene), kind="stable"))
         conflicts, seps = self._conflicts(scene, states, crashed)
         conflict, separation = conflicts[0], seps[0]
+        # [s] one joint roll-out with its conflicts, as this decision measures it: the unit of the budget's
+        # estimates (a batch of K candidates: K units); the final certificate: what the last one took, at least
+        # a unit
+        unit = time.perf_counter() - start
         available = None
         decided: list[int] = []
         self.last_trace = []  # the actions after each CAV was decided, in priority order
-        for c in order:
+        for pos, c in enumerate(order):
             if conflict[c]:
                 available = available_actions(scene) if available is None else available
                 cands = np.array([a for a in CANDIDATE_ORDER if available[c, a]], dtype=np.int64)
+                if not deadline.allows(len(cands) * unit + max(unit, self._certificate_s)):  # brake and stop
+                    out = self._out_of_time(scene, current, order[pos:], conflict, available, fallbacks, unit)
+                    if out is not None:
+                        n_rollouts += 1
+                        state, crash, target, conflict, separation = out
+                    self.last_trace.append(current.copy())
+                    return current, state, crash, target, fallbacks, order, n_rollouts, separation
+                t0 = time.perf_counter()
                 b_states, b_crashed, b_targets, b_conflict, b_seps = self._candidates(scene, current, c, cands)
+                unit = max(unit, (time.perf_counter() - t0) / len(cands))
                 n_rollouts += len(cands)
                 keep = [h for h in decided if not conflict[h]]
                 acceptable = ~b_conflict[:, c] & ~b_conflict[:, keep].any(axis=1)
@@ -291,7 +336,9 @@ class SEMShield:
                 if acceptable.any():
                     pick = int(np.flatnonzero(acceptable)[np.argmax(margins[acceptable])])
                 else:
-                    exact = self._exact_pick(scene, current, c, cands, keep) if self.fallback == "exact" else None
+                    exact = None
+                    if self.fallback == "exact" and deadline.allows(len(cands) * unit + max(unit, self._certificate_s)):
+                        exact = self._exact_pick(scene, current, c, cands, keep)
                     if exact is not None:
                         pick = exact
                         label = "exact (certified under idm-mobil only)"
@@ -319,7 +366,12 @@ class SEMShield:
                 cands = np.array([a for a in CANDIDATE_ORDER if available[c, a] and a != current[c]], dtype=np.int64)
                 if not len(cands):
                     continue
+                if not deadline.allows(len(cands) * unit + max(unit, self._certificate_s)):
+                    # (the roll-out in hand is the current actions': it is the answer)
+                    return current, state, crash, target, fallbacks, order, n_rollouts, separation
+                t0 = time.perf_counter()
                 b_states, b_crashed, b_targets, b_conflict, b_seps = self._candidates(scene, current, c, cands)
+                unit = max(unit, (time.perf_counter() - t0) / len(cands))
                 n_rollouts += len(cands)
                 acceptable = ~b_conflict[:, c] & ~b_conflict[:, ~conflict].any(axis=1)
                 if acceptable.any():
@@ -332,6 +384,30 @@ class SEMShield:
                     self.last_repaired.append(scene.cav_ids[c])
                     repairing = bool(conflict.any())
         return current, state, crash, target, fallbacks, order, n_rollouts, separation
+
+    def _out_of_time(self, scene: Scene, current: np.ndarray, rest: list[int], conflict: np.ndarray,
+                     available: np.ndarray, fallbacks: dict, unit: float):
+        """The budget's fallback for the CAVs ``rest`` (the undecided ones, in priority order): each in conflict
+        takes its braking action (the lowest set-point it has), and one joint roll-out gives the state, the
+        conflicts and the certificate of the result; when even that roll-out does not fit, or nobody's action
+        changes, the actions stay as they are (the roll-out in hand is theirs) and None is returned. Changes
+        ``current`` and ``fallbacks`` in place."""
+        braking = {}
+        for c in (c for c in rest if conflict[c]):
+            cands = np.array([a for a in CANDIDATE_ORDER if available[c, a]], dtype=np.int64)
+            braking[c] = int(cands[int(np.argmin(set_points(scene, c, cands)))])
+        self._undecided = [scene.cav_ids[c] for c in braking]
+        if not any(current[c] != a for c, a in braking.items()) or not self._deadline.allows(
+                unit + max(unit, self._certificate_s)):
+            for c in braking:
+                fallbacks[scene.cav_ids[c]] = f"time budget: kept: {ACTIONS[current[c]]}"
+            return None
+        for c, a in braking.items():
+            current[c] = a
+            fallbacks[scene.cav_ids[c]] = f"time budget: brake: {ACTIONS[a]}"
+        states, crashed, targets = self._rollouts(scene, current[None])
+        conflicts, seps = self._conflicts(scene, states, crashed)
+        return states[0], crashed[0], targets[0], conflicts[0], seps[0]
 
 
 # ---------------------------------------------------------------------------------- helpers
