@@ -158,3 +158,25 @@ def test_budgeted_shields_are_kept_scene_by_scene_in_the_fast_env():
 
     assert batchable(make_shield("sem"))
     assert not batchable(make_shield("sem", time_budget_ms=10.0))
+
+
+@pytest.mark.parametrize("name", SHIELDS)
+def test_prepare_changes_no_decision(name):
+    """The wrapper prepares the shield at every reset; an episode's decisions are those of an unprepared
+    shield."""
+    runs = []
+    for prepare in (False, True):
+        env = ShieldWrapper(gym.make("merge-v0"), name)
+        if not prepare:
+            env.shield.prepare = None
+        obs, info = env.reset(seed=3)
+        steps = []
+        for k in range(12):
+            obs, _, terminated, truncated, info = env.step([3, 0, 4, 2, 1, 3][k % 6])
+            r = env.last_result
+            steps.append((r.actions, r.certificates, r.accelerations))
+            if terminated or truncated:
+                break
+        env.close()
+        runs.append(steps)
+    assert runs[0] == runs[1]

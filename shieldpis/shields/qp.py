@@ -440,15 +440,13 @@ class QPShield:
     # ------------------------------------------------------------------ pieces
 
     def prepare(self, scene: Scene) -> None:
-        """Build what decisions on ``scene``'s road and timing use (the OSQP workspace, the simulator, the SEM
-        fallback's simulator) and run one solve, so that no decision pays for it; decisions are the same with
-        or without it."""
-        n = self.horizon * self.frames_per_decision
-        solver = self._solver_for(n, scene)
+        """Build what decisions on ``scene``'s road and timing use (the OSQP workspace with its factorisation,
+        the simulator, the SEM fallback's simulator), so that no decision pays for it. Nothing is solved: the
+        workspace is the one the first decision would have built, so decisions are the same with or without
+        it."""
+        self._solver_for(self.horizon * self.frames_per_decision, scene)
         self._sim(scene)
         self._sem.prepare(scene)
-        solver.prob.warm_start(x=np.zeros(n))
-        solver.prob.solve(raise_error=False)
 
     def _solver_for(self, n: int, scene: Scene) -> OSQPSolver:
         key = (n, self.dt, self.time_headway, stop_headway(max(scene.cav_target_speeds), self.a_bounds[0]))
