@@ -150,6 +150,9 @@ def correct_state(shield, road: Road, state: TrafficState, n_cavs: np.ndarray, c
             sim = _simulator(shield, road, None if sim is None else tuple(sim.grid))
         return _sem_batch(shield, road, state, cav_cols, valid, codes, sim, keep_next=keep_next,
                           full_separation=False)
+    batched = _batched_elsewhere(shield)
+    if batched is not None:
+        return batched(shield, road, state, valid, codes, sim, keep_next)
     from shieldpis.envs.fast_merge import scene_of
 
     actions = codes.copy()
@@ -173,6 +176,17 @@ def correct_state(shield, road: Road, state: TrafficState, n_cavs: np.ndarray, c
             acc[k, i, : len(values)] = values
     decision = BatchDecision(actions, codes, certified, valid, accelerations=acc)
     return decision
+
+
+def _batched_elsewhere(shield):
+    """The batched ``correct_state`` of a shield whose batch lives in its own module (the FCL and QP
+    shields), or None: ``f(shield, road, state, valid, codes, sim, keep_next) -> BatchDecision``."""
+    from shieldpis.shields import batch_fcl, batch_qp
+
+    for module in (batch_fcl, batch_qp):
+        if module.batchable(shield):
+            return module.correct_state
+    return None
 
 
 # ---------------------------------------------------------------------------------- the batched SEM
@@ -459,10 +473,9 @@ class _Batch:
             self._available = _available(self.road, self.state, self.cav_cols, self.grid, tables)
         return self._available
 
-    def rollouts(self, rows: np.ndarray, sets: np.ndarray):
-        """Roll-outs of scenes ``rows (K,)`` with CAV actions ``sets (K, C)``; (states, crashed, targets, kept,
-        separation, conflict). Without ``full_separation`` the separation item is ``(K, C)``: whether the
-        certificate's rule fails for that CAV slot (some separation within the safety distance, or a crash)."""
+    def schedule(self, rows: np.ndarray, sets: np.ndarray) -> np.ndarray:
+        """The roll-outs' action schedule ``(K, horizon, V)`` of scenes ``rows (K,)`` with CAV actions ``sets
+        (K, C)`` (NO_ACTION: vehicles that are not CAVs, padded slots)."""
         k = len(rows)
         v = self.state.shape[1]
         schedule = np.full((k, self.shield.horizon, v), control.NO_ACTION, dtype=np.int64)
@@ -475,6 +488,14 @@ class _Batch:
             sched = np.swapaxes(action_schedule(sets, self.shield.horizon, self.shield.intent_model), 1, 2)
             kk, jj = np.nonzero(self.valid[rows])  # real CAV slots only: padded slots may alias a real column
             schedule[kk, :, self.cav_cols[rows][kk, jj]] = sched[kk, :, jj]
+        return schedule
+
+    def rollouts(self, rows: np.ndarray, sets: np.ndarray):
+        """Roll-outs of scenes ``rows (K,)`` with CAV actions ``sets (K, C)``; (states, crashed, targets, kept,
+        separation, conflict). Without ``full_separation`` the separation item is ``(K, C)``: whether the
+        certificate's rule fails for that CAV slot (some separation within the safety distance, or a crash)."""
+        k = len(rows)
+        schedule = self.schedule(rows, sets)
         every = k == self.e and np.array_equal(rows, self.rows_all)
         if self.threshold is not None and self.sim.exact_tables is not None:  # lean, in C: the tests in the run
             d = self.shield.safety_distance
@@ -591,16 +612,19 @@ class _Traces(_PerScene):
 
 def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, valid: np.ndarray,
                codes: np.ndarray, sim: Simulator, keep_next: bool, full_separation: bool = True,
-               loop: str = "auto") -> BatchDecision:
+               loop: str = "auto", batch_type=None) -> BatchDecision:
     """``SEMShield._correct`` for every scene of a batch (see the module docstring). Without
     ``full_separation`` (the env's path) only the separations that may be within the safety distance are
     computed, and the decision keeps no separation array (``separation`` None; the decisions and
     certificates are the same). There, with the compiled kernel, the decision loop (ranks and repair passes)
     runs in C, scene by scene (``_ckernel.sem_loop``: the same decisions, roll-outs and records); ``loop =
-    "python"`` runs the loop below instead."""
+    "python"`` runs the loop below instead. ``batch_type``: a :class:`_Batch` whose ``rollouts`` and ``margins``
+    are another shield's on the same procedure (:mod:`shieldpis.shields.batch_fcl`; the loop below)."""
     if loop not in ("auto", "python"):
         raise ValueError(f"loop: must be 'auto' or 'python', got {loop!r}")
-    b = _Batch(shield, road, state, cav_cols, valid, codes, sim, keep_next, full_separation)
+    if batch_type is not None and loop != "python":
+        raise ValueError("loop: another shield's batch runs the loop below ('python'), got 'auto'")
+    b = (batch_type or _Batch)(shield, road, state, cav_cols, valid, codes, sim, keep_next, full_separation)
     e, c = codes.shape
     rows_all = np.arange(e)
     states, crashed, targets, kept, sep, conflict = b.rollouts(rows_all, b.current)
