@@ -205,11 +205,14 @@ def test_correct_state_decides_and_certifies_as_the_per_scene_sem():
 
 
 def test_correct_state_asks_a_shield_that_is_not_batched_scene_by_scene_and_keeps_its_answers():
-    """For the fcl shield correct_state goes scene by scene: its actions, certificates and overrides are those
-    of ``correct`` on each scene."""
+    """For a shield without a batched path (the SEM under constant-velocity prediction) correct_state goes
+    scene by scene: its actions and certificates are those of ``correct`` on each scene."""
+    from shieldpis.shields.batch import batchable
+
     fast = FastMergeEnv(10, config={"mode": "hard", "traffic": "heterogeneous"})
     fast.reset(seed=21)
-    shield = make_shield("fcl", seed=1)
+    shield = make_shield("sem", seed=1, prediction_model="constant-velocity")
+    assert not batchable(shield)
     certified = uncertified = 0
     for a in _random_actions(fast, 21, 15):
         out = correct_state(shield, fast.road, fast.state, fast.n_cavs, a, fast.sim)
@@ -417,6 +420,24 @@ def test_bench_sim_reports_the_issues_json_layout_and_both_long_runs(shield):
             assert run["env_steps"] >= 64 and len(run["rss_bytes"]) >= 10 and run["num_envs"] == 4
         assert any(line.startswith("long run, SEM:") for line in lines)
         assert any(line.startswith("long run:") for line in lines)
+
+
+def test_bench_sim_times_several_shields_side_by_side_with_their_ratios():
+    """``bench sim --shield sem,fcl,qp``: every shield's figures from the same interleaved slices, and each
+    one's env-steps/s over the first one's at every E (``ratios["4"]["fcl/sem"]``), in the table too."""
+    from shieldpis.envs.fast_bench import bench_sim, format_sim
+
+    figures = bench_sim(sizes=(1, 4), seconds=0.03, rounds=1, shield=("sem", "fcl", "qp"))
+    assert figures["shields"] == ["sem", "fcl", "qp"] and figures["shield"] == "sem"
+    for e, row in figures["fast"].items():
+        assert set(row) == {"none", "sem", "fcl", "qp"}
+        assert figures["ratios"][e] == {"fcl/sem": row["fcl"] / row["sem"], "qp/sem": row["qp"] / row["sem"]}
+    lines = format_sim(figures)
+    assert "FCL/SEM" in lines[1] and "QP/SEM" in lines[1] and "FCL" in lines[1]
+    row = next(line for line in lines if line.startswith("fast, E = 4"))
+    assert row.split()[-1] == f"{figures['ratios']['4']['qp/sem']:.3f}"
+    with pytest.raises(ValueError, match="shield"):
+        bench_sim(sizes=(1,), seconds=0.01, rounds=1, shield=("sem", "sem"))
 
 
 def test_shielded_parity_compares_the_shields_decisions_and_names_a_divergence(monkeypatch):

@@ -772,8 +772,8 @@ def test_the_batched_margins_find_the_second_obstacle_of_a_road_as_a_leader():
 
 
 def test_correct_state_without_a_simulator_and_with_the_qp_profiles():
-    """``correct_state`` builds its own simulator when given none; a shield without a batched path (qp) is
-    asked scene by scene, and its profiles come back as float overrides, NaN where a CAV has none."""
+    """``correct_state`` builds its own simulator when given none; the qp shield's profiles come back as
+    float overrides, NaN where a CAV has none."""
     from shieldpis.models.state import TrafficState
     from shieldpis.shields.batch import correct_state
 

@@ -320,10 +320,10 @@ def format_shield(figures: dict) -> list[str]:
 
 
 def bench_sim(seconds: float = 3.0, seed: int = 0, steps: int | None = None, progress=None,
-              shield: str = "sem") -> dict:
+              shield="sem") -> dict:
     """``shieldpis bench sim``: env-steps/s of the reference env and of the fast simulator (E = 1, 16, 64,
-    256), without and with the SEM (or ``shield``), hard mode, one core; memory per scene; optionally long
-    runs (:mod:`shieldpis.envs.fast_bench`)."""
+    256), without and with the SEM (or ``shield``: a name or several, timed side by side with their ratios to
+    the first), hard mode, one core; memory per scene; optionally long runs (:mod:`shieldpis.envs.fast_bench`)."""
     from shieldpis.envs import fast_bench
 
     return fast_bench.bench_sim(seconds=seconds, seed=seed, steps=steps, progress=progress, shield=shield)

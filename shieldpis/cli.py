@@ -95,7 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("what", choices=("models", "parity", "shield", "episodes", "sim", "parity-sim", "scale"),
                        help="which benchmark")
     bench.add_argument("--shield", action="append",
-                       help="episodes: shields to compare (default: none and sem); sim: the shield (default: sem); "
+                       help="episodes: shields to compare (default: none and sem); sim: the shields, comma-separated, timed side "
+                            "by side with their ratios to the first (default: sem); "
                             "parity-sim: compare with this shield on both sides (default: none)")
     bench.add_argument("--json", action="store_true", help="shield / episodes: print one JSON object")
     bench.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -263,11 +264,13 @@ def _cmd_bench(args) -> int:
     elif args.what == "sim":
         from shieldpis.shields import registered_shields
 
-        shields = args.shield or ["sem"]
-        if len(shields) > 1 or shields[0] == "none" or shields[0] not in registered_shields():
-            raise BadInput(f"shield: sim takes one registered shield other than none (known: "
-                           f"{[name for name in registered_shields() if name != 'none']}), got {shields}")
-        figures = bench.bench_sim(args.seconds, args.seed, args.steps, shield=shields[0])
+        shields = [name.strip() for arg in (args.shield or ["sem"]) for name in arg.split(",")]
+        if (not shields or "none" in shields or len(set(shields)) != len(shields)
+                or any(name not in registered_shields() for name in shields)):
+            raise BadInput(f"shield: sim takes registered shields other than none, each once, comma-separated or "
+                           f"repeated (known: {[name for name in registered_shields() if name != 'none']}), "
+                           f"got {shields}")
+        figures = bench.bench_sim(args.seconds, args.seed, args.steps, shield=tuple(shields))
         lines = [json.dumps(figures)] if args.json else bench.format_sim(figures)
     elif args.what == "parity-sim":
         shield = None

@@ -13,7 +13,8 @@ episodes with seeded random actions (resets included, as training sees them):
   when building and running E = 256;
 - with ``steps``: long runs of E = 256 scenes for that many env-steps, without a shield and with the SEM,
   the resident set sampled ten times (after a warm-up), to show that it does not grow;
-- with ``shield``: another registered shield in the SEM's place (its name the key of the shielded figures).
+- with ``shield``: another registered shield in the SEM's place (its name the key of the shielded figures), or
+  several (``sem,fcl,qp``), timed side by side, with each one's ratio to the first.
 """
 
 from __future__ import annotations
@@ -169,13 +170,17 @@ def long_run(steps: int, e: int = 256, seed: int = 0, mode: str = "hard", shield
 
 
 def bench_sim(sizes=SIZES, seconds: float = 3.0, seed: int = 0, mode: str = "hard", steps: int | None = None,
-              progress=None, rounds: int = 10, shield: str = "sem") -> dict:
+              progress=None, rounds: int = 10, shield="sem") -> dict:
     """The ``shieldpis bench sim`` figures (module docstring): ``seconds`` of timing per simulator, in
-    ``rounds`` interleaved slices; the shielded columns with ``shield`` (a registered name; its key in the
-    figures)."""
+    ``rounds`` interleaved slices; the shielded columns with ``shield`` (a registered name, or several: their
+    keys in the figures, timed side by side in the same slices). With several shields, ``ratios`` holds each
+    one's env-steps/s over the first one's, per number of scenes (``"fcl/sem"``)."""
     say = progress or (lambda text: None)
+    shields = (shield,) if isinstance(shield, str) else tuple(shield)
+    if not shields or len(set(shields)) != len(shields) or "none" in shields:
+        raise ValueError(f"shield: one or more distinct registered shields other than none, got {list(shields)}")
     memory = memory_per_env(max(sizes), seed, mode)
-    kinds = ("none", shield)
+    kinds = ("none",) + shields
     with _one_core() as core:
         say("setting up")
         runners = {("reference", k): _Reference(None if k == "none" else k, seed, mode) for k in kinds}
@@ -188,28 +193,50 @@ def bench_sim(sizes=SIZES, seconds: float = 3.0, seed: int = 0, mode: str = "har
                    "fast": {str(e): {k: rates[(str(e), k)] for k in kinds} for e in sizes}, "core": core}
         figures["speedup"] = {str(e): {k: figures["fast"][str(e)][k] / figures["reference"][k] for k in kinds}
                               for e in sizes}
+        if len(shields) > 1:
+            base = shields[0]
+            figures["ratios"] = {str(e): {f"{k}/{base}": figures["fast"][str(e)][k] / figures["fast"][str(e)][base]
+                                          for k in shields[1:]} for e in sizes}
         figures["memory"] = memory
         if steps:
-            say(f"long runs, {steps} env-steps, without a shield and with {shield}")
+            say(f"long runs, {steps} env-steps, without a shield and with {shields[0]}")
             figures["long_run"] = long_run(steps, max(sizes), seed, mode)
-            figures[f"long_run_{shield}"] = long_run(steps, max(sizes), seed, mode, shield=shield)
+            figures[f"long_run_{shields[0]}"] = long_run(steps, max(sizes), seed, mode, shield=shields[0])
     figures["mode"], figures["seconds_per_measurement"], figures["rounds"] = mode, seconds, rounds
-    figures["shield"] = shield
+    figures["shield"] = shields[0]
+    figures["shields"] = list(shields)
     return figures
 
 
 def format_sim(figures: dict) -> list[str]:
     ref = figures["reference"]
-    shield = figures.get("shield", "sem")
-    label = shield.upper()
+    shields = figures.get("shields") or [figures.get("shield", "sem")]
+    head = f"{'simulator':<28}{'no shield':>12}{'x ref':>8}"
+    row_ref = f"{'reference env (highway-env)':<28}{ref['none']:>12.0f}{1:>8.1f}"
+    for shield in shields:
+        label = shield.upper()
+        head += f"{label:>12}{'x ref+' + label:>11}"
+        row_ref += f"{ref[shield]:>12.1f}{1:>11.1f}"
+    ratios = figures.get("ratios")
+    if ratios:
+        names = list(next(iter(ratios.values())))
+        head += "".join(f"{name.upper():>10}" for name in names)
     lines = [f"shieldpis bench sim: env-steps/s, {figures['mode']} mode, random actions, one core "
              f"({figures['seconds_per_measurement']:.0f} s per figure in {figures['rounds']} interleaved slices)",
-             f"{'simulator':<28}{'no shield':>12}{'x ref':>8}{label:>12}{'x ref+' + label:>11}",
-             f"{'reference env (highway-env)':<28}{ref['none']:>12.0f}{1:>8.1f}{ref[shield]:>12.1f}{1:>11.1f}"]
+             head, row_ref]
     for e, row in figures["fast"].items():
         up = figures["speedup"][e]
-        lines.append(f"{'fast, E = ' + e:<28}{row['none']:>12.0f}{up['none']:>8.1f}{row[shield]:>12.1f}"
-                     f"{up[shield]:>11.1f}")
+        line = f"{'fast, E = ' + e:<28}{row['none']:>12.0f}{up['none']:>8.1f}"
+        for shield in shields:
+            line += f"{row[shield]:>12.1f}{up[shield]:>11.1f}"
+        if ratios:
+            line += "".join(f"{value:>10.3f}" for value in ratios[e].values())
+        lines.append(line)
+    if ratios:
+        lines.append(f"{', '.join(name.upper() for name in names)}: env-steps/s of the fast simulator with each "
+                     f"shield over that with {shields[0].upper()}, timed in the same slices")
+    shield = shields[0]
+    label = shield.upper()
     mem = figures["memory"]
     lines.append(f"memory per scene (E = {mem['num_envs']}): state {mem['state_bytes_per_env'] / 1024:.2f} KiB, "
                  f"held by the env {mem['held_bytes_per_env'] / 1024:.1f} KiB, peak while stepping "
