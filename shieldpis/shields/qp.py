@@ -419,6 +419,7 @@ class QPShield:
         self._frames, self._dt = int(frames_per_decision), float(dt)
         self._solver: OSQPSolver | None = None
         self._simulator: Simulator | None = None
+        self._scene_cache = None  # (scene, its TrafficState, {(CAV, action): its own states}) of the last scene
 
     # the wrapper sets the timing; the SEM fallback must predict with the same
     @property
@@ -467,13 +468,32 @@ class QPShield:
         schedule = np.full((1, self.horizon, v), -1, dtype=np.int64)
         schedule[0][:, scene.cav_indices] = action_schedule(actions, self.horizon, self.intent_model).T
         override = acc[None] if np.isfinite(acc).any() else None
-        states, crashed, lanes, targets, _ = joint_rollout_state(self._sim(scene), TrafficState.from_scene(scene),
+        states, crashed, lanes, targets, _ = joint_rollout_state(self._sim(scene), self._state_of(scene),
                                                                  schedule, self.frames_per_decision, override)
         return Trajectories(scene.ids, states[0], crashed[0], lanes[0], targets[0], self.dt, self.prediction_model)
 
+    def _state_of(self, scene: Scene) -> TrafficState:
+        """``TrafficState.from_scene(scene)``, built once per scene (a decision rolls the scene out many times)."""
+        hit = self._scene_cache
+        if hit is None or hit[0] is not scene:
+            hit = self._scene_cache = (scene, TrafficState.from_scene(scene), {})
+        return hit[1]
+
     def _cav_states(self, scene: Scene, i: int, action: int, acc: np.ndarray | None) -> np.ndarray:
         """Exact states ``(N + 1, 4)`` of CAV ``i`` under ``action`` and optional overrides (a CAV reacts to
-        nobody; collisions aside, this is its trajectory in any joint roll-out)."""
+        nobody; collisions aside, this is its trajectory in any joint roll-out). Without overrides, computed
+        once per scene, CAV, action and timing (the passes and the fallbacks' starts ask again; a copy is
+        returned)."""
+        if acc is None:
+            self._state_of(scene)
+            memo = self._scene_cache[2]
+            key = (i, int(action), self.dt, self.frames_per_decision, self.horizon, self.intent_model)
+            if key not in memo:
+                memo[key] = self._cav_states_of(scene, i, action, None)
+            return memo[key].copy()
+        return self._cav_states_of(scene, i, action, acc)
+
+    def _cav_states_of(self, scene: Scene, i: int, action: int, acc: np.ndarray | None) -> np.ndarray:
         idx = np.array([i])
         states, _, _ = rollout_cavs(
             scene.road, scene.x[idx], scene.y[idx], scene.heading[idx], scene.speed[idx], scene.length[idx],
@@ -572,8 +592,15 @@ class QPShield:
         starting the procedure from one CAV's other available action (its QP then linearised on that
         action's joint roll-out, the others reacting to it; a dropped lane change, say, ends at the proposed
         IDLE with a profile the proposal's own roll-out did not lead to). ``extra["linearised_on"]`` names
-        the start. This is what keeps a certified correction of such a scene a fixed point of the shield."""
-        for cid, a, outcome in self._single_changes(scene, proposed, acc0, range(scene.n_cavs)):
+        the start. This is what keeps a certified correction of such a scene a fixed point of the shield.
+
+        Only the starts whose outcome can keep every proposed action are run: ``_correct`` changes an action
+        only by dropping a lane change to IDLE, so the start must be a lane change of a CAV that proposed
+        IDLE (any other start ends at an action that is not the proposal's, and would be discarded)."""
+        def keeps(c: int, a: int) -> bool:
+            return proposed[c] == IDLE and a in (LANE_LEFT, LANE_RIGHT)
+
+        for cid, a, outcome in self._single_changes(scene, proposed, acc0, range(scene.n_cavs), keeps):
             if not np.array_equal(outcome["actions"], proposed):
                 continue
             found = self._result(scene, proposed, outcome, acc0)
@@ -581,14 +608,14 @@ class QPShield:
                 return replace(found, extra={**found.extra, "linearised_on": {cid: ACTIONS[a]}})
         return None
 
-    def _single_changes(self, scene: Scene, base: np.ndarray, acc0: np.ndarray, cavs):
+    def _single_changes(self, scene: Scene, base: np.ndarray, acc0: np.ndarray, cavs, wanted=None):
         """``(cav id, action, outcome of _correct)`` for each other available action of each CAV in ``cavs``
-        (indices, in order), the other CAVs at ``base`` with their profiles in ``acc0`` (the changed CAV
-        without one); lazily, so a caller that stops early pays no more."""
+        (indices, in order; with ``wanted(c, a)``, only those it accepts), the other CAVs at ``base`` with their
+        profiles in ``acc0`` (the changed CAV without one); lazily, so a caller that stops early pays no more."""
         mask = available_actions(scene)
         for c in cavs:
             for a in np.flatnonzero(mask[c]):
-                if a != base[c]:
+                if a != base[c] and (wanted is None or wanted(c, int(a))):
                     if not self._deadline.allows(4 * self._unit):  # a start and the fallback after it
                         return
                     start, start_acc = base.copy(), acc0.copy()
