@@ -93,26 +93,28 @@ def test_the_envs_batched_fcl_keeps_the_next_state_of_the_executed_actions():
     assert ended > 0 and changed > 0
 
 
-@pytest.mark.parametrize("config", [{"seed": 2}, {"seed": 5, "safety_distance": 0.5}])
-def test_the_envs_batched_qp_decides_certifies_and_profiles_as_the_per_scene_qp(config):
+@pytest.mark.parametrize("scenes, steps, reset, config", [(48, 40, 3, {"seed": 2}),
+                                                         (16, 15, 21, {"seed": 5, "safety_distance": 0.5})])
+def test_the_envs_batched_qp_decides_certifies_and_profiles_as_the_per_scene_qp(scenes, steps, reset, config):
     """Every step, correct_state's actions, certificates and acceleration profiles (to the bit) are those of
-    ``QPShield.correct`` on each scene in order; the conflict-free scenes are settled without ``correct``;
-    the SEM generator ends where the per-scene one does."""
-    fast = FastMergeEnv(16, config={"mode": "hard", "traffic": "heterogeneous"})
-    fast.reset(seed=21)
+    ``QPShield.correct`` on each scene in order, into the later phases of the episodes (queues at the merge,
+    several CAVs solved in one pass); ``correct`` is asked for the fallback scenes only; the SEM generator ends
+    where the per-scene one does."""
+    fast = FastMergeEnv(scenes, config={"mode": "hard", "traffic": "heterogeneous"})
+    fast.reset(seed=reset)
     batched, one = make_shield("qp", **config), make_shield("qp", **config)
     asked = []
     real = batched.correct
     batched.correct = lambda scene, actions=None: asked.append(1) or real(scene, actions)
     profiles = 0
-    for a in np.random.default_rng(config["seed"]).integers(0, 5, size=(15, fast.num_envs, fast.max_cavs)):
+    for a in np.random.default_rng(reset).integers(0, 5, size=(steps, fast.num_envs, fast.max_cavs)):
         want = _per_scene(one, fast, a)
         out = correct_state(batched, fast.road, fast.state, fast.n_cavs, a, fast.sim)
         _assert_same(out, want, fast.n_cavs)
         profiles += sum(len(p) for _, _, p in want)
         fast.step(a)
     assert profiles > 0
-    assert 0 < len(asked) < 15 * fast.num_envs  # the conflict-free scenes were not asked
+    assert len(asked) < steps * fast.num_envs  # the lockstep decides the scenes whose QP outcome is certified
     assert np.array_equal(batched._sem.rng.normal(size=4), one._sem.rng.normal(size=4))
 
 
@@ -240,3 +242,44 @@ def test_the_batched_fcl_conflicts_include_a_pass_through_between_samples():
         got = batch_fcl.conflicts(shield, scene.road, TrafficState.from_scenes([scene]), np.array([0]),
                                   np.arange(2)[None], np.ones((1, 2), dtype=bool), states, crashed)
         assert got[0].tolist() == want
+
+
+def test_the_envs_batched_qp_asks_correct_only_for_the_scenes_its_fallbacks_decide():
+    """A batch of a scene the QP brakes with a profile, one where no profile stops before the merge-lane end
+    (the SEM fallback decides), a conflict-free one, the first again and a queue of two CAVs both braked (the
+    the second in priority solved on the first's new trajectory): correct_state gives each the per-scene
+    answer, asks ``correct`` for the fallback scene only (from the generator's state at that scene), and leaves
+    the generator where four per-scene decisions leave it."""
+    from .handmade import _cav, _hv, _scene
+
+    closing = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),
+                      _cav(150.0, 0.0, 25.0, ["a", "b", 0], id="cav1", target_speed=25.0),
+                      _hv("hv0", 222.0, 0.0, 12.0, ["a", "b", 0])], {"cav0": 3, "cav1": 1})
+    too_fast = _scene([_cav(395.0, 4.0, 25.0, ["b", "c", 1])], {"cav0": 1})
+    free = _scene([_cav(100.0, 0.0, 20.0, ["a", "b", 0], target_speed=20.0)], {"cav0": 1})
+    queue = _scene([_cav(200.0, 0.0, 25.0, ["a", "b", 0], target_speed=25.0),  # cav0's QP reads cav1's profile
+                    _cav(192.0, 0.0, 25.0, ["a", "b", 0], id="cav1", target_speed=25.0),
+                    _hv("hv0", 222.0, 0.0, 12.0, ["a", "b", 0])], {"cav0": 3, "cav1": 3})
+    batch = [closing, too_fast, free, closing, queue]
+    n_cavs = np.array([sc.n_cavs for sc in batch])
+    codes = np.array([[3, 1], [1, 1], [1, 1], [3, 1], [3, 3]])
+    shield, one = make_shield("qp", seed=4), make_shield("qp", seed=4)
+    asked = []
+    real = shield.correct
+    shield.correct = lambda scene, actions=None: asked.append(scene.x[0]) or real(scene, actions)
+    road = batch[0].road
+    out = correct_state(shield, road, TrafficState.from_scenes(batch), n_cavs, codes,
+                        Simulator(road, batch[0].cav_target_speeds))
+    want = []
+    for k, sc in enumerate(batch):
+        result = one.correct(sc, {f"cav{i}": int(codes[k, i]) for i in range(sc.n_cavs)})
+        want.append(([result.actions[f"cav{i}"] for i in range(sc.n_cavs)],
+                     [result.certificates[f"cav{i}"].certified for i in range(sc.n_cavs)],
+                     {i: list(result.accelerations[f"cav{i}"]) for i in range(sc.n_cavs)
+                      if result.accelerations and f"cav{i}" in result.accelerations}))
+        if k == 1:
+            assert result.extra["fallback"] == "sem"
+    _assert_same(out, want, n_cavs)
+    assert want[0][2] and want[3][2] and len(want[4][2]) == 2  # profiles, from the lockstep
+    assert asked == [395.0]
+    assert np.array_equal(shield._sem.rng.normal(size=4), one._sem.rng.normal(size=4))

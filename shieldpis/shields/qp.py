@@ -38,8 +38,10 @@ matrices depend only on (N, dt, T_h, T_s) and are built once; each call updates 
 OSQP. Infeasible means: no profile within the bounds avoids contact (or keeps the headway rows) under the
 linear model.
 
-The procedure, in the SEM's priority order (:meth:`SEMShield.priorities`), on the joint roll-out of the
-current actions and overrides (the CAVs of higher priority with their decided profiles):
+The priorities (:meth:`SEMShield.priorities`) are drawn once per decision; every stage below orders the CAVs
+by them, the SEM fallback included (its generator replays the decision's draw). The procedure, in that
+priority order, on the joint roll-out of the current actions and overrides (the CAVs of higher priority with
+their decided profiles):
 
 1. a CAV conflict-free on the current joint roll-out (SAT, safety distance, the simulator's crash rule)
    keeps its proposal, untouched;
@@ -170,7 +172,8 @@ def _matrices(n: int, dt: float, time_headway: float, stop_headway: float) -> li
 
 class OSQPSolver:
     """OSQP on the condensed QP, set up once per (N, dt, T_h, T_s); each :meth:`solve` updates q, l, u and
-    warm starts from the reference profile (clipped to the bounds), keeping the previous dual."""
+    starts from the reference profile (clipped to the bounds), a zero dual and the set-up rho: the answer to
+    an instance does not depend on the solves before it (so scenes may be solved in any order)."""
 
     def __init__(self, n: int, dt: float, time_headway: float, stop_headway: float,
                  settings: dict | None = None) -> None:
@@ -188,6 +191,8 @@ class OSQPSolver:
         self.prob.setup(sparse.triu(sparse.eye(n), format="csc"), np.zeros(n), a.copy(),
                         np.full(4 * n + 1, -np.inf), np.full(4 * n + 1, np.inf), **(settings or OSQP_SETTINGS))
         self.n = n
+        self.rho = float(self.prob.settings.rho)
+        self.y0 = np.zeros(4 * n + 1)
         self.refined = False  # whether the last solve's answer came from the active-set refinement
 
     def bounds(self, inst: QPInstance) -> tuple[np.ndarray, np.ndarray]:
@@ -218,7 +223,11 @@ class OSQPSolver:
         if np.any(lo > hi) or np.any(self.zero_row & ((lo > 0) | (hi < 0))):
             return "primal infeasible", None, 0  # crossing bounds, or a row that is 0 for every profile (ds_1)
         self.prob.update(q=-inst.a_ref, l=lo, u=hi)
-        self.prob.warm_start(x=np.clip(inst.a_ref, *inst.a_bounds))
+        # every solve from the same point: rho as set up (OSQP adapts it during a solve and keeps it), the
+        # primal at the clipped reference, the dual at 0, so that an answer is a function of its instance
+        # alone, whatever was solved before
+        self.prob.update_settings(rho=self.rho)
+        self.prob.warm_start(x=np.clip(inst.a_ref, *inst.a_bounds), y=self.y0)
         res = self.prob.solve(raise_error=False)
         status = res.info.status
         if status not in ("solved", "primal infeasible", "dual infeasible"):  # stopped short: max_iter, inaccurate
@@ -521,13 +530,16 @@ class QPShield:
             proposed = cav_actions(scene, actions)
             acc0 = self._proposed_profiles(scene, accelerations)
             self._unit = 0.0
-            outcome = self._correct(scene, proposed, acc0)
+            drawn = self._sem.rng.bit_generator.state  # the generator before the decision's one draw
+            order = list(np.argsort(-self._sem.priorities(scene), kind="stable")) if scene.n_cavs else []
+            outcome = self._correct(scene, proposed, acc0, order)
             result = self._result(scene, proposed, outcome, acc0)
             if result is None:
-                result = self._keeping(scene, proposed, acc0)
+                result = self._keeping(scene, proposed, acc0, order)
             if result is None:
                 if deadline.allows(3 * self._unit):
-                    result = self._improve(scene, proposed, acc0, self._fallback(scene, proposed, acc0, outcome))
+                    fallback = self._fallback(scene, proposed, acc0, outcome, drawn)
+                    result = self._improve(scene, proposed, acc0, fallback, order)
                 else:
                     result = self._out_of_time(scene, proposed, acc0, outcome)
         extra = {**result.extra, **deadline.report(timer.ms)}
@@ -587,7 +599,7 @@ class QPShield:
                                  f"a_max = {hi:g} m/s2")
         return check_override_values(values, n, where)
 
-    def _keeping(self, scene: Scene, proposed: np.ndarray, acc0: np.ndarray) -> ShieldResult | None:
+    def _keeping(self, scene: Scene, proposed: np.ndarray, acc0: np.ndarray, order) -> ShieldResult | None:
         """When the proposal's own QP fails: a certified outcome that keeps every proposed action, found by
         starting the procedure from one CAV's other available action (its QP then linearised on that
         action's joint roll-out, the others reacting to it; a dropped lane change, say, ends at the proposed
@@ -600,7 +612,7 @@ class QPShield:
         def keeps(c: int, a: int) -> bool:
             return proposed[c] == IDLE and a in (LANE_LEFT, LANE_RIGHT)
 
-        for cid, a, outcome in self._single_changes(scene, proposed, acc0, range(scene.n_cavs), keeps):
+        for cid, a, outcome in self._single_changes(scene, proposed, acc0, order, range(scene.n_cavs), keeps):
             if not np.array_equal(outcome["actions"], proposed):
                 continue
             found = self._result(scene, proposed, outcome, acc0)
@@ -608,7 +620,7 @@ class QPShield:
                 return replace(found, extra={**found.extra, "linearised_on": {cid: ACTIONS[a]}})
         return None
 
-    def _single_changes(self, scene: Scene, base: np.ndarray, acc0: np.ndarray, cavs, wanted=None):
+    def _single_changes(self, scene: Scene, base: np.ndarray, acc0: np.ndarray, order, cavs, wanted=None):
         """``(cav id, action, outcome of _correct)`` for each other available action of each CAV in ``cavs``
         (indices, in order; with ``wanted(c, a)``, only those it accepts), the other CAVs at ``base`` with their
         profiles in ``acc0`` (the changed CAV without one); lazily, so a caller that stops early pays no more."""
@@ -621,7 +633,7 @@ class QPShield:
                     start, start_acc = base.copy(), acc0.copy()
                     start[c] = a
                     start_acc[:, scene.cav_indices[c]] = np.nan
-                    yield scene.cav_ids[c], int(a), self._correct(scene, start, start_acc)
+                    yield scene.cav_ids[c], int(a), self._correct(scene, start, start_acc, order)
 
     def _result(self, scene: Scene, proposed: np.ndarray, outcome: dict, acc0: np.ndarray) -> ShieldResult | None:
         """The certified result of a QP outcome; None (and the reason in the outcome) when it has none."""
@@ -638,7 +650,8 @@ class QPShield:
             return None
         return result
 
-    def _improve(self, scene: Scene, proposed: np.ndarray, acc0: np.ndarray, result: ShieldResult) -> ShieldResult:
+    def _improve(self, scene: Scene, proposed: np.ndarray, acc0: np.ndarray, result: ShieldResult,
+                 order) -> ShieldResult:
         """After the SEM fallback, a CAV it left uncertified tries each of its other available actions (the
         other CAVs at the result's actions) through the QP path; the first that certifies every CAV is taken
         (``extra["fallback"] = "alternative"``). The SEM judges discrete actions under their own speed
@@ -649,7 +662,8 @@ class QPShield:
         stuck = [c for c, cert in enumerate(certs)  # uncertified, and not by a conflict no action removes
                  if not cert.certified and not (cert.first_conflict is not None and cert.first_conflict[0] == 0)]
         none = np.full_like(acc0, np.nan)  # the SEM's actions, without profiles
-        for cid, a, outcome in self._single_changes(scene, cav_actions(scene, result.actions), none, stuck):
+        base = cav_actions(scene, result.actions)
+        for cid, a, outcome in self._single_changes(scene, base, none, order, stuck):
             found = self._result(scene, proposed, outcome, acc0)
             if found is not None:
                 extra = {**found.extra, "fallback": "alternative", "alternative": {cid: ACTIONS[a]},
@@ -657,8 +671,17 @@ class QPShield:
                 return replace(found, extra=extra)
         return result
 
-    def _fallback(self, scene: Scene, proposed: np.ndarray, acc0: np.ndarray, outcome: dict) -> ShieldResult:
-        sem = self._sem.correct(scene, proposed, deadline=self._deadline)
+    def _fallback(self, scene: Scene, proposed: np.ndarray, acc0: np.ndarray, outcome: dict, drawn) -> ShieldResult:
+        """The SEM's result on the same scene and proposal, its priorities the decision's own: its generator
+        replays the decision's draw (``drawn``: the state before it), the shield's generator left after it."""
+        main = self._sem.rng
+        replay = np.random.Generator(type(main.bit_generator)())
+        replay.bit_generator.state = drawn
+        self._sem.rng = replay
+        try:
+            sem = self._sem.correct(scene, proposed, deadline=self._deadline)
+        finally:
+            self._sem.rng = main
         certs = {cid: replace(c, fallback="sem" if c.fallback is None else f"sem, {c.fallback}")
                  for cid, c in sem.certificates.items()}
         extra = dict(outcome["extra"])
@@ -668,7 +691,9 @@ class QPShield:
         return replace(sem, shield=self.name, certificates=certs, extra=extra,
                        proposed_accelerations=_profiles(scene, acc0) or None)
 
-    def _correct(self, scene: Scene, proposed: np.ndarray, acc0: np.ndarray) -> dict:
+    def _correct(self, scene: Scene, proposed: np.ndarray, acc0: np.ndarray, order) -> dict:
+        """The QP procedure (module docstring, steps 1-3) from the actions ``proposed`` and profiles ``acc0``,
+        the CAVs in priority ``order`` (the decision's)."""
         n = self.horizon * self.frames_per_decision
         cav = scene.cav_indices
         current = proposed.copy()
@@ -682,7 +707,6 @@ class QPShield:
         out = {"actions": current, "traj": traj, "accelerations": _profiles(scene, acc), "separation": separation,
                "fallback_reason": None, "extra": {},
                "first": {"traj": traj, "conflict": conflict, "separation": separation}}
-        order = list(np.argsort(-self._sem.priorities(scene), kind="stable")) if len(cav) else []
         out["extra"] = {"priority_order": [scene.cav_ids[c] for c in order], "qp": reports}
         if not conflict.any():
             out["extra"].update(rollouts=rollouts, passes=0)
