@@ -283,3 +283,19 @@ def test_the_envs_batched_qp_asks_correct_only_for_the_scenes_its_fallbacks_deci
     assert want[0][2] and want[3][2] and len(want[4][2]) == 2  # profiles, from the lockstep
     assert asked == [395.0]
     assert np.array_equal(shield._sem.rng.normal(size=4), one._sem.rng.normal(size=4))
+
+
+@pytest.mark.parametrize("name", ["fcl", "qp"])
+def test_a_shield_with_a_time_budget_is_asked_scene_by_scene(name):
+    """A per-decision time budget is kept by ``correct``: such a shield has no batched path, and correct_state
+    asks it scene by scene."""
+    shield = make_shield(name, time_budget_ms=50.0)
+    assert not (batch_fcl if name == "fcl" else batch_qp).batchable(shield)
+    assert (batch_fcl if name == "fcl" else batch_qp).batchable(make_shield(name))
+    fast = FastMergeEnv(3, config={"mode": "hard"})
+    fast.reset(seed=1)
+    asked = []
+    real = shield.correct
+    shield.correct = lambda scene, actions=None: asked.append(1) or real(scene, actions)
+    correct_state(shield, fast.road, fast.state, fast.n_cavs, np.ones((3, fast.max_cavs), dtype=np.int64), fast.sim)
+    assert len(asked) == 3

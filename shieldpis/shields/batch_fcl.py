@@ -41,10 +41,12 @@ PRUNE_MARGIN = 1e-6  # [m] slack of the far-pair bound over the kernels' roundin
 
 
 def batchable(shield) -> bool:
-    """Whether the batched FCL path applies: the FCL shield itself, prediction model ``idm-mobil``."""
+    """Whether the batched FCL path applies: the FCL shield itself, prediction model ``idm-mobil``, without a
+    per-decision ``time_budget_ms`` (a budget is kept scene by scene, by ``correct``)."""
     from shieldpis.shields.fcl import FCLShield
 
-    return type(shield) is FCLShield and shield.prediction_model == "idm-mobil"
+    return (type(shield) is FCLShield and shield.prediction_model == "idm-mobil"
+            and getattr(shield, "time_budget_ms", None) is None)
 
 
 def correct_state(shield, road, state: TrafficState, valid: np.ndarray, codes: np.ndarray, sim, keep_next: bool):
