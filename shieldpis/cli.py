@@ -95,8 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("what", choices=("models", "parity", "shield", "episodes", "sim", "parity-sim", "scale"),
                        help="which benchmark")
     bench.add_argument("--shield", action="append",
-                       help="episodes: shields to compare (default: none and sem); sim: the shields, comma-separated, timed side "
-                            "by side with their ratios to the first (default: sem); "
+                       help="episodes: shields to compare (default: none and sem); sim: the shields, comma-separated, "
+                            "timed side by side with their ratios to the first (default: sem); "
                             "parity-sim: compare with this shield on both sides (default: none)")
     bench.add_argument("--json", action="store_true", help="shield / episodes: print one JSON object")
     bench.add_argument("--no-progress", action="store_true", help="no progress bar")

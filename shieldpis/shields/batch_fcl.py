@@ -34,8 +34,8 @@ import numpy as np
 
 from shieldpis.geometry import fcl as gfcl
 from shieldpis.geometry.sat import TOUCH_TOL, boxes_from_states
-from shieldpis.models import control
 from shieldpis.models.state import TrafficState
+from shieldpis.shields.batch import _Batch, _rollout
 
 PRUNE_MARGIN = 1e-6  # [m] slack of the far-pair bound over the kernels' rounding (~1e-12 m at |x| < 1e3 m)
 
@@ -59,29 +59,24 @@ def correct_state(shield, road, state: TrafficState, valid: np.ndarray, codes: n
     if sim is None or sim.dt != shield.dt:
         sim = batch._simulator(shield, road, None if sim is None else tuple(sim.grid))
     return batch._sem_batch(shield, road, state, cav_cols, valid, codes, sim, keep_next=keep_next,
-                            full_separation=False, loop="python", batch_type=_make_batch_type())
+                            full_separation=False, loop="python", batch_type=FCLBatch)
 
 
-def _make_batch_type():
-    from shieldpis.shields.batch import _Batch, _rollout
+class FCLBatch(_Batch):
+    """The batched SEM's running decision with the FCL shield's conflicts and margins."""
 
-    class FCLBatch(_Batch):
-        """The batched SEM's running decision with the FCL shield's conflicts and margins."""
+    def rollouts(self, rows, sets):
+        """(states, crashed, targets, kept, failing, conflict): ``failing`` the certificate's rule failing per CAV
+        slot, which for the FCL shield is the conflict flag itself."""
+        every = len(rows) == self.e and np.array_equal(rows, self.rows_all)
+        states, crashed, targets, kept = _rollout(self.sim, self.state, self.schedule(rows, sets), self.frames,
+                                                  self.keep_next, None if every else rows)
+        conflict = conflicts(self.shield, self.road, self.state, rows, self.cav_cols[rows], self.valid[rows],
+                             states, crashed)
+        return states, crashed, targets, kept, conflict, conflict
 
-        def rollouts(self, rows, sets):
-            """(states, crashed, targets, kept, failing, conflict): ``failing`` the certificate's rule failing
-            per CAV slot, which for the FCL shield is the conflict flag itself."""
-            every = len(rows) == self.e and np.array_equal(rows, self.rows_all)
-            states, crashed, targets, kept = _rollout(self.sim, self.state, self.schedule(rows, sets), self.frames,
-                                                      self.keep_next, None if every else rows)
-            conflict = conflicts(self.shield, self.road, self.state, rows, self.cav_cols[rows], self.valid[rows],
-                                 states, crashed)
-            return states, crashed, targets, kept, conflict, conflict
-
-        def margins(self, rows, ego, cands, states, targets, srows=None):
-            return margins(self.road, self.state, rows, ego, states if srows is None else states[srows])
-
-    return FCLBatch
+    def margins(self, rows, ego, cands, states, targets, srows=None):
+        return margins(self.road, self.state, rows, ego, states if srows is None else states[srows])
 
 
 # ------------------------------------------------------------------------------------------ geometry
@@ -219,4 +214,4 @@ def margins(road, state: TrafficState, rows: np.ndarray, ego: np.ndarray, states
     return best
 
 
-__all__ = ["batchable", "conflicts", "correct_state", "margins"]
+__all__ = ["FCLBatch", "batchable", "conflicts", "correct_state", "margins"]

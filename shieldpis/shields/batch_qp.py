@@ -114,7 +114,7 @@ class _Lockstep:
         from shieldpis.models import control
         from shieldpis.shields.qp import _uncrashed, build_instance
 
-        shield, st, n = self.shield, self.state, self.n
+        shield, n = self.shield, self.n
         scenes = [_Scene(self, int(k), order[k, : self.counts[k]]) for k in rows]
         solver = shield._solver_for(n, scenes[0]) if scenes else None
         for _ in range(shield.max_passes):
@@ -155,8 +155,7 @@ class _Lockstep:
                         sc.decided.add(i)
                         sc.others[i] = final
             self._joint([sc for sc in live if sc.alive])
-        return [((sc.current.copy(), {i: sc.acc[:, i].tolist() for i in range(sc.c) if not np.isnan(sc.acc[:, i]).all()})
-                 if sc.alive and not sc.conflict.any() else None) for sc in scenes]
+        return [(sc.current.copy(), sc.profiles()) if sc.alive and not sc.conflict.any() else None for sc in scenes]
 
     def _own(self, items, acc) -> list:
         """The CAVs' own roll-outs ``(N + 1, 4)`` (``QPShield._cav_states``) of ``items`` (scene, slot, action),
@@ -234,6 +233,10 @@ class _Scene:
         self.decided: set[int] = set()
         self.alive = True
         self.others = None
+
+    def profiles(self) -> dict[int, list[float]]:
+        """``{CAV slot: profile}`` of the CAVs with an override (``qp._profiles``)."""
+        return {i: self.acc[:, i].tolist() for i in range(self.c) if not np.isnan(self.acc[:, i]).all()}
 
 
 def _draw(sem, n: int) -> None:
