@@ -17,7 +17,9 @@ it also returns the state after the first decision of the final roll-out, which 
 when the roll-out starts at that state (the simulator is deterministic), so the env does not step twice.
 With the compiled kernel, its decision loop (the ranks, their candidates and the repair passes) runs in C
 scene by scene after the batched initial roll-outs (``_ckernel.sem_loop``; the same decisions and records as
-the array loop here, which stays the reference and the fallback).
+the array loop here, which stays the reference and the fallback). The FCL and QP shields have batched
+``correct_state`` paths of their own (:mod:`shieldpis.shields.batch_fcl`, the array loop here with the FCL
+shield's conflicts and margins; :mod:`shieldpis.shields.batch_qp`), taken through :func:`_batched_elsewhere`.
 """
 
 from __future__ import annotations
