@@ -130,7 +130,9 @@ def _ordered(batch):
 
 @pytest.mark.parametrize("name, config", [("fcl", {}), ("fcl", {"safety_distance": 0.4, "fallback": "max-margin"}),
                                           ("fcl", {"dt": 0.1, "frames_per_decision": 2, "continuous": False}),
-                                          ("qp", {}), ("qp", {"safety_distance": 0.5})])
+                                          ("qp", {}), ("qp", {"safety_distance": 0.5}),
+                                          ("qp", {"intent_model": "once", "horizon": 5}),
+                                          ("qp", {"dt": 0.1, "frames_per_decision": 2, "max_passes": 3})])
 @settings(max_examples=at_least(20), deadline=None)
 @given(st.lists(st.one_of(dense_scenes(max_cavs=3, max_hvs=4), scenes(min_cavs=1, max_cavs=3, max_hvs=4)),
                 min_size=1, max_size=3), st.data())
