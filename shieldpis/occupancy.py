@@ -242,6 +242,73 @@ def lane_slope(road, lane: int) -> float:
     return float(math.atan(abs(road.amplitude[lane] * road.pulsation[lane])))
 
 
+@dataclass(frozen=True)
+class Envelopes:
+    """Every HV's reach along and across its lane (steps 1-3 and 7), ``H`` HVs and ``T + 1`` samples:
+
+    ``hv (H,)`` scene vehicle indices, ``lane (H,)``, ``s0, r0 (H,)`` lane coordinates now [m], ``s_lo, s_hi
+    (H, T + 1)`` bounds on the advance along the lane since sample 0 [m] (a crashed HV's ``s_hi`` covers its
+    braking), ``ra, rb (H,)`` the lateral hull of offsets [m], ``grow (H,)`` the half-diagonal R [m],
+    ``v_low, v_high (H, T + 1)`` the speed envelope [m/s], ``lane_model (H,)`` whether the lane model applies
+    (live, its preconditions met, no impact pending; the others get the reach box), ``impact (H,)`` [m] a
+    pending impact's displacement (0: none)."""
+
+    hv: np.ndarray
+    lane: np.ndarray
+    s0: np.ndarray
+    r0: np.ndarray
+    s_lo: np.ndarray
+    s_hi: np.ndarray
+    ra: np.ndarray
+    rb: np.ndarray
+    grow: np.ndarray
+    v_low: np.ndarray
+    v_high: np.ndarray
+    lane_model: np.ndarray
+    impact: np.ndarray
+
+    def reach_half_side(self) -> np.ndarray:
+        """``(H, T)``: the half side of the reach box of each interval (step 7), S_hi(t_k+1) + impact + R."""
+        return self.s_hi[:, 1:] + self.impact[:, None] + self.grow[:, None]
+
+
+def envelopes(scene: Scene, bounds: HVBounds, n_samples: int, dt: float) -> Envelopes:
+    """The HVs' :class:`Envelopes` over ``n_samples`` samples ``dt`` seconds apart (module docstring)."""
+    road = scene.road
+    hvs = scene.hv_indices
+    lanes = scene.lane[hvs]
+    s0, r0 = road.lane_coordinates(lanes, scene.x[hvs], scene.y[hvs])
+    slopes = np.array([lane_slope(road, int(lane)) for lane in lanes])
+    reach = [reachable_lanes(road, int(lane), int(scene.target_lane[i]), bounds.lane_changes)
+             for lane, i in zip(lanes, hvs)]
+    # an HV that changes lane heads up to LANE_CHANGE_HEADING off its lane (highway-env's heading command)
+    turning = np.array([len(r) > 1 for r in reach], dtype=bool)
+    cos_theta = np.cos(np.minimum(bounds.heading_tolerance + slopes + np.where(turning, LANE_CHANGE_HEADING, 0.0),
+                                  1.5))
+    live = ~scene.crashed[hvs]
+    kept = lane_model_applies(scene, bounds)  # (H,) the others: anywhere their speed can take them
+    v0 = np.maximum(scene.speed[hvs], 0.0)
+    s_lo, s_hi = distance_envelope(v0, n_samples, dt, bounds, cos_theta)
+    t = np.arange(n_samples) * dt
+    v_low, v_high = speed_envelope(v0, t, bounds)
+    # a crashed HV brakes (a = -v each frame): no farther than v0 t
+    s_hi = np.where(live[:, None], s_hi, np.maximum(s_hi, v0[:, None] * t[None, :]))
+    grow = np.hypot(scene.length[hvs], scene.width[hvs]) / 2
+    impact = np.hypot(scene.impact_x[hvs], scene.impact_y[hvs])
+    impact = np.where(np.isfinite(impact), impact, 0.0)  # a pending impact moves the HV at its next frame
+    ra, rb = np.empty(len(hvs)), np.empty(len(hvs))
+    for j, lane in enumerate(lanes):
+        offsets = [float(r0[j]), 0.0]
+        for other in reach[j]:
+            if other != lane:  # the other lane's centre in this lane's frame (lanes of a road are parallel)
+                ox, oy = road.start[other]
+                offsets.append(float(road.lane_coordinates(np.array(lane), ox, oy)[1]))
+        ra[j] = min(offsets) - bounds.lateral_tolerance
+        rb[j] = max(offsets) + bounds.lateral_tolerance
+    return Envelopes(hvs, lanes, s0, r0, s_lo, s_hi, ra, rb, grow, v_low, v_high, live & kept & (impact == 0),
+                     impact)
+
+
 def occupancy(scene: Scene, bounds: HVBounds, n_samples: int, dt: float) -> Occupancy:
     """The HVs' occupancy boxes over the ``n_samples - 1`` intervals of ``dt`` seconds (module docstring)."""
     road = scene.road
@@ -249,44 +316,22 @@ def occupancy(scene: Scene, bounds: HVBounds, n_samples: int, dt: float) -> Occu
     if not len(hvs) or n_samples < 2:
         return Occupancy(np.zeros((0, 5)), np.zeros(0, np.int64), np.zeros(0, np.int64), max(n_samples - 1, 0),
                          bounds)
-    lanes = scene.lane[hvs]
-    s0, r0 = road.lane_coordinates(lanes, scene.x[hvs], scene.y[hvs])
-    slopes = np.array([lane_slope(road, int(lane)) for lane in lanes])
-    reach = [reachable_lanes(road, int(lane), int(scene.target_lane[i]), bounds.lane_changes)
-             for lane, i in zip(lanes, hvs)]
-    # an HV that changes lane heads up to LANE_CHANGE_HEADING off its lane (highway-env's heading command)
-    turning = np.array([len(r) > 1 for r in reach])
-    cos_theta = np.cos(np.minimum(bounds.heading_tolerance + slopes + np.where(turning, LANE_CHANGE_HEADING, 0.0),
-                                  1.5))
-    live = ~scene.crashed[hvs]
-    kept = lane_model_applies(scene, bounds)  # (H,) the others: anywhere their speed can take them
-    v0 = np.maximum(scene.speed[hvs], 0.0)
-    s_lo, s_hi = distance_envelope(v0, n_samples, dt, bounds, cos_theta)
-    # a crashed HV brakes (a = -v each frame): no farther than v0 t
-    t = np.arange(n_samples) * dt
-    s_hi = np.where(live[:, None], s_hi, np.maximum(s_hi, v0[:, None] * t[None, :]))
-    grow = np.hypot(scene.length[hvs], scene.width[hvs]) / 2
+    env = envelopes(scene, bounds, n_samples, dt)
+    lanes, s0, s_lo, s_hi, grow = env.lane, env.s0, env.s_lo, env.s_hi, env.grow
     boxes, owner, interval = [], [], []
-    impact = np.hypot(scene.impact_x[hvs], scene.impact_y[hvs])
-    impact = np.where(np.isfinite(impact), impact, 0.0)  # a pending impact moves the HV at its next frame
+    side_all = 2 * env.reach_half_side()  # (H, T)
     for j, i in enumerate(hvs):
         lane = int(lanes[j])
-        if not (live[j] and kept[j] and impact[j] == 0):
+        if not env.lane_model[j]:
             # astray (step 7), crashed (it brakes with a = -v: no farther than v0 t) or hit: within reach of
             # where it is, in any direction
             for k in range(n_samples - 1):
-                side = 2 * (float(s_hi[j, k + 1]) + impact[j] + grow[j])
+                side = float(side_all[j, k])
                 boxes.append([scene.x[i], scene.y[i], 0.0, side, side])
                 owner.append(i)
                 interval.append(k)
             continue
-        offsets = [float(r0[j]), 0.0]
-        for other in reach[j]:
-            if other != lane:  # the other lane's centre in this lane's frame (lanes of a road are parallel)
-                ox, oy = road.start[other]
-                offsets.append(float(road.lane_coordinates(np.array(lane), ox, oy)[1]))
-        ra = min(offsets) - bounds.lateral_tolerance
-        rb = max(offsets) + bounds.lateral_tolerance
+        ra, rb = float(env.ra[j]), float(env.rb[j])
         sa_all, sb_all = s0[j] + s_lo[j, :-1], s0[j] + s_hi[j, 1:]  # (T,) the intervals' s-ranges
         if road.amplitude[lane] == 0 and sb_all[-1] <= road.length[lane]:  # one straight piece per interval
             ux, uy = road.direction[lane]
@@ -376,5 +421,5 @@ def nominal_hv_states(scene: Scene, n_samples: int, dt: float) -> np.ndarray:
     return out
 
 
-__all__ = ["HVBounds", "Occupancy", "clearances", "distance_envelope", "interval_boxes", "nominal_hv_states",
+__all__ = ["Envelopes", "HVBounds", "Occupancy", "envelopes", "clearances", "distance_envelope", "interval_boxes", "nominal_hv_states",
            "occupancy", "speed_envelope"]

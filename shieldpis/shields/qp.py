@@ -99,7 +99,7 @@ from shieldpis.intent import (
 )
 from shieldpis.models import Simulator, TrafficState
 from shieldpis.models.control import IDLE, LANE_LEFT, LANE_RIGHT
-from shieldpis.predict import Trajectories, cav_actions, joint_rollout_state
+from shieldpis.predict import Trajectories, bounded_rollouts, cav_actions, joint_rollout_state
 from shieldpis.scene import ACTIONS, Scene
 from shieldpis.shields.base import (
     Deadline,
@@ -111,7 +111,7 @@ from shieldpis.shields.base import (
     pairwise_separation,
     register_shield,
 )
-from shieldpis.shields.sem import SEMShield
+from shieldpis.shields.sem import SEMShield, bounds_extra
 
 A_MIN = -9.0  # [m/s2] hardest braking the QP may plan (about 0.9 g)
 A_MAX = 6.0  # [m/s2] strongest acceleration the QP may plan (highway-env IDM's ACC_MAX)
@@ -319,7 +319,8 @@ def build_instance(scene: Scene, i: int, lin_states: np.ndarray, a_ref: np.ndarr
                    a_bounds=(A_MIN, A_MAX)) -> QPInstance:
     """The QP of vehicle ``i`` of ``scene``: ``lin_states (N + 1, 4)`` its linearisation trajectory,
     ``a_ref (N,)`` the proposed profile, ``others (M, N + 1, 4)`` every other vehicle's and obstacle's
-    trajectory, ``other_size (M, 2)`` their length and width [m]."""
+    trajectory, ``other_size (M, 2)`` their length and width [m] (or ``(M, N + 1, 2)``: per sample, for the
+    bounded model's worst cases, whose extent grows along the horizon)."""
     length, width = float(scene.length[i]), float(scene.width[i])
     psi = lin_states[:, 2]  # (N + 1,)
     t = np.stack([np.cos(psi), np.sin(psi)], -1)  # (N + 1, 2) along the heading
@@ -329,9 +330,14 @@ def build_instance(scene: Scene, i: int, lin_states: np.ndarray, a_ref: np.ndarr
     lat = np.einsum("mkj,kj->mk", rel, nrm)
     dpsi = others[:, :, 2] - psi[None]
     c, s = np.abs(np.cos(dpsi)), np.abs(np.sin(dpsi))
-    half_l, half_w = other_size[:, 0:1] / 2, other_size[:, 1:2] / 2
+    other_size = np.asarray(other_size, dtype=float)
+    if other_size.ndim == 2:
+        half_l, half_w = other_size[:, 0:1] / 2, other_size[:, 1:2] / 2  # (M, 1)
+    else:
+        half_l, half_w = other_size[:, :, 0] / 2, other_size[:, :, 1] / 2  # (M, N + 1)
     ext = half_l * c + half_w * s + length / 2  # (M, N + 1) both boxes' half extents along the heading
     corridor = np.abs(lat) < width / 2 + half_l * s + half_w * c + lateral_margin  # (M, N + 1)
+    ext = np.broadcast_to(ext, lon.shape)
     in_corridor, corridor0 = corridor[:, 1:], corridor[:, 0]
     lon, ext = lon[:, 1:], ext[:, 1:]  # (M, N) samples 1 .. N
     v_lin = lin_states[:, 3]
@@ -385,7 +391,9 @@ class QPShield:
     """The minimal-deviation QP shield; see the module docstring. Config keys:
 
     ``horizon`` (decisions, 8), ``safety_distance`` (m, 0), ``intent_model`` ("repeat" | "once"),
-    ``prediction_model`` ("idm-mobil" only: the profile is checked on the joint roll-out), ``time_headway``
+    ``prediction_model`` ("idm-mobil": the profile is checked on the joint roll-out; "bounded", with
+    ``hv_acceleration``, ``hv_speed`` and ``hv_lane_changes``: against every HV's occupancy, the gap rows
+    against its worst cases, :meth:`_worst_cases`, and the fallback the bounded SEM's), ``time_headway``
     (s, 1.0), ``standstill_distance`` (m, 2.0), ``hard_gap`` (m, 0.5), ``a_min`` / ``a_max`` (m/s2, -9 / 6),
     ``max_passes`` (2), ``seed`` (0, the priority noise and the SEM fallback's), the timing
     ``frames_per_decision`` (3) and ``dt`` (1/15 s), which :class:`~shieldpis.wrappers.ShieldWrapper` sets
@@ -398,13 +406,14 @@ class QPShield:
                  standstill_distance: float = STANDSTILL_DISTANCE, hard_gap: float = HARD_GAP,
                  a_min: float = A_MIN, a_max: float = A_MAX, max_passes: int = 2, seed: int = 0,
                  frames_per_decision: int = FRAMES_PER_DECISION, dt: float = SIM_DT,
-                 time_budget_ms: float | None = None) -> None:
+                 time_budget_ms: float | None = None, hv_acceleration=None, hv_speed=None,
+                 hv_lane_changes=None) -> None:
         check_common_config(horizon, safety_distance, intent_model, prediction_model)
         self.time_budget_ms = check_time_budget(time_budget_ms)
         self._deadline, self._unit = Deadline(None), 0.0  # the current decision's budget; [s] one joint roll-out
-        if prediction_model != "idm-mobil":
-            raise ValueError("prediction_model: the qp shield checks its profiles on the joint roll-out and "
-                             f"supports 'idm-mobil' only, got {prediction_model!r}")
+        if prediction_model not in ("idm-mobil", "bounded"):
+            raise ValueError("prediction_model: the qp shield checks its profiles on the joint roll-out "
+                             f"('idm-mobil') or against the HVs' occupancy ('bounded'), got {prediction_model!r}")
         for key, value, lo, hi in (("time_headway", time_headway, 0.0, 10.0),
                                    ("standstill_distance", standstill_distance, 0.0, 50.0),
                                    ("hard_gap", hard_gap, 0.0, 50.0), ("a_min", a_min, -50.0, 0.0),
@@ -418,7 +427,9 @@ class QPShield:
             raise ValueError(f"max_passes: must be an integer in 1-10, got {max_passes!r}")
         # timing and seed checks are the SEM's (it is built with the same values)
         self._sem = SEMShield(horizon, safety_distance, intent_model, prediction_model, seed=seed,
-                              frames_per_decision=frames_per_decision, dt=dt)
+                              frames_per_decision=frames_per_decision, dt=dt, hv_acceleration=hv_acceleration,
+                              hv_speed=hv_speed, hv_lane_changes=hv_lane_changes)
+        self._worst_cache = None  # (scene, n, dt, bounds, worst cases) of the last decision (bounded)
         self.horizon, self.safety_distance = int(horizon), float(safety_distance)
         self.intent_model, self.prediction_model = intent_model, prediction_model
         self.time_headway, self.standstill_distance, self.hard_gap = (float(time_headway),
@@ -429,6 +440,18 @@ class QPShield:
         self._solver: OSQPSolver | None = None
         self._simulator: Simulator | None = None
         self._scene_cache = None  # (scene, its TrafficState, {(CAV, action): its own states}) of the last scene
+
+    @property
+    def hv_bounds(self):
+        """The bounded model's :class:`~shieldpis.occupancy.HVBounds` (None under ``idm-mobil``), shared with
+        the SEM fallback: the occupancy is computed once per decision for both."""
+        return self._sem.hv_bounds
+
+    @hv_bounds.setter
+    def hv_bounds(self, value) -> None:
+        self._sem.hv_bounds = value
+        self._sem._occupancy_cache = None
+        self._worst_cache = None
 
     # the wrapper sets the timing; the SEM fallback must predict with the same
     @property
@@ -477,8 +500,12 @@ class QPShield:
         schedule = np.full((1, self.horizon, v), -1, dtype=np.int64)
         schedule[0][:, scene.cav_indices] = action_schedule(actions, self.horizon, self.intent_model).T
         override = acc[None] if np.isfinite(acc).any() else None
-        states, crashed, lanes, targets, _ = joint_rollout_state(self._sim(scene), self._state_of(scene),
-                                                                 schedule, self.frames_per_decision, override)
+        if self.hv_bounds is not None:  # the CAVs among themselves and the obstacles, the HVs' nominal member
+            states, crashed, lanes, targets = bounded_rollouts(scene, schedule, self.frames_per_decision, self.dt,
+                                                               self._sim(scene), override)
+        else:
+            states, crashed, lanes, targets, _ = joint_rollout_state(self._sim(scene), self._state_of(scene),
+                                                                     schedule, self.frames_per_decision, override)
         return Trajectories(scene.ids, states[0], crashed[0], lanes[0], targets[0], self.dt, self.prediction_model)
 
     def _state_of(self, scene: Scene) -> TrafficState:
@@ -512,9 +539,60 @@ class QPShield:
             impact_x=scene.impact_x[idx], impact_y=scene.impact_y[idx])
         return states[0]
 
+    def _worst_cases(self, scene: Scene, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The bounded model's stand-ins for the HVs in the QP's gap rows: states ``(2 H, N + 1, 4)`` and
+        sizes ``(2 H, N + 1, 2)``, computed once per decision. For each HV, at every sample k, the rear one
+        sits where the slowest member of its occupancy can be (the rear end of the occupancy over the intervals
+        around k, at s_0 + S_lo(t_k-1), at the lowest speed l(t_k)): the leader row a CAV behind must respect;
+        the front one where the fastest can be (s_0 + S_hi(t_k+1), at u(t_k)): the follower row of a CAV
+        ahead. Both are boxes of length 2 R + v_top dt (the footprint, and the CAV's own motion over a frame,
+        which the certificate's interval bound adds) across the lateral hull grown by R, along the HV's lane
+        (its own extension past the lane's end); an HV outside the lane model stands still with its reach box.
+        The QP only plans with them: the certificate is the occupancy's (:meth:`_conflicts`)."""
+        hit = self._worst_cache
+        bounds = self.hv_bounds
+        if hit is not None and hit[0] is scene and hit[1] == n and hit[2] == self.dt and hit[3] is bounds:
+            return hit[4]
+        from shieldpis.occupancy import envelopes
+
+        env = envelopes(scene, bounds, n + 1, self.dt)
+        road = scene.road
+        h = len(env.hv)
+        k = np.arange(n + 1)
+        rear_s = env.s0[:, None] + env.s_lo[:, np.maximum(k - 1, 0)]  # (H, N + 1)
+        front_s = env.s0[:, None] + env.s_hi[:, np.minimum(k + 1, n)]
+        rc = ((env.ra + env.rb) / 2)[:, None]
+        lanes = env.lane[:, None]
+        states = np.empty((2 * h, n + 1, 4))
+        sizes = np.empty((2 * h, n + 1, 2))
+        v_top = float(np.max(scene.cav_target_speeds))
+        for rows, s_at, speed in ((slice(0, h), rear_s, env.v_low), (slice(h, 2 * h), front_s, env.v_high)):
+            pos = road.position(lanes, s_at, rc)
+            states[rows, :, 0], states[rows, :, 1] = pos[..., 0], pos[..., 1]
+            states[rows, :, 2] = road.heading_at(lanes, s_at)
+            states[rows, :, 3] = speed
+            sizes[rows, :, 0] = (2 * env.grow + v_top * self.dt)[:, None]
+            sizes[rows, :, 1] = (env.rb - env.ra + 2 * env.grow)[:, None]
+        astray = np.flatnonzero(~env.lane_model)
+        if astray.size:  # the reach box around where it is, growing with the horizon
+            i = env.hv[astray]
+            side = 2 * np.concatenate([env.reach_half_side()[astray, :1], env.reach_half_side()[astray]], axis=1)
+            for rows in (astray, astray + h):
+                states[rows, :, 0], states[rows, :, 1] = scene.x[i][:, None], scene.y[i][:, None]
+                states[rows, :, 2], states[rows, :, 3] = 0.0, 0.0
+                sizes[rows, :, 0] = sizes[rows, :, 1] = side + v_top * self.dt
+        self._worst_cache = (scene, n, self.dt, bounds, (states, sizes))
+        return states, sizes
+
     def _conflicts(self, scene: Scene, traj: Trajectories):
-        """Per CAV: not certified on ``traj`` (the expression of :func:`certify_trajectories`)."""
+        """Per CAV: not certified on ``traj`` (the expression of :func:`certify_trajectories`); and the
+        separations the certificate is computed from: under ``bounded``, against each HV the lower bound on
+        the distance to its whole occupancy over every interval (:func:`shieldpis.occupancy.clearances`),
+        not to the one member ``traj`` reports."""
         sep = pairwise_separation(scene, traj)
+        if self.hv_bounds is not None:
+            hv = scene.hv_indices
+            sep[0][:, hv] = self._sem.occupancy_clearances(scene, traj.states[None])[0][:, hv]
         bad = (sep[0] - self.safety_distance <= TOUCH_TOL).any(axis=(1, 2)) | traj.crashed[scene.cav_indices].any(1)
         return bad, sep
 
@@ -685,7 +763,7 @@ class QPShield:
         certs = {cid: replace(c, fallback="sem" if c.fallback is None else f"sem, {c.fallback}")
                  for cid, c in sem.certificates.items()}
         extra = dict(outcome["extra"])
-        extra.update({"fallback": "sem", "fallback_reason": outcome["fallback_reason"],
+        extra.update({"fallback": "sem", "fallback_reason": outcome["fallback_reason"], **bounds_extra(self.hv_bounds),
                       "sem": {"priority_order": sem.extra.get("priority_order"),
                               "rollouts": sem.extra.get("rollouts")}})
         return replace(sem, shield=self.name, certificates=certs, extra=extra,
@@ -707,7 +785,8 @@ class QPShield:
         out = {"actions": current, "traj": traj, "accelerations": _profiles(scene, acc), "separation": separation,
                "fallback_reason": None, "extra": {},
                "first": {"traj": traj, "conflict": conflict, "separation": separation}}
-        out["extra"] = {"priority_order": [scene.cav_ids[c] for c in order], "qp": reports}
+        out["extra"] = {"priority_order": [scene.cav_ids[c] for c in order], "qp": reports,
+                        **bounds_extra(self.hv_bounds)}
         if not conflict.any():
             out["extra"].update(rollouts=rollouts, passes=0)
             return out
@@ -721,6 +800,11 @@ class QPShield:
         while conflict.any() and passes < self.max_passes:
             passes += 1
             states = np.concatenate([_uncrashed(traj, scene.crashed), obst_states], axis=0)  # (V + O, N + 1, 4)
+            row_sizes = sizes
+            if self.hv_bounds is not None:  # each HV's nominal row out, its occupancy's worst cases in
+                worst_states, worst_sizes = self._worst_cases(scene, n)
+                states = np.concatenate([states, worst_states], axis=0)
+                row_sizes = np.concatenate([np.broadcast_to(sizes[:, None], (len(sizes), n + 1, 2)), worst_sizes])
             for c in order:
                 if not conflict[c] or scene.crashed[cav[c]]:
                     continue  # a crashed CAV brakes with a = -v whatever it is told
@@ -740,8 +824,9 @@ class QPShield:
                     ref_states = self._cav_states(scene, i, action, profile)
                     a_ref = np.diff(ref_states[:, 3]) / self.dt if profile is None else profile
                     lin = states[i] if i in decided and action == current[c] else ref_states
-                    others = np.delete(states, i, axis=0)
-                    inst = build_instance(scene, i, lin, a_ref, others, np.delete(sizes, i, axis=0), self.dt,
+                    drop = np.r_[i, scene.hv_indices] if self.hv_bounds is not None else i
+                    others = np.delete(states, drop, axis=0)
+                    inst = build_instance(scene, i, lin, a_ref, others, np.delete(row_sizes, drop, axis=0), self.dt,
                                           self.time_headway, self.standstill_distance, self.hard_gap,
                                           a_bounds=self.a_bounds)
                     with Timer() as qp_timer:
