@@ -104,8 +104,8 @@ def test_astray_hvs_get_the_reach_box():
 # ------------------------------------------------------------------ certificates under the bounded model
 
 
-def _certified_cavs_stay_clear(shield, scene, actions, bounds, kind, seed):
-    result = shield.correct(scene, actions)
+def _certified_cavs_stay_clear(shield, scene, actions, bounds, kind, seed, result=None):
+    result = shield.correct(scene, actions) if result is None else result
     assert result.extra["hv_bounds"]["hv_acceleration"] == list(bounds.acceleration)
     rng = np.random.default_rng(seed)
     hv_acc = behaviour(kind, scene, bounds, N - 1, DT, rng)
@@ -130,7 +130,7 @@ def _certified_cavs_stay_clear(shield, scene, actions, bounds, kind, seed):
 
 
 @settings(max_examples=at_least(40))
-@given(env_scenes(), st.data(), BOUNDS, st.sampled_from(KINDS), st.sampled_from(["sem", "fcl"]),
+@given(env_scenes(), st.data(), BOUNDS, st.sampled_from(KINDS), st.sampled_from(["sem", "fcl", "qp"]),
        st.integers(0, 2**31))
 def test_no_certified_cav_meets_an_hv_driven_within_the_bounds(scene, data, bounds, kind, name, seed):
     shield = make_shield(name, prediction_model="bounded", hv_acceleration=bounds.acceleration,
@@ -168,7 +168,7 @@ def test_the_bounded_certificate_is_never_looser_than_the_exact_one():
 # ------------------------------------------------------------------ closed loop in highway-env
 
 
-@pytest.mark.parametrize("name", ["sem", "fcl"])
+@pytest.mark.parametrize("name", ["sem", "fcl", "qp"])
 def test_closed_loop_in_highway_env_no_certified_cav_crashes(name):
     counts = closed_loop_highway_env(name, episodes=2, seed=11)
     assert counts["decisions"] > 200 and counts["certified"] > 0.5 * counts["decisions"], counts
@@ -228,3 +228,18 @@ def test_the_exact_fallback_takes_an_action_the_hvs_own_model_certifies_and_stay
     with pytest.raises(ValueError, match="fallback: 'exact' is the bounded model's"):
         make_shield("sem", fallback="exact")
     assert make_shield("sem", prediction_model="bounded", fallback="brake").fallback == "brake"
+
+
+@settings(max_examples=at_least(40))
+@given(env_scenes(), st.data(), BOUNDS, st.sampled_from(KINDS), st.integers(0, 2**31))
+def test_no_certified_qp_profile_meets_an_hv_driven_within_the_bounds(scene, data, bounds, kind, seed):
+    """The QP's own outcomes (its profiles, not the SEM fallback's actions) under HVs driven within the
+    bounds: every CAV a QP outcome certifies stays clear, its acceleration overrides applied."""
+    shield = make_shield("qp", prediction_model="bounded", hv_acceleration=bounds.acceleration,
+                         hv_speed=bounds.speed, hv_lane_changes=bounds.lane_changes, seed=seed % 1000)
+    shield.hv_bounds = bounds
+    actions = data.draw(proposals(scene))
+    result = shield.correct(scene, actions)
+    assume(result.extra.get("fallback") != "sem")  # the SEM's outcomes have their own property above
+    assert result.prediction_model == "bounded" and result.extra["hv_bounds"] == bounds.to_dict()
+    _certified_cavs_stay_clear(shield, scene, actions, bounds, kind, seed, result)
