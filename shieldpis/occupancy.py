@@ -246,12 +246,13 @@ def lane_slope(road, lane: int) -> float:
 class Envelopes:
     """Every HV's reach along and across its lane (steps 1-3 and 7), ``H`` HVs and ``T + 1`` samples:
 
-    ``hv (H,)`` scene vehicle indices, ``lane (H,)``, ``s0, r0 (H,)`` lane coordinates now [m], ``s_lo, s_hi
-    (H, T + 1)`` bounds on the advance along the lane since sample 0 [m] (a crashed HV's ``s_hi`` covers its
-    braking), ``ra, rb (H,)`` the lateral hull of offsets [m], ``grow (H,)`` the half-diagonal R [m],
-    ``v_low, v_high (H, T + 1)`` the speed envelope [m/s], ``lane_model (H,)`` whether the lane model applies
-    (live, its preconditions met, no impact pending; the others get the reach box), ``impact (H,)`` [m] a
-    pending impact's displacement (0: none)."""
+    ``hv (H,)`` the HVs' indices (scene vehicle indices, or what the caller numbered them), ``lane (H,)``,
+    ``s0, r0 (H,)`` lane coordinates now [m], ``s_lo, s_hi (H, T + 1)`` bounds on the advance along the lane
+    since sample 0 [m] (a crashed HV's ``s_hi`` covers its braking), ``ra, rb (H,)`` the lateral hull of
+    offsets [m], ``grow (H,)`` the half-diagonal R [m], ``v_low, v_high (H, T + 1)`` the speed envelope
+    [m/s], ``lane_model (H,)`` whether the lane model applies (live, its preconditions met, no impact
+    pending; the others get the reach box), ``impact (H,)`` [m] a pending impact's displacement (0: none),
+    ``x, y (H,)`` the HVs' positions [m]."""
 
     hv: np.ndarray
     lane: np.ndarray
@@ -266,96 +267,216 @@ class Envelopes:
     v_high: np.ndarray
     lane_model: np.ndarray
     impact: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
 
     def reach_half_side(self) -> np.ndarray:
         """``(H, T)``: the half side of the reach box of each interval (step 7), S_hi(t_k+1) + impact + R."""
         return self.s_hi[:, 1:] + self.impact[:, None] + self.grow[:, None]
 
 
-def envelopes(scene: Scene, bounds: HVBounds, n_samples: int, dt: float) -> Envelopes:
-    """The HVs' :class:`Envelopes` over ``n_samples`` samples ``dt`` seconds apart (module docstring)."""
-    road = scene.road
-    hvs = scene.hv_indices
-    lanes = scene.lane[hvs]
-    s0, r0 = road.lane_coordinates(lanes, scene.x[hvs], scene.y[hvs])
-    slopes = np.array([lane_slope(road, int(lane)) for lane in lanes])
-    reach = [reachable_lanes(road, int(lane), int(scene.target_lane[i]), bounds.lane_changes)
-             for lane, i in zip(lanes, hvs)]
+class _RoadTables:
+    """What the occupancy reads of a road, per lane, computed once per road object: the largest slope
+    ``(L,)``, per (lane, target lane) and ``lane_changes`` the extremes of the reachable lanes' centre offsets in
+    the lane's frame (0, its own centre, included) and whether more than one lane is reachable ``(2, L, L)``,
+    and per starting lane the tree of lanes an advance can run onto (step 4): nodes (lane, parent node,
+    depth), the root first, children after their parents, in :func:`_pieces`' order."""
+
+    def __init__(self, road) -> None:
+        n = road.n_lanes
+        self.road = road
+        self.slope = np.array([lane_slope(road, lane) for lane in range(n)])
+        centre = np.empty((n, n))  # centre[lane, other]: other's centre offset in lane's frame
+        for lane in range(n):
+            for other in range(n):
+                ox, oy = road.start[other]
+                centre[lane, other] = float(road.lane_coordinates(np.array(lane), ox, oy)[1])
+        self.offset_lo = np.zeros((2, n, n))
+        self.offset_hi = np.zeros((2, n, n))
+        self.turning = np.zeros((2, n, n), dtype=bool)
+        for changes in (0, 1):
+            for lane in range(n):
+                for target in range(n):
+                    reach = reachable_lanes(road, lane, target, bool(changes))
+                    values = [0.0] + [centre[lane, other] for other in reach if other != lane]
+                    self.offset_lo[changes, lane, target] = min(values)
+                    self.offset_hi[changes, lane, target] = max(values)
+                    self.turning[changes, lane, target] = len(reach) > 1
+        self.trees = []
+        for lane in range(n):
+            nodes = [(lane, -1, 0)]
+            for idx, (node_lane, _, depth) in enumerate(nodes):  # grows while it is read: breadth first
+                if depth >= MAX_JUNCTIONS:
+                    continue
+                for nxt in road.next_candidates[node_lane]:
+                    if nxt >= 0 and nxt != node_lane:
+                        nodes.append((int(nxt), idx, depth + 1))
+            self.trees.append(nodes)
+
+
+_TABLES: dict = {}  # id(road) -> _RoadTables
+
+
+def _tables(road) -> _RoadTables:
+    """The road's tables: by identity, else those of an equal road (every scene of an env has its own
+    :class:`~shieldpis.road.Road` object of the same road)."""
+    hit = _TABLES.get(id(road))
+    if hit is not None and hit.road is road:
+        return hit
+    tables = next((t for t in _TABLES.values() if t.road == road), None) or _RoadTables(road)
+    if len(_TABLES) > 64:
+        _TABLES.clear()
+    _TABLES[id(road)] = tables
+    return tables
+
+
+def _lane_model_applies(road, x, y, heading, lane, target) -> np.ndarray:
+    """:func:`lane_model_applies` on arrays ``(H,)``."""
+    s0, r0 = road.lane_coordinates(lane, x, y)
+    err = (heading - road.heading_at(lane, s0) + np.pi) % (2 * np.pi) - np.pi
+    changing = lane != target
+    _, r_target = road.lane_coordinates(target, x, y)
+    towards = np.sign(err) == np.sign(-r_target)  # heading turns towards the target lane's centre
+    keep = np.abs(err) <= MAX_KEEP_HEADING
+    change = changing & (np.abs(err) <= MAX_CHANGE_HEADING) & towards
+    return (np.abs(r0) <= MAX_LANE_OFFSET) & (keep | change) & np.isfinite(err)
+
+
+def envelopes_of(road, bounds: HVBounds, n_samples: int, dt: float, hv, x, y, heading, speed, lane, target,
+                 length, width, crashed, impact_x, impact_y) -> Envelopes:
+    """The :class:`Envelopes` of HVs given as arrays ``(H,)`` (of one scene or of many on the same road)."""
+    tables = _tables(road)
+    lane = np.asarray(lane, dtype=np.int64)
+    target = np.asarray(target, dtype=np.int64)
+    s0, r0 = road.lane_coordinates(lane, x, y)
+    changes = int(bool(bounds.lane_changes))
     # an HV that changes lane heads up to LANE_CHANGE_HEADING off its lane (highway-env's heading command)
-    turning = np.array([len(r) > 1 for r in reach], dtype=bool)
-    cos_theta = np.cos(np.minimum(bounds.heading_tolerance + slopes + np.where(turning, LANE_CHANGE_HEADING, 0.0),
-                                  1.5))
-    live = ~scene.crashed[hvs]
-    kept = lane_model_applies(scene, bounds)  # (H,) the others: anywhere their speed can take them
-    v0 = np.maximum(scene.speed[hvs], 0.0)
+    turning = tables.turning[changes, lane, target]
+    cos_theta = np.cos(np.minimum(bounds.heading_tolerance + tables.slope[lane]
+                                  + np.where(turning, LANE_CHANGE_HEADING, 0.0), 1.5))
+    live = ~np.asarray(crashed, dtype=bool)
+    kept = _lane_model_applies(road, x, y, heading, lane, target)  # the others: anywhere their speed takes them
+    v0 = np.maximum(speed, 0.0)
     s_lo, s_hi = distance_envelope(v0, n_samples, dt, bounds, cos_theta)
     t = np.arange(n_samples) * dt
     v_low, v_high = speed_envelope(v0, t, bounds)
     # a crashed HV brakes (a = -v each frame): no farther than v0 t
     s_hi = np.where(live[:, None], s_hi, np.maximum(s_hi, v0[:, None] * t[None, :]))
-    grow = np.hypot(scene.length[hvs], scene.width[hvs]) / 2
-    impact = np.hypot(scene.impact_x[hvs], scene.impact_y[hvs])
+    grow = np.hypot(length, width) / 2
+    impact = np.hypot(impact_x, impact_y)
     impact = np.where(np.isfinite(impact), impact, 0.0)  # a pending impact moves the HV at its next frame
-    ra, rb = np.empty(len(hvs)), np.empty(len(hvs))
-    for j, lane in enumerate(lanes):
-        offsets = [float(r0[j]), 0.0]
-        for other in reach[j]:
-            if other != lane:  # the other lane's centre in this lane's frame (lanes of a road are parallel)
-                ox, oy = road.start[other]
-                offsets.append(float(road.lane_coordinates(np.array(lane), ox, oy)[1]))
-        ra[j] = min(offsets) - bounds.lateral_tolerance
-        rb[j] = max(offsets) + bounds.lateral_tolerance
-    return Envelopes(hvs, lanes, s0, r0, s_lo, s_hi, ra, rb, grow, v_low, v_high, live & kept & (impact == 0),
-                     impact)
+    ra = np.minimum(r0, tables.offset_lo[changes, lane, target]) - bounds.lateral_tolerance
+    rb = np.maximum(r0, tables.offset_hi[changes, lane, target]) + bounds.lateral_tolerance
+    return Envelopes(np.asarray(hv), lane, s0, r0, s_lo, s_hi, ra, rb, grow, v_low, v_high,
+                     live & kept & (impact == 0), impact, np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+
+
+def envelopes(scene: Scene, bounds: HVBounds, n_samples: int, dt: float) -> Envelopes:
+    """The HVs' :class:`Envelopes` over ``n_samples`` samples ``dt`` seconds apart (module docstring)."""
+    h = scene.hv_indices
+    return envelopes_of(scene.road, bounds, n_samples, dt, h, scene.x[h], scene.y[h], scene.heading[h],
+                        scene.speed[h], scene.lane[h], scene.target_lane[h], scene.length[h], scene.width[h],
+                        scene.crashed[h], scene.impact_x[h], scene.impact_y[h])
+
+
+def _sine_range(amp, w, phase, p, q) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_sine_offset_range` on arrays (at most two critical points per piece: pieces are far shorter
+    than half a period, which :func:`occupancy_boxes` checks)."""
+    a, b = amp * np.sin(w * p + phase), amp * np.sin(w * q + phase)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    u, v = np.minimum(w * p + phase, w * q + phase), np.maximum(w * p + phase, w * q + phase)
+    first = np.ceil((u - math.pi / 2) / math.pi)
+    live = (w != 0) & (amp != 0)
+    for m in (first, first + 1):
+        at = m * math.pi + math.pi / 2
+        inside = live & (at <= v)
+        value = amp * np.sin(at)
+        lo, hi = np.where(inside, np.minimum(lo, value), lo), np.where(inside, np.maximum(hi, value), hi)
+    return lo, hi
+
+
+def occupancy_boxes(road, bounds: HVBounds, env: Envelopes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The occupancy boxes of HVs with envelopes ``env`` (module docstring, steps 4, 5 and 7): boxes ``(N, 5)``,
+    the HV of each (``env.hv``'s entries) and its interval, ordered HV by HV (as ``env.hv`` is), interval by
+    interval. Array operations per lane of the road's piece trees, not per HV or interval."""
+    tables = _tables(road)
+    h, t1 = env.s_lo.shape
+    t = t1 - 1
+    k = np.arange(t)
+    parts = []  # (boxes (M, 5), hv position (M,), interval (M,))
+    astray = np.flatnonzero(~env.lane_model)
+    if astray.size:
+        side = 2 * env.reach_half_side()[astray]  # (A, T)
+        boxes = np.zeros((astray.size, t, 5))
+        boxes[..., 0], boxes[..., 1] = env.x[astray][:, None], env.y[astray][:, None]
+        boxes[..., 3] = boxes[..., 4] = side
+        parts.append((boxes.reshape(-1, 5), np.repeat(astray, t), np.tile(k, astray.size)))
+    tol = bounds.lateral_tolerance
+    for root in np.unique(env.lane[env.lane_model]).tolist():
+        mine = np.flatnonzero(env.lane_model & (env.lane == root))  # (G,)
+        ra, rb, grow = env.ra[mine][:, None], env.rb[mine][:, None], env.grow[mine][:, None]  # (G, 1)
+        sa_nodes, sb_nodes, on_nodes = [], [], []
+        for node_lane, parent, _depth in tables.trees[root]:
+            if parent < 0:
+                sa = env.s0[mine][:, None] + env.s_lo[mine][:, :-1]  # (G, T) the intervals' s-ranges
+                sb = env.s0[mine][:, None] + env.s_hi[mine][:, 1:]
+                on = np.ones(sa.shape, dtype=bool)
+            else:  # past its parent's end (_pieces): s measured afresh on the continuing lane
+                length = float(road.length[tables.trees[root][parent][0]])
+                p_sa, p_sb, p_on = sa_nodes[parent], sb_nodes[parent], on_nodes[parent]
+                sa = np.maximum(p_sa - length, 0.0) - JUNCTION_SLACK
+                sb = p_sb - length + JUNCTION_SLACK
+                on = p_on & (p_sb > length)
+            sa_nodes.append(sa)
+            sb_nodes.append(sb)
+            on_nodes.append(on)
+            if not on.any():
+                continue
+            lo, hi = (ra, rb) if node_lane == root else (-np.abs(ra) - tol, np.abs(rb) + tol)
+            g, kk = np.nonzero(on)
+            p_lo, p_hi = np.broadcast_to(lo, on.shape)[g, kk], np.broadcast_to(hi, on.shape)[g, kk]
+            pa, pb, pg = sa[g, kk], sb[g, kk], grow[g, 0]
+            if road.amplitude[node_lane] == 0:
+                off_lo = off_hi = np.zeros(len(g))
+                p_a, p_b, owner, interval = pa, pb, g, kk
+            else:  # pieces of at most SINE_PIECE m: n of them on [sa, sb], the last ending at sb exactly
+                amp, w, ph = (float(road.amplitude[node_lane]), float(road.pulsation[node_lane]),
+                              float(road.phase[node_lane]))
+                if w * SINE_PIECE >= math.pi:
+                    raise ValueError("road: a sine lane's period is too short for the occupancy's pieces")
+                n = np.maximum(1, np.ceil((pb - pa) / SINE_PIECE)).astype(np.int64)
+                rep = np.repeat(np.arange(len(g)), n)
+                i = np.arange(rep.size) - np.repeat(np.cumsum(n) - n, n)  # piece index within its range
+                step = (pb - pa)[rep] / n[rep]
+                p_a = pa[rep] + step * i
+                p_b = np.where(i == n[rep] - 1, pb[rep], pa[rep] + step * (i + 1))
+                off_lo, off_hi = _sine_range(amp, w, ph, p_a, p_b)
+                p_lo, p_hi, pg, owner, interval = p_lo[rep], p_hi[rep], pg[rep], g[rep], kk[rep]
+            ux, uy = road.direction[node_lane]
+            nx, ny = road.lateral[node_lane]
+            x0, y0 = road.start[node_lane]
+            sc, rc = (p_a + p_b) / 2, (p_lo + off_lo + p_hi + off_hi) / 2
+            boxes = np.stack([x0 + sc * ux + rc * nx, y0 + sc * uy + rc * ny,
+                              np.full(len(sc), float(road.heading[node_lane])), (p_b - p_a) + 2 * pg,
+                              (p_hi + off_hi) - (p_lo + off_lo) + 2 * pg], axis=-1)
+            parts.append((boxes, mine[owner], interval))
+    if not parts:
+        return np.zeros((0, 5)), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    boxes = np.concatenate([b for b, _, _ in parts])
+    pos = np.concatenate([o for _, o, _ in parts])
+    interval = np.concatenate([i for _, _, i in parts])
+    order = np.argsort(pos * t + interval, kind="stable")  # HV by HV, interval by interval
+    return boxes[order], np.asarray(env.hv)[pos[order]], interval[order]
 
 
 def occupancy(scene: Scene, bounds: HVBounds, n_samples: int, dt: float) -> Occupancy:
     """The HVs' occupancy boxes over the ``n_samples - 1`` intervals of ``dt`` seconds (module docstring)."""
-    road = scene.road
     hvs = scene.hv_indices
     if not len(hvs) or n_samples < 2:
         return Occupancy(np.zeros((0, 5)), np.zeros(0, np.int64), np.zeros(0, np.int64), max(n_samples - 1, 0),
                          bounds)
-    env = envelopes(scene, bounds, n_samples, dt)
-    lanes, s0, s_lo, s_hi, grow = env.lane, env.s0, env.s_lo, env.s_hi, env.grow
-    boxes, owner, interval = [], [], []
-    side_all = 2 * env.reach_half_side()  # (H, T)
-    for j, i in enumerate(hvs):
-        lane = int(lanes[j])
-        if not env.lane_model[j]:
-            # astray (step 7), crashed (it brakes with a = -v: no farther than v0 t) or hit: within reach of
-            # where it is, in any direction
-            for k in range(n_samples - 1):
-                side = float(side_all[j, k])
-                boxes.append([scene.x[i], scene.y[i], 0.0, side, side])
-                owner.append(i)
-                interval.append(k)
-            continue
-        ra, rb = float(env.ra[j]), float(env.rb[j])
-        sa_all, sb_all = s0[j] + s_lo[j, :-1], s0[j] + s_hi[j, 1:]  # (T,) the intervals' s-ranges
-        if road.amplitude[lane] == 0 and sb_all[-1] <= road.length[lane]:  # one straight piece per interval
-            ux, uy = road.direction[lane]
-            nx, ny = road.lateral[lane]
-            x0, y0 = road.start[lane]
-            sc, rc = (sa_all + sb_all) / 2, (ra + rb) / 2
-            t_int = n_samples - 1
-            boxes += np.stack([x0 + sc * ux + rc * nx, y0 + sc * uy + rc * ny,
-                               np.full(t_int, float(road.heading[lane])), (sb_all - sa_all) + 2 * grow[j],
-                               np.full(t_int, (rb - ra) + 2 * grow[j])], axis=-1).tolist()
-            owner += [i] * t_int
-            interval += list(range(t_int))
-            continue
-        for k in range(n_samples - 1):
-            sa, sb = float(s0[j] + s_lo[j, k]), float(s0[j] + s_hi[j, k + 1])
-            for piece_lane, pa, pb in _pieces(road, lane, sa, sb):
-                piece_ra, piece_rb = (ra, rb) if piece_lane == lane else (
-                    -abs(ra) - bounds.lateral_tolerance, abs(rb) + bounds.lateral_tolerance)
-                for box in _lane_boxes(road, piece_lane, pa, pb, piece_ra, piece_rb, float(grow[j])):
-                    boxes.append(box)
-                    owner.append(i)
-                    interval.append(k)
-    return Occupancy(np.array(boxes, dtype=float).reshape(-1, 5), np.array(owner, np.int64),
-                     np.array(interval, np.int64), n_samples - 1, bounds)
+    boxes, owner, interval = occupancy_boxes(scene.road, bounds, envelopes(scene, bounds, n_samples, dt))
+    return Occupancy(boxes, owner.astype(np.int64), interval.astype(np.int64), n_samples - 1, bounds)
 
 
 def interval_boxes(cav_states: np.ndarray, length: np.ndarray, width: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -421,5 +542,5 @@ def nominal_hv_states(scene: Scene, n_samples: int, dt: float) -> np.ndarray:
     return out
 
 
-__all__ = ["Envelopes", "HVBounds", "Occupancy", "envelopes", "clearances", "distance_envelope", "interval_boxes", "nominal_hv_states",
+__all__ = ["Envelopes", "HVBounds", "Occupancy", "envelopes", "envelopes_of", "occupancy_boxes", "clearances", "distance_envelope", "interval_boxes", "nominal_hv_states",
            "occupancy", "speed_envelope"]

@@ -203,23 +203,39 @@ def _without_hvs(state: TrafficState, scene: Scene) -> TrafficState:
     return _replace(state, active=active)
 
 
+_BOUNDED_BASE: dict = {}  # the last scene's (scene, n_samples, dt, state without its HVs, nominal HV states)
+
+
+def _bounded_base(scene: Scene, n_samples: int, dt: float):
+    """The scene's state without its HVs ``(1, V)`` and the HVs' nominal states ``(H, T + 1, 4)``, kept for
+    the last scene asked (a shield asks for the same scene's roll-outs several times per decision)."""
+    from shieldpis.occupancy import nominal_hv_states
+
+    hit = _BOUNDED_BASE.get("last")
+    if hit is not None and hit[0] is scene and hit[1] == n_samples and hit[2] == dt:
+        return hit[3], hit[4]
+    base = _without_hvs(TrafficState.from_scene(scene), scene)
+    nominal = nominal_hv_states(scene, n_samples, dt)
+    _BOUNDED_BASE["last"] = (scene, n_samples, dt, base, nominal)
+    return base, nominal
+
+
 def bounded_rollouts(scene: Scene, schedule: np.ndarray, frames_per_decision: int, dt: float,
                      simulator: Simulator | None = None, accelerations: np.ndarray | None = None):
     """The ``bounded`` model's trajectories of roll-outs ``schedule (E, H, V)``: the CAVs by the joint roll-out
     of the scene without its HVs (their intents, their collisions with each other and the obstacles under the
     simulator's rule), the HVs at their nominal member of the occupancy (:func:`shieldpis.occupancy.
     nominal_hv_states`). Returns states ``(E, V, T + 1, 4)``, crashed, lanes and target lanes ``(E, V, T + 1)``."""
-    from shieldpis.occupancy import nominal_hv_states
-
     e, horizon = schedule.shape[:2]
     sim = simulator or Simulator(scene.road, scene.cav_target_speeds, dt)
-    state = _without_hvs(TrafficState.from_scenes([scene] * e), scene)
-    states, crashed, lanes, targets, _ = joint_rollout_state(sim, state, schedule, frames_per_decision,
-                                                             accelerations)
+    n_frames = horizon * frames_per_decision
+    base, nominal = _bounded_base(scene, n_frames + 1, dt)
+    _, recorded = sim.run(base, n_frames, frames_per_decision, schedule, accelerations,
+                          record=("states", "crashed", "lane", "target_lane"), rows=np.zeros(e, dtype=np.int64))
+    states, crashed, lanes, targets, _ = recorded
     hv = scene.hv_indices
     if len(hv):
-        t1 = states.shape[2]
-        states[:, hv] = nominal_hv_states(scene, t1, dt)[None]
+        states[:, hv] = nominal[None]
         crashed[:, hv] = scene.crashed[hv][None, :, None]
         targets[:, hv] = scene.target_lane[hv][None, :, None]
         lanes[:, hv] = scene.lane[hv][None, :, None]
