@@ -160,6 +160,14 @@ class Occupancy:
     n_intervals: int
     bounds: HVBounds
 
+    def terms(self) -> tuple[np.ndarray, ...]:
+        """The SAT terms of the boxes (:func:`_box_terms`), computed once."""
+        cached = self.__dict__.get("_terms")
+        if cached is None:
+            cached = _box_terms(self.boxes)
+            object.__setattr__(self, "_terms", cached)
+        return cached
+
 
 def _sine_offset_range(amp: float, w: float, phase: float, p: float, q: float) -> tuple[float, float]:
     vals = [amp * math.sin(w * p + phase), amp * math.sin(w * q + phase)]
@@ -493,6 +501,31 @@ def interval_boxes(cav_states: np.ndarray, length: np.ndarray, width: np.ndarray
     return mid, rho
 
 
+def _box_terms(boxes: np.ndarray, take: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+    """What :func:`~shieldpis.geometry.sat.separation` computes of each box (x, y, cos, sin, half length, half
+    width), of ``boxes (..., M, 5)``, then the entries ``take`` of the M axis (the same values as of the
+    gathered boxes)."""
+    terms = (boxes[..., 0], boxes[..., 1], np.cos(boxes[..., 2]), np.sin(boxes[..., 2]), boxes[..., 3] / 2,
+             boxes[..., 4] / 2)
+    return terms if take is None else tuple(t[..., take] for t in terms)
+
+
+def _separation_of(a: tuple, b: tuple) -> np.ndarray:
+    """:func:`~shieldpis.geometry.sat.separation` from :func:`_box_terms` (the same expression, bit for bit)."""
+    xa, ya, ca, sa, la, wa = a
+    xb, yb, cb, sb, lb, wb = b
+    dx, dy = xb - xa, yb - ya
+    cos_d = np.abs(ca * cb + sa * sb)
+    sin_d = np.abs(sa * cb - ca * sb)
+    gaps = (
+        np.abs(dx * ca + dy * sa) - la - (lb * cos_d + wb * sin_d),
+        np.abs(-dx * sa + dy * ca) - wa - (lb * sin_d + wb * cos_d),
+        np.abs(dx * cb + dy * sb) - lb - (la * cos_d + wa * sin_d),
+        np.abs(-dx * sb + dy * cb) - wb - (la * sin_d + wa * cos_d),
+    )
+    return np.maximum(np.maximum(gaps[0], gaps[1]), np.maximum(gaps[2], gaps[3]))
+
+
 def clearances(occ: Occupancy, cav_states: np.ndarray, length: np.ndarray, width: np.ndarray,
                n_vehicles: int) -> np.ndarray:
     """Lower bounds on the distance [m] between each CAV and each vehicle's occupancy, per sample:
@@ -503,8 +536,8 @@ def clearances(occ: Occupancy, cav_states: np.ndarray, length: np.ndarray, width
     out = np.full(lead + (n_vehicles, t1 - 1), np.inf)
     if len(occ.boxes):
         mid, rho = interval_boxes(cav_states, length, width)  # (..., C, T, 5), (..., C, T)
-        sel_mid = mid[..., occ.interval, :]  # (..., C, N, 5)
-        gap = separation(sel_mid, occ.boxes) - rho[..., occ.interval]  # (..., C, N)
+        # separation(mid[..., occ.interval, :], occ.boxes), its terms computed once per box and gathered
+        gap = _separation_of(_box_terms(mid, occ.interval), occ.terms()) - rho[..., occ.interval]  # (..., C, N)
         cols = occ.hv * (t1 - 1) + occ.interval  # grouped: occupancy() emits the boxes HV by HV, interval by interval
         starts = np.flatnonzero(np.r_[True, cols[1:] != cols[:-1]])
         if np.all(np.diff(cols[starts]) > 0):

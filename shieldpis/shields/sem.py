@@ -223,13 +223,15 @@ class SEMShield:
                 seps.append(near)
                 out[e] = near.conflicts(threshold) | crashed[e][scene.cav_indices].any(axis=1)
             return out, seps
-        clear = self.occupancy_clearances(scene, states) if self.hv_bounds is not None else None
+        if self.hv_bounds is not None:  # against each HV: its whole occupancy, not the one member reported
+            sep_all, ids = bounded_separation(scene, states, self.occupancy_clearances(scene, states))
+            seps = [(sep_all[e], ids) for e in range(states.shape[0])]
+            out[:] = ((sep_all <= self.safety_distance + TOUCH_TOL).any(axis=(2, 3))
+                      | crashed[:, scene.cav_indices].any(axis=2))
+            return out, seps
         for e in range(states.shape[0]):
             traj = Trajectories(scene.ids, states[e], crashed[e], crashed[e], crashed[e], self.dt, "")
             sep = pairwise_separation(scene, traj)
-            if clear is not None:  # against each HV: its whole occupancy, not the one member reported
-                hv = scene.hv_indices
-                sep[0][:, hv] = clear[e][:, hv]
             seps.append(sep)
             out[e] = ((sep[0] <= self.safety_distance + TOUCH_TOL).any(axis=(1, 2))
                       | crashed[e][scene.cav_indices].any(axis=1))
@@ -428,6 +430,29 @@ def hv_bounds(prediction_model: str, hv_acceleration=None, hv_speed=None, hv_lan
     default = HVBounds()
     return HVBounds(given.get("hv_acceleration", default.acceleration), given.get("hv_speed", default.speed),
                     given.get("hv_lane_changes", default.lane_changes))
+
+
+def bounded_separation(scene: Scene, states: np.ndarray, clear: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`~shieldpis.shields.base.pairwise_separation` of roll-outs ``states (E, V, T + 1, 4)`` under the
+    bounded model: ``(E, C, V + O, T + 1)``, against the CAVs and obstacles their boxes' SAT separation, against
+    each HV ``clear (E, C, V, T + 1)``, the lower bound on the distance to its occupancy (the HVs' nominal
+    boxes are not looked at); and the ids of the V + O others."""
+    from shieldpis.geometry.sat import boxes_from_states, separation
+
+    e, v, t1, _ = states.shape
+    cav = scene.cav_indices
+    obst = scene.road.obstacle_boxes
+    boxes = boxes_from_states(states, scene.length[:, None], scene.width[:, None])  # (E, V, T + 1, 5)
+    others = np.concatenate([boxes[:, cav], np.broadcast_to(obst[None, :, None, :], (e, len(obst), t1, 5))],
+                            axis=1)  # (E, C + O, T + 1, 5)
+    sep = np.empty((e, len(cav), v + len(obst), t1))
+    cols = np.concatenate([cav, v + np.arange(len(obst))])
+    sep[:, :, cols] = separation(boxes[:, cav][:, :, None], others[:, None])
+    sep[:, np.arange(len(cav)), cav] = np.inf
+    hv = scene.hv_indices
+    sep[:, :, hv] = clear[:, :, hv]
+    ids = list(scene.ids) + [f"obstacle{k}" for k in range(len(obst))]
+    return sep, np.array(ids, dtype=object)
 
 
 def bounds_extra(bounds) -> dict:
