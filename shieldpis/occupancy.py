@@ -432,13 +432,16 @@ def occupancy_boxes(road, bounds: HVBounds, env: Envelopes) -> tuple[np.ndarray,
             else:  # past its parent's end (_pieces): s measured afresh on the continuing lane
                 length = float(road.length[tables.trees[root][parent][0]])
                 p_sa, p_sb, p_on = sa_nodes[parent], sb_nodes[parent], on_nodes[parent]
-                sa = np.maximum(p_sa - length, 0.0) - JUNCTION_SLACK
-                sb = p_sb - length + JUNCTION_SLACK
-                on = p_on & (p_sb > length)
+                on = None if p_on is None else p_on & (p_sb > length)
+                if on is not None and on.any():
+                    sa = np.maximum(p_sa - length, 0.0) - JUNCTION_SLACK
+                    sb = p_sb - length + JUNCTION_SLACK
+                else:  # no HV runs past its parent's end: nor past its own
+                    on = sa = sb = None
             sa_nodes.append(sa)
             sb_nodes.append(sb)
             on_nodes.append(on)
-            if not on.any():
+            if on is None:
                 continue
             lo, hi = (ra, rb) if node_lane == root else (-np.abs(ra) - tol, np.abs(rb) + tol)
             g, kk = np.nonzero(on)

@@ -206,15 +206,28 @@ def _without_hvs(state: TrafficState, scene: Scene) -> TrafficState:
 _BOUNDED_BASE: dict = {}  # the last scene's (scene, n_samples, dt, state without its HVs, nominal HV states)
 
 
+def _cav_state(scene: Scene) -> TrafficState:
+    """The scene's CAVs alone ``(1, C)``, in scene order: what a roll-out without the HVs simulates (absent
+    vehicles take part in nothing)."""
+    cav = scene.cav_indices
+    values = {name: np.asarray(getattr(scene, name))[cav] for name in (
+        "x", "y", "heading", "speed", "length", "width", "lane", "target_lane", "target_speed", "crashed",
+        "impact_x", "impact_y", "is_cav", "style")}
+    values["timer"] = np.zeros(len(cav))
+    values["delta"] = np.full(len(cav), 4.0)
+    values["active"] = np.ones(len(cav), dtype=bool)
+    return TrafficState(**{name: arr[None] for name, arr in values.items()})
+
+
 def _bounded_base(scene: Scene, n_samples: int, dt: float):
-    """The scene's state without its HVs ``(1, V)`` and the HVs' nominal states ``(H, T + 1, 4)``, kept for
-    the last scene asked (a shield asks for the same scene's roll-outs several times per decision)."""
+    """The scene's CAVs alone ``(1, C)`` (:func:`_cav_state`) and the HVs' nominal states ``(H, T + 1, 4)``,
+    kept for the last scene asked (a shield asks for the same scene's roll-outs several times per decision)."""
     from shieldpis.occupancy import nominal_hv_states
 
     hit = _BOUNDED_BASE.get("last")
     if hit is not None and hit[0] is scene and hit[1] == n_samples and hit[2] == dt:
         return hit[3], hit[4]
-    base = _without_hvs(TrafficState.from_scene(scene), scene)
+    base = _cav_state(scene)
     nominal = nominal_hv_states(scene, n_samples, dt)
     _BOUNDED_BASE["last"] = (scene, n_samples, dt, base, nominal)
     return base, nominal
@@ -230,10 +243,17 @@ def bounded_rollouts(scene: Scene, schedule: np.ndarray, frames_per_decision: in
     sim = simulator or Simulator(scene.road, scene.cav_target_speeds, dt)
     n_frames = horizon * frames_per_decision
     base, nominal = _bounded_base(scene, n_frames + 1, dt)
-    _, recorded = sim.run(base, n_frames, frames_per_decision, schedule, accelerations,
-                          record=("states", "crashed", "lane", "target_lane"), rows=np.zeros(e, dtype=np.int64))
-    states, crashed, lanes, targets, _ = recorded
-    hv = scene.hv_indices
+    cav, hv = scene.cav_indices, scene.hv_indices
+    v, t1 = scene.n_vehicles, n_frames + 1
+    states = np.empty((e, v, t1, 4))
+    crashed = np.empty((e, v, t1), dtype=bool)
+    lanes = np.empty((e, v, t1), dtype=np.int64)
+    targets = np.empty((e, v, t1), dtype=np.int64)
+    if len(cav):
+        _, recorded = sim.run(base, n_frames, frames_per_decision, schedule[:, :, cav],
+                              None if accelerations is None else accelerations[:, :, cav],
+                              record=("states", "crashed", "lane", "target_lane"), rows=np.zeros(e, dtype=np.int64))
+        states[:, cav], crashed[:, cav], lanes[:, cav], targets[:, cav] = recorded[:4]
     if len(hv):
         states[:, hv] = nominal[None]
         crashed[:, hv] = scene.crashed[hv][None, :, None]
