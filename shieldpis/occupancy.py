@@ -556,27 +556,31 @@ def clearances(occ: Occupancy, cav_states: np.ndarray, length: np.ndarray, width
     return per_sample
 
 
-def nominal_hv_states(scene: Scene, n_samples: int, dt: float) -> np.ndarray:
-    """A member of the occupancy, reported as the HVs' trajectories ``(H, T + 1, 4)``: along the lane at
-    the current speed (clipped at 0) and lateral offset, with the lane's heading."""
-    road = scene.road
-    hvs = scene.hv_indices
-    out = np.empty((len(hvs), n_samples, 4))
-    if not len(hvs):
+def nominal_states_of(road, x, y, heading, speed, lane, crashed, n_samples: int, dt: float) -> np.ndarray:
+    """:func:`nominal_hv_states` of HVs given as arrays ``(H,)``: ``(H, T + 1, 4)``."""
+    out = np.empty((len(x), n_samples, 4))
+    if not len(x):
         return out
-    lanes = scene.lane[hvs]
-    s0, r0 = road.lane_coordinates(lanes, scene.x[hvs], scene.y[hvs])
-    v0 = np.maximum(scene.speed[hvs], 0.0)
+    s0, r0 = road.lane_coordinates(lane, x, y)
+    v0 = np.maximum(speed, 0.0)
     t = np.arange(n_samples) * dt
-    live = ~scene.crashed[hvs]
+    live = ~np.asarray(crashed, dtype=bool)
     s = s0[:, None] + np.where(live, v0, 0.0)[:, None] * t[None, :]
-    pos = road.position(lanes[:, None], s, r0[:, None])
+    pos = road.position(lane[:, None], s, r0[:, None])
     out[..., 0], out[..., 1] = pos[..., 0], pos[..., 1]
-    out[..., 2] = road.heading_at(lanes[:, None], s)
+    out[..., 2] = road.heading_at(lane[:, None], s)
     out[..., 3] = np.where(live, v0, 0.0)[:, None]
-    out[:, 0] = np.stack([scene.x[hvs], scene.y[hvs], scene.heading[hvs], scene.speed[hvs]], -1)
+    out[:, 0] = np.stack([x, y, heading, speed], -1)
     return out
 
 
-__all__ = ["Envelopes", "HVBounds", "Occupancy", "envelopes", "envelopes_of", "occupancy_boxes", "clearances", "distance_envelope", "interval_boxes", "nominal_hv_states",
+def nominal_hv_states(scene: Scene, n_samples: int, dt: float) -> np.ndarray:
+    """A member of the occupancy, reported as the HVs' trajectories ``(H, T + 1, 4)``: along the lane at
+    the current speed (clipped at 0) and lateral offset, with the lane's heading."""
+    h = scene.hv_indices
+    return nominal_states_of(scene.road, scene.x[h], scene.y[h], scene.heading[h], scene.speed[h], scene.lane[h],
+                             scene.crashed[h], n_samples, dt)
+
+
+__all__ = ["Envelopes", "HVBounds", "Occupancy", "envelopes", "envelopes_of", "occupancy_boxes", "clearances", "distance_envelope", "interval_boxes", "nominal_hv_states", "nominal_states_of",
            "occupancy", "speed_envelope"]

@@ -141,11 +141,17 @@ def correct_batch(shield, scenes: Sequence[Scene], actions_list: Sequence | None
 def correct_state(shield, road: Road, state: TrafficState, n_cavs: np.ndarray, codes: np.ndarray,
                   sim: Simulator | None = None, keep_next: bool = True) -> BatchDecision:
     """The shield's decision for a batch state whose CAVs are the first ``n_cavs[e]`` vehicles of scene e,
-    proposing ``codes (E, C)`` (entries beyond n_cavs ignored). Batched for the SEM; any other shield is
-    asked scene by scene (through :func:`~shieldpis.envs.fast_merge.scene_of`)."""
+    proposing ``codes (E, C)`` (entries beyond n_cavs ignored). Batched for the SEM (under ``bounded``:
+    :mod:`shieldpis.shields.batch_bounded`); any other shield is asked scene by scene (through :func:`~shieldpis.envs.fast_merge.scene_of`)."""
     e, c = codes.shape
     valid = np.arange(c)[None, :] < np.asarray(n_cavs)[:, None]
     codes = np.where(valid, codes, control.IDLE).astype(np.int64)
+    from shieldpis.shields.batch_bounded import batchable_bounded, bounded_sem_state
+
+    if batchable_bounded(shield):  # the SEM under the bounded model: shieldpis.shields.batch_bounded
+        if sim is None or sim.dt != shield.dt:
+            sim = _simulator(shield, road, None if sim is None else tuple(sim.grid))
+        return bounded_sem_state(shield, road, state, n_cavs, codes, sim)
     if batchable(shield):
         cav_cols = np.broadcast_to(np.arange(c), (e, c))
         if sim is None or sim.dt != shield.dt:  # the caller's simulator when it steps as the shield predicts
