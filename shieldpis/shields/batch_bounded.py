@@ -81,9 +81,24 @@ class _Occupancy:
             boxes, owner, interval = np.zeros((0, 5)), np.zeros(0, np.int64), np.zeros(0, np.int64)
         self.terms = _box_terms(boxes)
         self.interval = np.asarray(interval, dtype=np.int64)
-        scene = he[owner] if len(owner) else np.zeros(0, np.int64)
-        self.start = np.searchsorted(scene, np.arange(e + 1))
-        self.count = np.diff(self.start)
+        self.radius = np.hypot(boxes[:, 3], boxes[:, 4]) / 2  # (N,) each box's half-diagonal
+        self.radius_max = float(self.radius.max(initial=0.0))
+        # per HV (flat, scene by scene): its boxes box_start[h] .. + box_count[h] and their centres' extent
+        h = len(he)
+        self.box_start = np.searchsorted(owner, np.arange(h + 1))[:-1] if h else np.zeros(0, np.int64)
+        self.box_count = np.diff(np.searchsorted(owner, np.arange(h + 1))) if h else np.zeros(0, np.int64)
+        self.hv_lo_x = self.hv_hi_x = self.hv_lo_y = self.hv_hi_y = np.zeros(h)
+        if h and len(boxes):
+            has = self.box_count > 0
+            starts = self.box_start[has]
+            for name, fn, col in (("hv_lo_x", np.minimum, 0), ("hv_hi_x", np.maximum, 0),
+                                  ("hv_lo_y", np.minimum, 1), ("hv_hi_y", np.maximum, 1)):
+                values = np.full(h, np.inf if fn is np.minimum else -np.inf)
+                values[has] = fn.reduceat(boxes[:, col], starts)
+                setattr(self, name, values)
+        # per scene: its HVs hv_start[e] .. + hv_count[e]
+        self.hv_start = np.searchsorted(he, np.arange(e + 1))[:-1]
+        self.hv_count = np.diff(np.searchsorted(he, np.arange(e + 1)))
 
 
 class _Bounded:
@@ -156,27 +171,59 @@ class _Bounded:
 
     def _occupancy_flags(self, rows: np.ndarray, states: np.ndarray):
         """Per roll-out and CAV slot ``(K, c)``: some occupancy box of its scene within the safety distance
-        over some interval, as the SEM's conflict test and as the certificate's rule read the clearance."""
+        over some interval, as the SEM's conflict test and as the certificate's rule read the clearance.
+
+        Only the (roll-out, CAV, box) triples that may be within it are computed: the SAT separation of two
+        boxes is at least ``|c_b - c_a| / sqrt(2) - R_a - R_b`` (:func:`shieldpis.shields.batch.
+        _near_separations`), so a box whose centre is farther than ``sqrt(2) (R_a + R_b + rho + d +
+        PRUNE_MARGIN)`` from the CAV's midpoint box has a clearance beyond the distance; first per HV (the
+        bounding box of all its boxes against that of the CAV's intervals), then per box."""
         k, c = len(rows), self.c
         within = np.zeros((k, c), dtype=bool)
         short = np.zeros((k, c), dtype=bool)
-        counts = self.occ.count[rows]
-        if not counts.sum():
+        occ = self.occ
+        n_hv = occ.hv_count[rows]
+        if not n_hv.sum():
             return within, short
+        valid = self.valid[rows]
         length, width = self.state.length[rows, :c], self.state.width[rows, :c]
         mid, rho = interval_boxes(states, length, width)  # (K, c, T, 5), (K, c, T)
-        terms = _box_terms(mid)  # (K, c, T) each
-        kk = np.repeat(np.arange(k), counts)  # pair p: roll-out kk[p] against box nn[p] of its scene
-        nn = np.repeat(self.occ.start[rows] - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
-        iv = self.occ.interval[nn]
-        a = tuple(t[kk, :, iv] for t in terms)  # (P, c)
-        b = tuple(t[nn][:, None] for t in self.occ.terms)  # (P, 1)
-        gap = _separation_of(a, b) - rho[kk, :, iv]  # (P, c): clearances() per box
+        slack = self.threshold + _batch.PRUNE_MARGIN
+        reach = (np.hypot(length, width) / 2)[..., None] + rho + slack  # (K, c, T) R_a + rho + d + margin
+        mx, my = mid[..., 0], mid[..., 1]
+        # (K, c): sqrt(2) times the largest bound over the horizon: a near pair is that close along x and y
+        grow = np.sqrt(2.0) * (reach.max(axis=-1) + occ.radius_max)
+        lo_x, hi_x = mx.min(axis=-1) - grow, mx.max(axis=-1) + grow
+        lo_y, hi_y = my.min(axis=-1) - grow, my.max(axis=-1) + grow
+        # (roll-out, HV) pairs of each roll-out's scene, then the CAVs whose extent meets the HV's
+        qk = np.repeat(np.arange(k), n_hv)
+        qh = np.repeat(occ.hv_start[rows] - np.cumsum(n_hv) + n_hv, n_hv) + np.arange(n_hv.sum())
+        gx = np.maximum(occ.hv_lo_x[qh][:, None] - hi_x[qk], lo_x[qk] - occ.hv_hi_x[qh][:, None])  # (Q, c)
+        gy = np.maximum(occ.hv_lo_y[qh][:, None] - hi_y[qk], lo_y[qk] - occ.hv_hi_y[qh][:, None])
+        meet = (gx <= 0) & (gy <= 0) & valid[qk]
+        q, cc = np.nonzero(meet)
+        if not q.size:
+            return within, short
+        kq, hq = qk[q], qh[q]
+        counts = occ.box_count[hq]
+        kk = np.repeat(kq, counts)
+        cc = np.repeat(cc, counts)
+        nn = np.repeat(occ.box_start[hq] - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
+        iv = occ.interval[nn]
+        dx, dy = occ.terms[0][nn] - mx[kk, cc, iv], occ.terms[1][nn] - my[kk, cc, iv]
+        bound = reach[kk, cc, iv] + occ.radius[nn]
+        near = dx * dx + dy * dy <= 2 * bound * bound
+        kk, cc, nn, iv = kk[near], cc[near], nn[near], iv[near]
+        if not kk.size:
+            return within, short
+        a = _box_terms(mid[kk, cc, iv])
+        b = tuple(t[nn] for t in occ.terms)
+        gap = _separation_of(a, b) - rho[kk, cc, iv]  # clearances() per box
         d = self.shield.safety_distance
-        for flags, bad in ((within, gap <= d + TOUCH_TOL), (short, (gap - d) <= TOUCH_TOL)):
-            pk, pc = np.nonzero(bad)
-            flags[kk[pk], pc] = True
-        return within & self.valid[rows], short & self.valid[rows]
+        within[kk[gap <= d + TOUCH_TOL], cc[gap <= d + TOUCH_TOL]] = True
+        bad = (gap - d) <= TOUCH_TOL
+        short[kk[bad], cc[bad]] = True
+        return within, short
 
     def full_states(self, rows: np.ndarray, states: np.ndarray) -> np.ndarray:
         """Roll-outs ``(K, V, T + 1, 4)``: the CAV slots' states, the HVs at their nominal member."""
