@@ -320,13 +320,15 @@ def format_shield(figures: dict) -> list[str]:
 
 
 def bench_sim(seconds: float = 3.0, seed: int = 0, steps: int | None = None, progress=None,
-              shield="sem") -> dict:
+              shield="sem", predictions=()) -> dict:
     """``shieldpis bench sim``: env-steps/s of the reference env and of the fast simulator (E = 1, 16, 64,
     256), without and with the SEM (or ``shield``: a name or several, timed side by side with their ratios to
-    the first), hard mode, one core; memory per scene; optionally long runs (:mod:`shieldpis.envs.fast_bench`)."""
+    the first; with ``predictions``, also under those HV prediction models), hard mode, one core; memory per
+    scene; optionally long runs (:mod:`shieldpis.envs.fast_bench`)."""
     from shieldpis.envs import fast_bench
 
-    return fast_bench.bench_sim(seconds=seconds, seed=seed, steps=steps, progress=progress, shield=shield)
+    return fast_bench.bench_sim(seconds=seconds, seed=seed, steps=steps, progress=progress, shield=shield,
+                                predictions=predictions)
 
 
 def format_sim(figures: dict) -> list[str]:

@@ -116,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--seconds", type=_positive, default=3, help="sim: timing per figure [s] (default: 3)")
     bench.add_argument("--seed", type=_seed, default=0, help="first seed (default: 0)")
     bench.add_argument("--prediction", action="append", choices=("idm-mobil", "constant-velocity", "bounded"),
-                       help="shield: also time each shield under this HV prediction model, beside idm-mobil")
+                       help="shield, sim: also time each shield under this HV prediction model, beside idm-mobil")
 
     certify = sub.add_parser("certify", help="correct a scene's proposed actions with a shield; print the result")
     certify.add_argument("scene", metavar="SCENE.json", help="a shieldpis.scene/1 file")
@@ -270,7 +270,8 @@ def _cmd_bench(args) -> int:
             raise BadInput(f"shield: sim takes registered shields other than none, each once, comma-separated or "
                            f"repeated (known: {[name for name in registered_shields() if name != 'none']}), "
                            f"got {shields}")
-        figures = bench.bench_sim(args.seconds, args.seed, args.steps, shield=tuple(shields))
+        figures = bench.bench_sim(args.seconds, args.seed, args.steps, shield=tuple(shields),
+                                  predictions=tuple(args.prediction or ()))
         lines = [json.dumps(figures)] if args.json else bench.format_sim(figures)
     elif args.what == "parity-sim":
         shield = None

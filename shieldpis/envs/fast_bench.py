@@ -14,7 +14,10 @@ episodes with seeded random actions (resets included, as training sees them):
 - with ``steps``: long runs of E = 256 scenes for that many env-steps, without a shield and with the SEM,
   the resident set sampled ten times (after a warm-up), to show that it does not grow;
 - with ``shield``: another registered shield in the SEM's place (its name the key of the shielded figures), or
-  several (``sem,fcl,qp``), timed side by side, with each one's ratio to the first.
+  several (``sem,fcl,qp``), timed side by side, with each one's ratio to the first;
+- with ``predictions`` (``--prediction bounded``): each shield under those HV prediction models too, timed
+  in the same slices (key ``"sem (bounded)"``), with its ratio to the same shield under ``idm-mobil``
+  (``"sem (bounded)/sem"``).
 """
 
 from __future__ import annotations
@@ -56,7 +59,7 @@ def _one_core():
 class _Reference:
     """The reference env (optionally in ShieldWrapper) stepped with seeded random actions, resets included."""
 
-    def __init__(self, shield: str | None, seed: int, mode: str) -> None:
+    def __init__(self, shield: str | None, seed: int, mode: str, config: dict | None = None) -> None:
         import gymnasium as gym
 
         from shieldpis import ENV_ID, make_shield
@@ -64,7 +67,7 @@ class _Reference:
 
         self.env = gym.make(ENV_ID, config={"mode": mode})
         if shield is not None:
-            self.env = ShieldWrapper(self.env, make_shield(shield, seed=seed))
+            self.env = ShieldWrapper(self.env, make_shield(shield, seed=seed, **(config or {})))
         self.rng = np.random.default_rng(seed)
         self.env.reset(seed=seed)
 
@@ -85,12 +88,13 @@ class _Reference:
 class _Fast:
     """The fast simulator with E scenes (optionally the batched SEM), seeded random actions."""
 
-    def __init__(self, e: int, shield: str | None, seed: int, mode: str) -> None:
+    def __init__(self, e: int, shield: str | None, seed: int, mode: str, config: dict | None = None) -> None:
         from shieldpis import make_shield
         from shieldpis.envs.fast_merge import FastMergeEnv
 
         self.e = e
-        self.env = FastMergeEnv(e, config={"mode": mode}, shield=make_shield(shield, seed=seed) if shield else None)
+        self.env = FastMergeEnv(e, config={"mode": mode},
+                                shield=make_shield(shield, seed=seed, **(config or {})) if shield else None)
         self.env.reset(seed=seed)
         self.rng = np.random.default_rng(seed)
         self.advance(0.0)  # warm-up: caches, first allocations
@@ -170,33 +174,40 @@ def long_run(steps: int, e: int = 256, seed: int = 0, mode: str = "hard", shield
 
 
 def bench_sim(sizes=SIZES, seconds: float = 3.0, seed: int = 0, mode: str = "hard", steps: int | None = None,
-              progress=None, rounds: int = 10, shield="sem") -> dict:
+              progress=None, rounds: int = 10, shield="sem", predictions=()) -> dict:
     """The ``shieldpis bench sim`` figures (module docstring): ``seconds`` of timing per simulator, in
     ``rounds`` interleaved slices; the shielded columns with ``shield`` (a registered name, or several: their
     keys in the figures, timed side by side in the same slices). With several shields, ``ratios`` holds each
-    one's env-steps/s over the first one's, per number of scenes (``"fcl/sem"``)."""
+    one's env-steps/s over the first one's, per number of scenes (``"fcl/sem"``). With ``predictions``, each
+    shield under those HV prediction models too (``"sem (bounded)"``), its ratio to the same shield under
+    ``idm-mobil`` in ``ratios`` (``"sem (bounded)/sem"``)."""
     say = progress or (lambda text: None)
     shields = (shield,) if isinstance(shield, str) else tuple(shield)
     if not shields or len(set(shields)) != len(shields) or "none" in shields:
         raise ValueError(f"shield: one or more distinct registered shields other than none, got {list(shields)}")
     memory = memory_per_env(max(sizes), seed, mode)
-    kinds = ("none",) + shields
+    # label -> (shield name or None, config): no shield, each shield, each shield under each other prediction
+    configs = {"none": (None, {}), **{k: (k, {}) for k in shields}}
+    for pm in predictions or ():
+        if pm != "idm-mobil":
+            configs.update({f"{k} ({pm})": (k, {"prediction_model": pm}) for k in shields})
+    kinds = tuple(configs)
     with _one_core() as core:
         say("setting up")
-        runners = {("reference", k): _Reference(None if k == "none" else k, seed, mode) for k in kinds}
+        runners = {("reference", k): _Reference(configs[k][0], seed, mode, configs[k][1]) for k in kinds}
         for e in sizes:
             for k in kinds:
-                runners[(str(e), k)] = _Fast(e, None if k == "none" else k, seed, mode)
+                runners[(str(e), k)] = _Fast(e, configs[k][0], seed, mode, configs[k][1])
         say(f"timing {len(runners)} simulators, interleaved")
         rates = _rates(runners, seconds, rounds)
         figures = {"reference": {k: rates[("reference", k)] for k in kinds},
                    "fast": {str(e): {k: rates[(str(e), k)] for k in kinds} for e in sizes}, "core": core}
         figures["speedup"] = {str(e): {k: figures["fast"][str(e)][k] / figures["reference"][k] for k in kinds}
                               for e in sizes}
-        if len(shields) > 1:
-            base = shields[0]
+        pairs = [(k, shields[0]) for k in shields[1:]] + [(k, configs[k][0]) for k in kinds[len(shields) + 1:]]
+        if pairs:
             figures["ratios"] = {str(e): {f"{k}/{base}": figures["fast"][str(e)][k] / figures["fast"][str(e)][base]
-                                          for k in shields[1:]} for e in sizes}
+                                          for k, base in pairs} for e in sizes}
         figures["memory"] = memory
         if steps:
             say(f"long runs, {steps} env-steps, without a shield and with {shields[0]}")
@@ -204,7 +215,7 @@ def bench_sim(sizes=SIZES, seconds: float = 3.0, seed: int = 0, mode: str = "har
             figures[f"long_run_{shields[0]}"] = long_run(steps, max(sizes), seed, mode, shield=shields[0])
     figures["mode"], figures["seconds_per_measurement"], figures["rounds"] = mode, seconds, rounds
     figures["shield"] = shields[0]
-    figures["shields"] = list(shields)
+    figures["shields"] = list(kinds[1:])  # the shielded columns
     return figures
 
 
@@ -220,7 +231,7 @@ def format_sim(figures: dict) -> list[str]:
     ratios = figures.get("ratios")
     if ratios:
         names = list(next(iter(ratios.values())))
-        head += "".join(f"{name.upper():>10}" for name in names)
+        head += "".join(f"{name.upper():>{max(10, len(name) + 2)}}" for name in names)
     lines = [f"shieldpis bench sim: env-steps/s, {figures['mode']} mode, random actions, one core "
              f"({figures['seconds_per_measurement']:.0f} s per figure in {figures['rounds']} interleaved slices)",
              head, row_ref]
@@ -230,11 +241,11 @@ def format_sim(figures: dict) -> list[str]:
         for shield in shields:
             line += f"{row[shield]:>12.1f}{up[shield]:>11.1f}"
         if ratios:
-            line += "".join(f"{value:>10.3f}" for value in ratios[e].values())
+            line += "".join(f"{value:>{max(10, len(name) + 2)}.3f}" for name, value in ratios[e].items())
         lines.append(line)
     if ratios:
-        lines.append(f"{', '.join(name.upper() for name in names)}: env-steps/s of the fast simulator with each "
-                     f"shield over that with {shields[0].upper()}, timed in the same slices")
+        lines.append(f"{', '.join(name.upper() for name in names)}: env-steps/s of the fast simulator with the "
+                     "shield before the slash over that with the one after it, timed in the same slices")
     shield = shields[0]
     label = shield.upper()
     mem = figures["memory"]

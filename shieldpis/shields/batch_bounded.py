@@ -300,7 +300,17 @@ def bounded_sem_state(shield, road: Road, state: TrafficState, n_cavs: np.ndarra
         pair_slot = slots[owner]
         sets = b.current[pairs_row].copy()
         sets[np.arange(n), pair_slot] = pairs_cand
-        rb = b.rollouts(pairs_row, sets)
+        # a candidate that is its CAV's current action is its scene's current roll-out (the same deterministic
+        # run): read from there, not simulated again
+        same = pairs_cand == b.current[pairs_row, pair_slot]
+        run = np.flatnonzero(~same)
+        rb = tuple(np.empty((n,) + field.shape[1:], dtype=field.dtype)
+                   for field in (states, crashed, targets, conflict, uncertified))
+        for field, current_field in zip(rb, (states, crashed, targets, conflict, uncertified)):
+            field[same] = current_field[pairs_row[same]]
+        if len(run):
+            for field, values in zip(rb, b.rollouts(pairs_row[run], sets[run])):
+                field[run] = values
         ego = b.cav_cols[pairs_row, pair_slot]
         margins = b.margins(pairs_row, ego, pairs_cand, rb[0], rb[2])
         keep = decided & ~conflict
