@@ -38,14 +38,7 @@ from shieldpis.intent import action_schedule
 from shieldpis.models import Simulator, TrafficState, control
 from shieldpis.models.neighbours import Objects
 from shieldpis.models.state import obstacle_lanes
-from shieldpis.occupancy import (
-    _box_terms,
-    _separation_of,
-    envelopes_of,
-    interval_boxes,
-    nominal_states_of,
-    occupancy_boxes,
-)
+from shieldpis.occupancy import _box_terms, _separation_of, envelopes_of, nominal_states_of, occupancy_boxes
 from shieldpis.road import Road
 from shieldpis.scene import ACTIONS
 from shieldpis.shields import batch as _batch
@@ -82,7 +75,6 @@ class _Occupancy:
         self.terms = _box_terms(boxes)
         self.interval = np.asarray(interval, dtype=np.int64)
         self.radius = np.hypot(boxes[:, 3], boxes[:, 4]) / 2  # (N,) each box's half-diagonal
-        self.radius_max = float(self.radius.max(initial=0.0))
         # per HV (flat, scene by scene): its boxes box_start[h] .. + box_count[h] and their centres' extent
         h = len(he)
         self.box_start = np.searchsorted(owner, np.arange(h + 1))[:-1] if h else np.zeros(0, np.int64)
@@ -91,14 +83,26 @@ class _Occupancy:
         if h and len(boxes):
             has = self.box_count > 0
             starts = self.box_start[has]
-            for name, fn, col in (("hv_lo_x", np.minimum, 0), ("hv_hi_x", np.maximum, 0),
-                                  ("hv_lo_y", np.minimum, 1), ("hv_hi_y", np.maximum, 1)):
+            reach = np.sqrt(2.0) * self.radius  # a box's centre reach along x or y (see _occupancy_flags)
+            for name, fn, sign, col in (("hv_lo_x", np.minimum, -1, 0), ("hv_hi_x", np.maximum, 1, 0),
+                                        ("hv_lo_y", np.minimum, -1, 1), ("hv_hi_y", np.maximum, 1, 1)):
                 values = np.full(h, np.inf if fn is np.minimum else -np.inf)
-                values[has] = fn.reduceat(boxes[:, col], starts)
+                values[has] = fn.reduceat(boxes[:, col] + sign * reach, starts)
                 setattr(self, name, values)
         # per scene: its HVs hv_start[e] .. + hv_count[e]
         self.hv_start = np.searchsorted(he, np.arange(e + 1))[:-1]
         self.hv_count = np.diff(np.searchsorted(he, np.arange(e + 1)))
+
+
+def _midpoints(states: np.ndarray, length: np.ndarray, width: np.ndarray):
+    """What :func:`shieldpis.occupancy.interval_boxes` gives of CAV trajectories ``states (K, c, T + 1, 4)``
+    (the same expressions): the midpoint boxes' x, y and heading and the radius rho, ``(K, c, T)`` each."""
+    x, y, h = states[..., 0], states[..., 1], states[..., 2]
+    dx, dy = np.diff(x, axis=-1), np.diff(y, axis=-1)
+    dh = np.diff(h, axis=-1)
+    half_diag = (np.hypot(length, width) / 2)[..., None]
+    rho = np.hypot(dx, dy) / 2 + 2 * half_diag * np.sin(np.minimum(np.abs(dh) / 4, np.pi / 2))
+    return x[..., :-1] + dx / 2, y[..., :-1] + dy / 2, h[..., :-1] + dh / 2, rho
 
 
 class _Bounded:
@@ -177,7 +181,7 @@ class _Bounded:
         boxes is at least ``|c_b - c_a| / sqrt(2) - R_a - R_b`` (:func:`shieldpis.shields.batch.
         _near_separations`), so a box whose centre is farther than ``sqrt(2) (R_a + R_b + rho + d +
         PRUNE_MARGIN)`` from the CAV's midpoint box has a clearance beyond the distance; first per HV (the
-        bounding box of all its boxes against that of the CAV's intervals), then per box."""
+        extent of all its boxes against that of the CAV's intervals), then per box."""
         k, c = len(rows), self.c
         within = np.zeros((k, c), dtype=bool)
         short = np.zeros((k, c), dtype=bool)
@@ -187,12 +191,12 @@ class _Bounded:
             return within, short
         valid = self.valid[rows]
         length, width = self.state.length[rows, :c], self.state.width[rows, :c]
-        mid, rho = interval_boxes(states, length, width)  # (K, c, T, 5), (K, c, T)
+        mx, my, mh, rho = _midpoints(states, length, width)  # (K, c, T) each: interval_boxes' values
         slack = self.threshold + _batch.PRUNE_MARGIN
         reach = (np.hypot(length, width) / 2)[..., None] + rho + slack  # (K, c, T) R_a + rho + d + margin
-        mx, my = mid[..., 0], mid[..., 1]
-        # (K, c): sqrt(2) times the largest bound over the horizon: a near pair is that close along x and y
-        grow = np.sqrt(2.0) * (reach.max(axis=-1) + occ.radius_max)
+        # a near pair has |dx|, |dy| <= sqrt(2) (reach + R_b): the CAV's intervals grown by sqrt(2) reach
+        # (K, c) against each HV's boxes grown by sqrt(2) R_b (hv_lo_x .. hv_hi_y)
+        grow = np.sqrt(2.0) * reach.max(axis=-1)
         lo_x, hi_x = mx.min(axis=-1) - grow, mx.max(axis=-1) + grow
         lo_y, hi_y = my.min(axis=-1) - grow, my.max(axis=-1) + grow
         # (roll-out, HV) pairs of each roll-out's scene, then the CAVs whose extent meets the HV's
@@ -216,7 +220,9 @@ class _Bounded:
         kk, cc, nn, iv = kk[near], cc[near], nn[near], iv[near]
         if not kk.size:
             return within, short
-        a = _box_terms(mid[kk, cc, iv])
+        heading = mh[kk, cc, iv]
+        a = (mx[kk, cc, iv], my[kk, cc, iv], np.cos(heading), np.sin(heading), length[kk, cc] / 2,
+             width[kk, cc] / 2)  # _box_terms of the midpoint boxes
         b = tuple(t[nn] for t in occ.terms)
         gap = _separation_of(a, b) - rho[kk, cc, iv]  # clearances() per box
         d = self.shield.safety_distance
