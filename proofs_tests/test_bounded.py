@@ -14,7 +14,7 @@ from shieldpis import make_shield
 from shieldpis.adversary import KINDS, behaviour, closed_loop_highway_env, resimulate, speed_clipped
 from shieldpis.geometry.sat import boxes_from_states, separation
 from shieldpis.occupancy import HVBounds, distance_envelope, lane_model_applies, occupancy, speed_envelope
-from shieldpis.testing import env_scenes, proposals
+from shieldpis.testing import dense_scenes, env_scenes, proposals
 
 DT = 1 / 15
 N = 25  # samples: 8 decisions x 3 frames + 1
@@ -243,3 +243,103 @@ def test_no_certified_qp_profile_meets_an_hv_driven_within_the_bounds(scene, dat
     assume(result.extra.get("fallback") != "sem")  # the SEM's outcomes have their own property above
     assert result.prediction_model == "bounded" and result.extra["hv_bounds"] == bounds.to_dict()
     _certified_cavs_stay_clear(shield, scene, actions, bounds, kind, seed, result)
+
+
+# ------------------------------------------------------------------ the batched bounded SEM (the fast env's path)
+
+
+def _assert_batched_equals_per_scene(out, k, want, n):
+    """Scene k of a ``correct_state`` decision is the per-scene bounded SEM's result ``want``, step by step."""
+    assert [want.actions[f"cav{i}"] for i in range(n)] == out.actions[k, :n].tolist()
+    assert [want.certificates[f"cav{i}"].certified for i in range(n)] == out.certified[k, :n].tolist()
+    assert not out.certified[k, n:].any()  # padded slots are never certified
+    assert [f"cav{i}" for i in out.order[k]] == want.extra["priority_order"]
+    assert [f"cav{i}" for i in out.repaired[k]] == want.extra["repaired"]
+    assert int(out.rollouts[k]) == want.extra["rollouts"]
+    assert {f"cav{i}": text for i, text in out.fallbacks[k].items()} == {
+        cid: cert.fallback for cid, cert in want.certificates.items() if cert.fallback}
+
+
+def test_the_fast_envs_bounded_sem_decides_and_certifies_as_the_per_scene_shield():
+    """``correct_state`` under ``bounded`` (every scene's occupancy, roll-outs and clearances in one batch,
+    far pairs pruned by a proved bound) gives each fast-env scene the per-scene bounded SEM's actions,
+    certificates, priority order, roll-out count, repairs and fallbacks, the ``exact`` fallback included."""
+    from shieldpis.envs.fast_merge import FastMergeEnv
+    from shieldpis.shields.batch import correct_state
+
+    fast = FastMergeEnv(10, config={"mode": "hard", "traffic": "heterogeneous"})
+    fast.reset(seed=21)
+    batched, one = (make_shield("sem", prediction_model="bounded", seed=2) for _ in range(2))
+    rng = np.random.default_rng(21)
+    changed = uncertified = exact = 0
+    for _ in range(15):
+        a = rng.integers(0, 5, size=(fast.num_envs, fast.max_cavs))
+        scenes = [fast.scene(k) for k in range(fast.num_envs)]
+        out = correct_state(batched, fast.road, fast.state, fast.n_cavs, a, fast.sim)
+        assert out.next_state is None  # the roll-outs leave the HVs out: the env steps itself
+        for k, scene in enumerate(scenes):
+            n = scene.n_cavs
+            want = one.correct(scene, {f"cav{i}": int(a[k, i]) for i in range(n)})
+            _assert_batched_equals_per_scene(out, k, want, n)
+            exact += sum(text.startswith("exact") for text in out.fallbacks[k].values())
+        changed += int(out.intervened.sum())
+        uncertified += int((~out.certified & out.valid).sum())
+        fast.step(a)  # unshielded, so that scenes get into trouble
+    assert changed > 0 and uncertified > 0 and exact > 0
+
+
+@pytest.mark.parametrize("config", [{}, {"safety_distance": 1.5}, {"fallback": "brake"},
+                                    {"fallback": "max-margin", "hv_lane_changes": False},
+                                    {"hv_acceleration": (-3.0, 2.0), "hv_speed": (5.0, 30.0)},
+                                    {"intent_model": "once", "horizon": 5}])
+@settings(max_examples=at_least(20), deadline=None)
+@given(st.lists(st.one_of(dense_scenes(max_cavs=3, max_hvs=4), env_scenes()), min_size=1, max_size=3), st.data())
+def test_the_batched_bounded_sem_equals_the_per_scene_one_on_dense_and_random_scenes(config, batch, data):
+    """The same on near-touching merge-end queues and reference-env scenes, mixed sizes, every fallback."""
+    from shieldpis.models import Simulator
+    from shieldpis.models.state import TrafficState
+    from shieldpis.scene import Scene
+    from shieldpis.shields.batch import correct_state
+
+    ordered = []
+    for scene in batch:  # correct_state expects the CAVs first, in id order
+        d = scene.to_dict()
+        d["vehicles"] = sorted(d["vehicles"], key=lambda v: (v["kind"] != "cav", v["id"]))
+        ordered.append(Scene.from_dict(d))
+    assume(all(sc.road == ordered[0].road for sc in ordered))
+    n_cavs = np.array([sc.n_cavs for sc in ordered])
+    assume(n_cavs.max() > 0)
+    codes = np.full((len(ordered), int(n_cavs.max())), 1, dtype=np.int64)
+    for k, sc in enumerate(ordered):
+        codes[k, : sc.n_cavs] = [data.draw(st.integers(0, 4)) for _ in range(sc.n_cavs)]
+    road = ordered[0].road
+    out = correct_state(make_shield("sem", prediction_model="bounded", **config), road,
+                        TrafficState.from_scenes(ordered), n_cavs, codes, Simulator(road, ordered[0].cav_target_speeds))
+    shield = make_shield("sem", prediction_model="bounded", **config)
+    for k, sc in enumerate(ordered):
+        n = sc.n_cavs
+        ids = [f"cav{i}" for i in range(n)]
+        assert list(sc.cav_ids) == ids
+        _assert_batched_equals_per_scene(out, k, shield.correct(sc, {cid: int(codes[k, i]) for i, cid in enumerate(ids)}),
+                                         n)
+
+
+def test_the_fast_env_trains_behind_the_bounded_sem():
+    """``FastMergeEnv(shield="sem", prediction_model="bounded")`` steps through the batched path and reports
+    the shield's decisions; its bench runs it beside the idm-mobil SEM."""
+    from shieldpis.envs.fast_bench import bench_sim, format_sim
+    from shieldpis.envs.fast_merge import FastMergeEnv
+
+    env = FastMergeEnv(4, config={"mode": "hard"}, shield="sem", prediction_model="bounded")
+    env.reset(seed=3)
+    rng = np.random.default_rng(3)
+    certified = 0
+    for _ in range(10):
+        _, _, _, _, info = env.step(rng.integers(0, 5, size=(4, env.max_cavs)))
+        assert info["shield"]["name"] == "sem"
+        certified += int(info["shield"]["certified"].sum())
+    assert certified > 0
+    figures = bench_sim(sizes=(1, 2), seconds=0.02, rounds=1, predictions=("bounded",))
+    assert set(figures["fast"]["2"]) == {"none", "sem", "sem (bounded)"}
+    assert figures["versus"]["sem (bounded)"]["2"] == figures["fast"]["2"]["sem (bounded)"] / figures["fast"]["2"]["sem"]
+    assert "SEM (BOUNDED)" in format_sim(figures)[1]
