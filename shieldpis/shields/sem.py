@@ -246,13 +246,9 @@ class SEMShield:
         sets[:, c] = cands
         states, crashed, targets = rollout_action_sets(scene, sets, "idm-mobil", self.horizon, self.intent_model,
                                                        self.frames_per_decision, self.dt, self._simulator)
-        ok = np.empty(len(cands), dtype=bool)
-        for e in range(len(cands)):
-            traj = Trajectories(scene.ids, states[e], crashed[e], crashed[e], crashed[e], self.dt, "")
-            sep = pairwise_separation(scene, traj)[0]
-            bad = (sep <= self.safety_distance + TOUCH_TOL).any(axis=(1, 2)) | crashed[e][scene.cav_indices].any(
-                axis=1)
-            ok[e] = not bad[c] and not bad[keep].any()
+        sep = _all_pairs_separation(scene, states)  # (K, C, V + O, T + 1): pairwise_separation per roll-out
+        bad = (sep <= self.safety_distance + TOUCH_TOL).any(axis=(2, 3)) | crashed[:, scene.cav_indices].any(axis=2)
+        ok = ~bad[:, c] & ~bad[:, keep].any(axis=1)
         if not ok.any():
             return None
         margins = safety_margins(scene, c, cands, states, targets)
@@ -285,14 +281,30 @@ class SEMShield:
         roll-outs. A hook for shields built on the SEM's procedure."""
         return safety_margins(scene, c, cands, states, targets)
 
-    def _candidates(self, scene: Scene, current: np.ndarray, c: int, cands: np.ndarray):
+    def _candidates(self, scene: Scene, current: np.ndarray, c: int, cands: np.ndarray, now=None):
         """The joint roll-outs of ``current`` with CAV ``c`` taking each of ``cands``, and their conflicts:
-        states, crashed, target lanes, conflict ``(K, C)`` and separations, one per candidate."""
-        sets = np.repeat(current[None], len(cands), axis=0)
-        sets[:, c] = cands
-        b_states, b_crashed, b_targets = self._rollouts(scene, sets)
-        b_conflict, b_seps = self._conflicts(scene, b_states, b_crashed)
-        return b_states, b_crashed, b_targets, b_conflict, b_seps
+        states, crashed, target lanes, conflict ``(K, C)`` and separations, one per candidate. ``now``: the
+        current roll-out's (states, crashed, target lanes, conflict, separation), which a candidate that is
+        CAV ``c``'s current action takes instead of being simulated again (the simulator is deterministic)."""
+        same = np.flatnonzero(cands == current[c]) if now is not None else np.zeros(0, dtype=np.int64)
+        run = np.setdiff1d(np.arange(len(cands)), same)
+        sets = np.repeat(current[None], len(run), axis=0)
+        sets[:, c] = cands[run]
+        r_states, r_crashed, r_targets = self._rollouts(scene, sets)
+        r_conflict, r_seps = self._conflicts(scene, r_states, r_crashed)
+        if not len(same):
+            return r_states, r_crashed, r_targets, r_conflict, r_seps
+        out = []
+        for ran, mine in zip((r_states, r_crashed, r_targets, r_conflict), now[:4]):
+            field = np.empty((len(cands),) + ran.shape[1:], dtype=ran.dtype)
+            field[run], field[same] = ran, mine
+            out.append(field)
+        seps = [None] * len(cands)
+        for k, sep in zip(run, r_seps):
+            seps[k] = sep
+        for k in same:
+            seps[k] = now[4]
+        return (*out, seps)
 
     def _correct(self, scene: Scene, proposed: np.ndarray):
         c_count = scene.n_cavs
@@ -329,8 +341,10 @@ class SEMShield:
                     self.last_trace.append(current.copy())
                     return current, state, crash, target, fallbacks, order, n_rollouts, separation
                 t0 = time.perf_counter()
-                b_states, b_crashed, b_targets, b_conflict, b_seps = self._candidates(scene, current, c, cands)
-                unit = max(unit, (time.perf_counter() - t0) / len(cands))
+                b_states, b_crashed, b_targets, b_conflict, b_seps = self._candidates(
+                    scene, current, c, cands, (state, crash, target, conflict, separation))
+                simulated = max(int(np.count_nonzero(cands != current[c])), 1)  # the current one is read, not run
+                unit = max(unit, (time.perf_counter() - t0) / simulated)
                 n_rollouts += len(cands)
                 keep = [h for h in decided if not conflict[h]]
                 acceptable = ~b_conflict[:, c] & ~b_conflict[:, keep].any(axis=1)
@@ -430,6 +444,21 @@ def hv_bounds(prediction_model: str, hv_acceleration=None, hv_speed=None, hv_lan
     default = HVBounds()
     return HVBounds(given.get("hv_acceleration", default.acceleration), given.get("hv_speed", default.speed),
                     given.get("hv_lane_changes", default.lane_changes))
+
+
+def _all_pairs_separation(scene: Scene, states: np.ndarray) -> np.ndarray:
+    """:func:`~shieldpis.shields.base.pairwise_separation` of every roll-out ``states (K, V, T + 1, 4)`` in one
+    call: ``(K, C, V + O, T + 1)`` (the same values)."""
+    from shieldpis.geometry.sat import boxes_from_states, separation
+
+    k, _, t1, _ = states.shape
+    cav = scene.cav_indices
+    obst = scene.road.obstacle_boxes
+    boxes = boxes_from_states(states, scene.length[:, None], scene.width[:, None])  # (K, V, T + 1, 5)
+    others = np.concatenate([boxes, np.broadcast_to(obst[None, :, None, :], (k, len(obst), t1, 5))], axis=1)
+    sep = separation(boxes[:, cav][:, :, None], others[:, None])
+    sep[:, np.arange(len(cav)), cav] = np.inf
+    return sep
 
 
 def bounded_separation(scene: Scene, states: np.ndarray, clear: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
