@@ -74,6 +74,14 @@ certificates that roll-out has (``fallback``: ``time budget``). The OSQP workspa
 by :meth:`QPShield.prepare` (the wrapper calls it at every reset), so the first decision of an episode does
 not pay for them.
 
+**Under the ``bounded`` prediction model** (:mod:`shieldpis.occupancy`) the joint roll-out is the CAVs' alone
+(:func:`shieldpis.predict.bounded_rollouts`), and the conflicts and the certificate judge every CAV against each
+HV's whole occupancy, every interval between samples included (:meth:`QPShield._conflicts`), as the bounded
+SEM does. In the QP each HV is replaced by two stand-ins per sample (:meth:`QPShield._worst_cases`): the rear
+end of its occupancy at the lowest speed (a leader's worst case) and the front end at the highest (a
+follower's). The SEM fallback is the bounded SEM (``exact`` fallback), so an uncertified CAV is one the
+bounded certificate does not cover.
+
 The profile is applied as a continuous acceleration override (``ShieldResult.accelerations``: one value per
 sample interval, replacing the CAV's speed controller; steering stays with its lateral controller), which
 both envs accept for the next decision step (:mod:`shieldpis.envs.overrides`).
