@@ -45,6 +45,7 @@ from shieldpis.shields import batch as _batch
 from shieldpis.shields.batch import BatchDecision
 
 EXACT_LABEL = "exact (certified under idm-mobil only)"  # the SEM's label of the exact fallback
+CHUNKS = 4  # pieces of the horizon the pruning of far (CAV, box) pairs compares extents over
 
 
 def batchable_bounded(shield) -> bool:
@@ -75,23 +76,28 @@ class _Occupancy:
         self.terms = _box_terms(boxes)
         self.interval = np.asarray(interval, dtype=np.int64)
         self.radius = np.hypot(boxes[:, 3], boxes[:, 4]) / 2  # (N,) each box's half-diagonal
-        # per HV (flat, scene by scene): its boxes box_start[h] .. + box_count[h] and their centres' extent
-        h = len(he)
-        self.box_start = np.searchsorted(owner, np.arange(h + 1))[:-1] if h else np.zeros(0, np.int64)
-        self.box_count = np.diff(np.searchsorted(owner, np.arange(h + 1))) if h else np.zeros(0, np.int64)
-        self.hv_lo_x = self.hv_hi_x = self.hv_lo_y = self.hv_hi_y = np.zeros(h)
-        if h and len(boxes):
-            has = self.box_count > 0
-            starts = self.box_start[has]
+        # units: an HV's boxes of one chunk of the horizon (flat, scene by scene, HV by HV, chunk by chunk),
+        # unit u's boxes unit_start[u] .. + unit_count[u], and the extent of their centres, grown by sqrt(2) R
+        h, t = len(he), max(n_samples - 1, 1)
+        self.chunks = chunks = min(CHUNKS, t)
+        self.chunk_of = np.arange(t) * chunks // t  # (T,) each interval's chunk, every chunk non-empty
+        units = h * chunks
+        key = owner * chunks + self.chunk_of[interval] if len(owner) else np.zeros(0, np.int64)
+        edges = np.searchsorted(key, np.arange(units + 1))
+        self.unit_start, self.unit_count = edges[:-1], np.diff(edges)
+        self.unit_lo_x = self.unit_hi_x = self.unit_lo_y = self.unit_hi_y = np.zeros(units)
+        if units and len(boxes):
+            has = self.unit_count > 0
+            starts = self.unit_start[has]
             reach = np.sqrt(2.0) * self.radius  # a box's centre reach along x or y (see _occupancy_flags)
-            for name, fn, sign, col in (("hv_lo_x", np.minimum, -1, 0), ("hv_hi_x", np.maximum, 1, 0),
-                                        ("hv_lo_y", np.minimum, -1, 1), ("hv_hi_y", np.maximum, 1, 1)):
-                values = np.full(h, np.inf if fn is np.minimum else -np.inf)
+            for name, fn, sign, col in (("unit_lo_x", np.minimum, -1, 0), ("unit_hi_x", np.maximum, 1, 0),
+                                        ("unit_lo_y", np.minimum, -1, 1), ("unit_hi_y", np.maximum, 1, 1)):
+                values = np.full(units, np.inf if fn is np.minimum else -np.inf)
                 values[has] = fn.reduceat(boxes[:, col] + sign * reach, starts)
                 setattr(self, name, values)
-        # per scene: its HVs hv_start[e] .. + hv_count[e]
-        self.hv_start = np.searchsorted(he, np.arange(e + 1))[:-1]
-        self.hv_count = np.diff(np.searchsorted(he, np.arange(e + 1)))
+        # per scene: its units unit0[e] .. + n_units[e]
+        self.unit0 = np.searchsorted(he, np.arange(e + 1))[:-1] * chunks
+        self.n_units = np.diff(np.searchsorted(he, np.arange(e + 1))) * chunks
 
 
 def _midpoints(states: np.ndarray, length: np.ndarray, width: np.ndarray):
@@ -180,39 +186,42 @@ class _Bounded:
         Only the (roll-out, CAV, box) triples that may be within it are computed: the SAT separation of two
         boxes is at least ``|c_b - c_a| / sqrt(2) - R_a - R_b`` (:func:`shieldpis.shields.batch.
         _near_separations`), so a box whose centre is farther than ``sqrt(2) (R_a + R_b + rho + d +
-        PRUNE_MARGIN)`` from the CAV's midpoint box has a clearance beyond the distance; first per HV (the
-        extent of all its boxes against that of the CAV's intervals), then per box."""
+        PRUNE_MARGIN)`` from the CAV's midpoint box has a clearance beyond the distance; first per HV and chunk
+        of the horizon (the extent of its boxes there against that of the CAV's intervals there), then per
+        box."""
         k, c = len(rows), self.c
         within = np.zeros((k, c), dtype=bool)
         short = np.zeros((k, c), dtype=bool)
         occ = self.occ
-        n_hv = occ.hv_count[rows]
-        if not n_hv.sum():
+        n_units = occ.n_units[rows]
+        if not n_units.sum():
             return within, short
         valid = self.valid[rows]
         length, width = self.state.length[rows, :c], self.state.width[rows, :c]
         mx, my, mh, rho = _midpoints(states, length, width)  # (K, c, T) each: interval_boxes' values
         slack = self.threshold + _batch.PRUNE_MARGIN
         reach = (np.hypot(length, width) / 2)[..., None] + rho + slack  # (K, c, T) R_a + rho + d + margin
-        # a near pair has |dx|, |dy| <= sqrt(2) (reach + R_b): the CAV's intervals grown by sqrt(2) reach
-        # (K, c) against each HV's boxes grown by sqrt(2) R_b (hv_lo_x .. hv_hi_y)
-        grow = np.sqrt(2.0) * reach.max(axis=-1)
-        lo_x, hi_x = mx.min(axis=-1) - grow, mx.max(axis=-1) + grow
-        lo_y, hi_y = my.min(axis=-1) - grow, my.max(axis=-1) + grow
-        # (roll-out, HV) pairs of each roll-out's scene, then the CAVs whose extent meets the HV's
-        qk = np.repeat(np.arange(k), n_hv)
-        qh = np.repeat(occ.hv_start[rows] - np.cumsum(n_hv) + n_hv, n_hv) + np.arange(n_hv.sum())
-        gx = np.maximum(occ.hv_lo_x[qh][:, None] - hi_x[qk], lo_x[qk] - occ.hv_hi_x[qh][:, None])  # (Q, c)
-        gy = np.maximum(occ.hv_lo_y[qh][:, None] - hi_y[qk], lo_y[qk] - occ.hv_hi_y[qh][:, None])
-        meet = (gx <= 0) & (gy <= 0) & valid[qk]
+        # a near pair has |dx|, |dy| <= sqrt(2) (reach + R_b): per chunk of the horizon, the CAV's intervals
+        # grown by sqrt(2) reach (K, c, CHUNKS) against each unit's boxes grown by sqrt(2) R_b (unit_lo_x ..)
+        starts = np.searchsorted(occ.chunk_of, np.arange(occ.chunks))
+        grow = np.sqrt(2.0) * np.maximum.reduceat(reach, starts, axis=-1)
+        lo_x, hi_x = np.minimum.reduceat(mx, starts, axis=-1) - grow, np.maximum.reduceat(mx, starts, axis=-1) + grow
+        lo_y, hi_y = np.minimum.reduceat(my, starts, axis=-1) - grow, np.maximum.reduceat(my, starts, axis=-1) + grow
+        # (roll-out, unit) pairs of each roll-out's scene, then the CAVs whose extent meets the unit's
+        qk = np.repeat(np.arange(k), n_units)
+        qu = np.repeat(occ.unit0[rows] - np.cumsum(n_units) + n_units, n_units) + np.arange(n_units.sum())
+        ch = qu % occ.chunks
+        gx = np.maximum(occ.unit_lo_x[qu][:, None] - hi_x[qk, :, ch], lo_x[qk, :, ch] - occ.unit_hi_x[qu][:, None])
+        gy = np.maximum(occ.unit_lo_y[qu][:, None] - hi_y[qk, :, ch], lo_y[qk, :, ch] - occ.unit_hi_y[qu][:, None])
+        meet = (gx <= 0) & (gy <= 0) & valid[qk]  # (Q, c)
         q, cc = np.nonzero(meet)
         if not q.size:
             return within, short
-        kq, hq = qk[q], qh[q]
-        counts = occ.box_count[hq]
+        kq, uq = qk[q], qu[q]
+        counts = occ.unit_count[uq]
         kk = np.repeat(kq, counts)
         cc = np.repeat(cc, counts)
-        nn = np.repeat(occ.box_start[hq] - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
+        nn = np.repeat(occ.unit_start[uq] - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
         iv = occ.interval[nn]
         dx, dy = occ.terms[0][nn] - mx[kk, cc, iv], occ.terms[1][nn] - my[kk, cc, iv]
         bound = reach[kk, cc, iv] + occ.radius[nn]
