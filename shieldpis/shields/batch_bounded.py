@@ -49,10 +49,12 @@ CHUNKS = 4  # pieces of the horizon the pruning of far (CAV, box) pairs compares
 
 
 def batchable_bounded(shield) -> bool:
-    """Whether :func:`bounded_sem_state` decides for this shield: the SEM itself under ``bounded``."""
+    """Whether :func:`bounded_sem_state` decides for this shield: the SEM itself under ``bounded``, without a
+    per-decision ``time_budget_ms`` (a budget is kept scene by scene, by ``correct``)."""
     from shieldpis.shields.sem import SEMShield
 
-    return type(shield) is SEMShield and shield.prediction_model == "bounded" and shield.hv_bounds is not None
+    return (type(shield) is SEMShield and shield.prediction_model == "bounded" and shield.hv_bounds is not None
+            and getattr(shield, "time_budget_ms", None) is None)
 
 
 class _Occupancy:
