@@ -320,8 +320,8 @@ def test_the_batched_bounded_sem_equals_the_per_scene_one_on_dense_and_random_sc
         n = sc.n_cavs
         ids = [f"cav{i}" for i in range(n)]
         assert list(sc.cav_ids) == ids
-        _assert_batched_equals_per_scene(out, k, shield.correct(sc, {cid: int(codes[k, i]) for i, cid in enumerate(ids)}),
-                                         n)
+        want = shield.correct(sc, {cid: int(codes[k, i]) for i, cid in enumerate(ids)})
+        _assert_batched_equals_per_scene(out, k, want, n)
 
 
 def test_the_fast_env_trains_behind_the_bounded_sem():
@@ -341,5 +341,19 @@ def test_the_fast_env_trains_behind_the_bounded_sem():
     assert certified > 0
     figures = bench_sim(sizes=(1, 2), seconds=0.02, rounds=1, predictions=("bounded",))
     assert set(figures["fast"]["2"]) == {"none", "sem", "sem (bounded)"}
-    assert figures["versus"]["sem (bounded)"]["2"] == figures["fast"]["2"]["sem (bounded)"] / figures["fast"]["2"]["sem"]
+    row = figures["fast"]["2"]
+    assert figures["versus"]["sem (bounded)"]["2"] == row["sem (bounded)"] / row["sem"]
     assert "SEM (BOUNDED)" in format_sim(figures)[1]
+
+
+@settings(max_examples=at_least(40))
+@given(env_scenes(), BOUNDS)
+def test_the_vectorised_occupancy_is_the_per_hv_construction_box_for_box(scene, bounds):
+    """``occupancy`` (array operations per lane of the road's piece trees) gives the boxes, owners and
+    intervals of the per-HV, per-interval construction of the module docstring, bit for bit."""
+    from shieldpis.occupancy import occupancy_reference
+
+    fast, ref = occupancy(scene, bounds, N, DT), occupancy_reference(scene, bounds, N, DT)
+    np.testing.assert_array_equal(fast.hv, ref.hv)
+    np.testing.assert_array_equal(fast.interval, ref.interval)
+    np.testing.assert_array_equal(fast.boxes, ref.boxes)

@@ -68,7 +68,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shieldpis.geometry.sat import separation
 from shieldpis.models.kinematics import MAX_SPEED
 from shieldpis.models.state import ACC_MAX
 from shieldpis.scene import Scene
@@ -490,6 +489,78 @@ def occupancy(scene: Scene, bounds: HVBounds, n_samples: int, dt: float) -> Occu
     return Occupancy(boxes, owner.astype(np.int64), interval.astype(np.int64), n_samples - 1, bounds)
 
 
+def occupancy_reference(scene: Scene, bounds: HVBounds, n_samples: int, dt: float) -> Occupancy:
+    """The occupancy HV by HV and interval by interval, as the module docstring builds it (:func:`_pieces`,
+    :func:`_lane_boxes`): the readable statement :func:`occupancy` is tested against, box for box."""
+    road = scene.road
+    hvs = scene.hv_indices
+    if not len(hvs) or n_samples < 2:
+        return Occupancy(np.zeros((0, 5)), np.zeros(0, np.int64), np.zeros(0, np.int64), max(n_samples - 1, 0),
+                         bounds)
+    lanes = scene.lane[hvs]
+    s0, r0 = road.lane_coordinates(lanes, scene.x[hvs], scene.y[hvs])
+    slopes = np.array([lane_slope(road, int(lane)) for lane in lanes])
+    reach = [reachable_lanes(road, int(lane), int(scene.target_lane[i]), bounds.lane_changes)
+             for lane, i in zip(lanes, hvs)]
+    # an HV that changes lane heads up to LANE_CHANGE_HEADING off its lane (highway-env's heading command)
+    turning = np.array([len(r) > 1 for r in reach])
+    cos_theta = np.cos(np.minimum(bounds.heading_tolerance + slopes + np.where(turning, LANE_CHANGE_HEADING, 0.0),
+                                  1.5))
+    live = ~scene.crashed[hvs]
+    kept = lane_model_applies(scene, bounds)  # (H,) the others: anywhere their speed can take them
+    v0 = np.maximum(scene.speed[hvs], 0.0)
+    s_lo, s_hi = distance_envelope(v0, n_samples, dt, bounds, cos_theta)
+    # a crashed HV brakes (a = -v each frame): no farther than v0 t
+    t = np.arange(n_samples) * dt
+    s_hi = np.where(live[:, None], s_hi, np.maximum(s_hi, v0[:, None] * t[None, :]))
+    grow = np.hypot(scene.length[hvs], scene.width[hvs]) / 2
+    boxes, owner, interval = [], [], []
+    impact = np.hypot(scene.impact_x[hvs], scene.impact_y[hvs])
+    impact = np.where(np.isfinite(impact), impact, 0.0)  # a pending impact moves the HV at its next frame
+    for j, i in enumerate(hvs):
+        lane = int(lanes[j])
+        if not (live[j] and kept[j] and impact[j] == 0):
+            # astray (step 7), crashed (it brakes with a = -v: no farther than v0 t) or hit: within reach of
+            # where it is, in any direction
+            for k in range(n_samples - 1):
+                side = 2 * (float(s_hi[j, k + 1]) + impact[j] + grow[j])
+                boxes.append([scene.x[i], scene.y[i], 0.0, side, side])
+                owner.append(i)
+                interval.append(k)
+            continue
+        offsets = [float(r0[j]), 0.0]
+        for other in reach[j]:
+            if other != lane:  # the other lane's centre in this lane's frame (lanes of a road are parallel)
+                ox, oy = road.start[other]
+                offsets.append(float(road.lane_coordinates(np.array(lane), ox, oy)[1]))
+        ra = min(offsets) - bounds.lateral_tolerance
+        rb = max(offsets) + bounds.lateral_tolerance
+        sa_all, sb_all = s0[j] + s_lo[j, :-1], s0[j] + s_hi[j, 1:]  # (T,) the intervals' s-ranges
+        if road.amplitude[lane] == 0 and sb_all[-1] <= road.length[lane]:  # one straight piece per interval
+            ux, uy = road.direction[lane]
+            nx, ny = road.lateral[lane]
+            x0, y0 = road.start[lane]
+            sc, rc = (sa_all + sb_all) / 2, (ra + rb) / 2
+            t_int = n_samples - 1
+            boxes += np.stack([x0 + sc * ux + rc * nx, y0 + sc * uy + rc * ny,
+                               np.full(t_int, float(road.heading[lane])), (sb_all - sa_all) + 2 * grow[j],
+                               np.full(t_int, (rb - ra) + 2 * grow[j])], axis=-1).tolist()
+            owner += [i] * t_int
+            interval += list(range(t_int))
+            continue
+        for k in range(n_samples - 1):
+            sa, sb = float(s0[j] + s_lo[j, k]), float(s0[j] + s_hi[j, k + 1])
+            for piece_lane, pa, pb in _pieces(road, lane, sa, sb):
+                piece_ra, piece_rb = (ra, rb) if piece_lane == lane else (
+                    -abs(ra) - bounds.lateral_tolerance, abs(rb) + bounds.lateral_tolerance)
+                for box in _lane_boxes(road, piece_lane, pa, pb, piece_ra, piece_rb, float(grow[j])):
+                    boxes.append(box)
+                    owner.append(i)
+                    interval.append(k)
+    return Occupancy(np.array(boxes, dtype=float).reshape(-1, 5), np.array(owner, np.int64),
+                     np.array(interval, np.int64), n_samples - 1, bounds)
+
+
 def interval_boxes(cav_states: np.ndarray, length: np.ndarray, width: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The midpoint boxes ``(..., T, 5)`` of trajectories ``cav_states (..., T + 1, 4)`` and the radius
     ``(..., T)`` within which every box of each interval lies (module docstring, step 6)."""
@@ -582,5 +653,6 @@ def nominal_hv_states(scene: Scene, n_samples: int, dt: float) -> np.ndarray:
                              scene.crashed[h], n_samples, dt)
 
 
-__all__ = ["Envelopes", "HVBounds", "Occupancy", "envelopes", "envelopes_of", "occupancy_boxes", "clearances", "distance_envelope", "interval_boxes", "nominal_hv_states", "nominal_states_of",
-           "occupancy", "speed_envelope"]
+__all__ = ["Envelopes", "HVBounds", "Occupancy", "clearances", "distance_envelope", "envelopes", "envelopes_of",
+           "interval_boxes", "nominal_hv_states", "nominal_states_of", "occupancy", "occupancy_boxes",
+           "speed_envelope"]

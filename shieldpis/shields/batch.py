@@ -142,7 +142,8 @@ def correct_state(shield, road: Road, state: TrafficState, n_cavs: np.ndarray, c
                   sim: Simulator | None = None, keep_next: bool = True) -> BatchDecision:
     """The shield's decision for a batch state whose CAVs are the first ``n_cavs[e]`` vehicles of scene e,
     proposing ``codes (E, C)`` (entries beyond n_cavs ignored). Batched for the SEM (under ``bounded``:
-    :mod:`shieldpis.shields.batch_bounded`); any other shield is asked scene by scene (through :func:`~shieldpis.envs.fast_merge.scene_of`)."""
+    :mod:`shieldpis.shields.batch_bounded`); any other shield is asked scene by scene (through
+    :func:`~shieldpis.envs.fast_merge.scene_of`)."""
     e, c = codes.shape
     valid = np.arange(c)[None, :] < np.asarray(n_cavs)[:, None]
     codes = np.where(valid, codes, control.IDLE).astype(np.int64)
