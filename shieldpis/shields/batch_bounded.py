@@ -16,9 +16,9 @@ Per decision, for all E scenes at once:
   one of them is within the safety distance, or it crashes. A sample's clearance is the minimum over the
   boxes of the intervals on either side, so "some sample within the distance" is "some box within it": the
   per-box values decide exactly as the per-sample minima do;
-- the **procedure** is the SEM's (:meth:`~shieldpis.shields.sem.SEMShield._correct`): ranks in priority order
-  (the priorities and their tie noise as :func:`shieldpis.shields.batch._priorities` draws them, scene by
-  scene), candidates in the SEM's order, the paper's margins on the roll-outs with the HVs at their nominal
+- the **procedure** is the SEM's (:meth:`~shieldpis.shields.sem.SEMShield._correct`): the CAVs in priority
+  order (the priorities and their tie noise as :func:`shieldpis.shields.batch._priorities` draws them, scene
+  by scene), each round taking every scene's next CAV in conflict, candidates in the SEM's order, the paper's margins on the roll-outs with the HVs at their nominal
   member (:func:`shieldpis.occupancy.nominal_states_of`), the fallbacks (``exact``: the candidates rolled out
   again under ``idm-mobil`` with the scene's own HVs, the first of largest margin that the exact model finds
   conflict-free for the CAV and the conflict-free CAVs decided before it; else ``brake``; or ``max-margin``)
@@ -304,14 +304,23 @@ def bounded_sem_state(shield, road: Road, state: TrafficState, n_cavs: np.ndarra
         states[rows_k], crashed[rows_k], targets[rows_k] = rb[0][picks], rb[1][picks], rb[2][picks]
         conflict[rows_k], uncertified[rows_k] = rb[3][picks], rb[4][picks]
 
-    for r in range(c):
-        at_rank = np.flatnonzero(counts > r)
-        slot = order[at_rank, r]
-        need = conflict[at_rank, slot]
-        scenes, slots = at_rank[need], slot[need]
-        if not len(scenes):
-            decided[at_rank, slot] = True
-            continue
+    # each round takes, in every scene, its next CAV in priority order that is in conflict on the scene's current
+    # roll-out (the CAVs it passes are conflict-free there, as the SEM finds them when it reaches them: nothing
+    # changes the roll-out in between), so there are as many rounds as the most corrections any scene needs
+    rank = np.zeros(e, dtype=np.int64)  # each scene's next undecided rank
+    ranks = np.arange(c)[None, :]
+    while True:
+        by_rank = conflict[rows_all[:, None], order] & (ranks < counts[:, None]) & (ranks >= rank[:, None])
+        has = by_rank.any(axis=1)
+        nxt = np.where(has, by_rank.argmax(axis=1), counts)  # (E,) the next rank in conflict, or the end
+        passed = (ranks < nxt[:, None]) & (ranks >= rank[:, None])
+        decided[rows_all[:, None].repeat(c, 1)[passed], order[passed]] = True
+        rank = nxt
+        if not has.any():
+            break
+        scenes = np.flatnonzero(has)
+        slots = order[scenes, nxt[scenes]]
+        at_rank, slot = scenes, slots
         pairs_row, pairs_cand, owner, bounds = _batch._candidate_pairs(b.available, b.current, scenes, slots, False)
         n = len(pairs_row)
         pair_slot = slots[owner]
@@ -360,6 +369,7 @@ def bounded_sem_state(shield, road: Road, state: TrafficState, n_cavs: np.ndarra
         rollouts[scenes] += np.diff(bounds)
         adopt(scenes, picks, rb)
         decided[at_rank, slot] = True
+        rank[scenes] += 1
 
     sweeping = conflict.any(axis=1)
     while sweeping.any():
