@@ -18,8 +18,9 @@ Per decision, for all E scenes at once:
   per-box values decide exactly as the per-sample minima do;
 - the **procedure** is the SEM's (:meth:`~shieldpis.shields.sem.SEMShield._correct`): the CAVs in priority
   order (the priorities and their tie noise as :func:`shieldpis.shields.batch._priorities` draws them, scene
-  by scene), each round taking every scene's next CAV in conflict, candidates in the SEM's order, the paper's margins on the roll-outs with the HVs at their nominal
-  member (:func:`shieldpis.occupancy.nominal_states_of`), the fallbacks (``exact``: the candidates rolled out
+  by scene), each round taking every scene's next CAV in conflict, candidates in the SEM's order, the
+  paper's margins on the roll-outs with the HVs at their nominal member
+  (:func:`shieldpis.occupancy.nominal_states_of`), the fallbacks (``exact``: the candidates rolled out
   again under ``idm-mobil`` with the scene's own HVs, the first of largest margin that the exact model finds
   conflict-free for the CAV and the conflict-free CAVs decided before it; else ``brake``; or ``max-margin``)
   and the repair passes.
@@ -137,13 +138,7 @@ class _Bounded:
         cav_fields["timer"] = np.zeros((e, c))
         cav_fields["delta"] = np.full((e, c), 4.0)
         self.cav_state = TrafficState(**cav_fields)
-        # the roll-outs' HV rows for the margins: the nominal member of each HV's occupancy
-        self.template = np.zeros((e, v, self.t1, 4))
-        he, hj = self.occ.he, self.occ.hj
-        if len(he):
-            self.template[he, hj] = nominal_states_of(road, state.x[he, hj], state.y[he, hj], state.heading[he, hj],
-                                                      state.speed[he, hj], state.lane[he, hj],
-                                                      state.crashed[he, hj], self.t1, shield.dt)
+        self._template = None
         self.current = np.where(self.valid, codes, control.IDLE).astype(np.int64)
         self.grid = np.asarray(sim.grid)
         self._available = None
@@ -241,6 +236,20 @@ class _Bounded:
         bad = (gap - d) <= TOUCH_TOL
         short[kk[bad], cc[bad]] = True
         return within, short
+
+    @property
+    def template(self) -> np.ndarray:
+        """``(E, V, T + 1, 4)`` the roll-outs' HV rows for the margins: the nominal member of each HV's
+        occupancy (computed when first needed)."""
+        if self._template is None:
+            state, he, hj = self.state, self.occ.he, self.occ.hj
+            self._template = np.zeros((self.e, state.shape[1], self.t1, 4))
+            if len(he):
+                self._template[he, hj] = nominal_states_of(self.road, state.x[he, hj], state.y[he, hj],
+                                                           state.heading[he, hj], state.speed[he, hj],
+                                                           state.lane[he, hj], state.crashed[he, hj], self.t1,
+                                                           self.shield.dt)
+        return self._template
 
     def full_states(self, rows: np.ndarray, states: np.ndarray) -> np.ndarray:
         """Roll-outs ``(K, V, T + 1, 4)``: the CAV slots' states, the HVs at their nominal member."""
