@@ -194,15 +194,6 @@ class ConstantVelocityPrediction:
         return Trajectories(scene.ids, states, crashed, lanes, targets, dt, self.name)
 
 
-def _without_hvs(state: TrafficState, scene: Scene) -> TrafficState:
-    """``state`` with the scene's HVs absent (the CAVs then interact with each other and the obstacles only)."""
-    from dataclasses import replace as _replace
-
-    active = state.active.copy()
-    active[:, scene.hv_indices] = False
-    return _replace(state, active=active)
-
-
 _BOUNDED_BASE: dict = {}  # the last scene's (scene, n_samples, dt, state without its HVs, nominal HV states)
 
 
