@@ -357,3 +357,30 @@ def test_the_vectorised_occupancy_is_the_per_hv_construction_box_for_box(scene, 
     np.testing.assert_array_equal(fast.hv, ref.hv)
     np.testing.assert_array_equal(fast.interval, ref.interval)
     np.testing.assert_array_equal(fast.boxes, ref.boxes)
+
+
+@pytest.mark.parametrize("name", ["fcl", "qp"])
+def test_the_fast_env_asks_a_bounded_fcl_or_qp_shield_scene_by_scene(name):
+    """The batched FCL and QP paths judge the full traffic's roll-outs (``idm-mobil``): under ``bounded`` the
+    fast env asks ``correct`` of each scene, so its actions, certificates and profiles are the bounded
+    shield's."""
+    from shieldpis.envs.fast_merge import FastMergeEnv
+    from shieldpis.shields.batch import correct_state
+
+    fast = FastMergeEnv(6, config={"mode": "hard", "traffic": "heterogeneous"})
+    fast.reset(seed=5)
+    shield = make_shield(name, prediction_model="bounded", seed=1)
+    rng = np.random.default_rng(5)
+    uncertified = 0
+    for _ in range(8):
+        a = rng.integers(0, 5, size=(fast.num_envs, fast.max_cavs))
+        out = correct_state(shield, fast.road, fast.state, fast.n_cavs, a, fast.sim)
+        for k in range(fast.num_envs):
+            scene = fast.scene(k)
+            n = scene.n_cavs
+            want = shield.correct(scene, {f"cav{i}": int(a[k, i]) for i in range(n)})
+            assert [want.actions[f"cav{i}"] for i in range(n)] == out.actions[k, :n].tolist()
+            assert [want.certificates[f"cav{i}"].certified for i in range(n)] == out.certified[k, :n].tolist()
+            uncertified += sum(not c.certified for c in want.certificates.values())
+        fast.step(a)
+    assert uncertified > 0

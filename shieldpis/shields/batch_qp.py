@@ -33,11 +33,13 @@ from shieldpis.models.state import TrafficState
 
 
 def batchable(shield) -> bool:
-    """Whether the batched QP path applies: the QP shield itself, without a per-decision ``time_budget_ms`` (a
-    budget is kept scene by scene, by ``correct``)."""
+    """Whether the batched QP path applies: the QP shield itself, prediction model ``idm-mobil`` (its joint
+    roll-outs are the full traffic's; under ``bounded`` the shield judges against the occupancy, scene by
+    scene), without a per-decision ``time_budget_ms`` (a budget is kept scene by scene, by ``correct``)."""
     from shieldpis.shields.qp import QPShield
 
-    return type(shield) is QPShield and getattr(shield, "time_budget_ms", None) is None
+    return (type(shield) is QPShield and shield.prediction_model == "idm-mobil"
+            and getattr(shield, "time_budget_ms", None) is None)
 
 
 def correct_state(shield, road, state: TrafficState, valid: np.ndarray, codes: np.ndarray, sim, keep_next: bool):
