@@ -342,8 +342,8 @@ def test_the_fast_env_trains_behind_the_bounded_sem():
     figures = bench_sim(sizes=(1, 2), seconds=0.02, rounds=1, predictions=("bounded",))
     assert set(figures["fast"]["2"]) == {"none", "sem", "sem (bounded)"}
     row = figures["fast"]["2"]
-    assert figures["versus"]["sem (bounded)"]["2"] == row["sem (bounded)"] / row["sem"]
-    assert "SEM (BOUNDED)" in format_sim(figures)[1]
+    assert figures["ratios"]["2"]["sem (bounded)/sem"] == row["sem (bounded)"] / row["sem"]
+    assert "SEM (BOUNDED)/SEM" in format_sim(figures)[1]
 
 
 @settings(max_examples=at_least(40))

@@ -224,10 +224,12 @@ def format_sim(figures: dict) -> list[str]:
     shields = figures.get("shields") or [figures.get("shield", "sem")]
     head = f"{'simulator':<28}{'no shield':>12}{'x ref':>8}"
     row_ref = f"{'reference env (highway-env)':<28}{ref['none']:>12.0f}{1:>8.1f}"
+    widths = {shield: (max(12, len(shield) + 2), max(11, len(shield) + 8)) for shield in shields}
     for shield in shields:
         label = shield.upper()
-        head += f"{label:>12}{'x ref+' + label:>11}"
-        row_ref += f"{ref[shield]:>12.1f}{1:>11.1f}"
+        w1, w2 = widths[shield]
+        head += f"{label:>{w1}}{'x ref+' + label:>{w2}}"
+        row_ref += f"{ref[shield]:>{w1}.1f}{1:>{w2}.1f}"
     ratios = figures.get("ratios")
     if ratios:
         names = list(next(iter(ratios.values())))
@@ -239,7 +241,8 @@ def format_sim(figures: dict) -> list[str]:
         up = figures["speedup"][e]
         line = f"{'fast, E = ' + e:<28}{row['none']:>12.0f}{up['none']:>8.1f}"
         for shield in shields:
-            line += f"{row[shield]:>12.1f}{up[shield]:>11.1f}"
+            w1, w2 = widths[shield]
+            line += f"{row[shield]:>{w1}.1f}{up[shield]:>{w2}.1f}"
         if ratios:
             line += "".join(f"{value:>{max(10, len(name) + 2)}.3f}" for name, value in ratios[e].items())
         lines.append(line)
