@@ -327,7 +327,7 @@ def test_the_batched_bounded_sem_equals_the_per_scene_one_on_dense_and_random_sc
 def test_the_fast_env_trains_behind_the_bounded_sem():
     """``FastMergeEnv(shield="sem", prediction_model="bounded")`` steps through the batched path and reports
     the shield's decisions; its bench runs it beside the idm-mobil SEM."""
-    from shieldpis.envs.fast_bench import bench_sim, format_sim
+    from shieldpis.bench_sim import bench_sim, format_sim
     from shieldpis.envs.fast_merge import FastMergeEnv
 
     env = FastMergeEnv(4, config={"mode": "hard"}, shield="sem", prediction_model="bounded")

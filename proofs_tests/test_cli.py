@@ -56,7 +56,8 @@ def test_bad_input_through_the_real_entry_point(tmp_path):
     path.write_text(json.dumps(bad))  # json writes NaN, which scene files refuse
     for args in (["validate", str(path)], ["validate", str(tmp_path / "missing.json")],
                  ["demo", "--episodes", "-3"], ["scene", "--mode", "medium"], ["nonsense"],
-                 ["bench", "sim", "--shield", "none"], ["bench", "sim", "--shield", "sem,sem"], ["bench", "sim", "--shield", "sem,none"],
+                 ["bench", "sim", "--shield", "none"], ["bench", "sim", "--shield", "sem,sem"],
+                 ["bench", "sim", "--shield", "sem,none"],
                  ["bench", "sim", "--shield", "nope"], ["bench", "parity-sim", "--shield", "nope"]):
         rc, out, err = run(*args)
         assert rc == 2, args

@@ -13,9 +13,9 @@ from gymnasium.vector import AutoresetMode
 
 import shieldpis
 from shieldpis import ENV_ID, make_shield
+from shieldpis.bench_parity import run_parity
 from shieldpis.envs import make_fast_merge
 from shieldpis.envs.fast_merge import FastMergeEnv
-from shieldpis.envs.fast_parity import run_parity
 from shieldpis.predict import joint_rollout
 from shieldpis.shields.batch import correct_batch, correct_state
 from shieldpis.wrappers import ShieldWrapper
@@ -58,7 +58,7 @@ def test_paper_reward_and_other_weights_give_the_reference_episode():
 
 def test_parity_check_sees_a_changed_reward_weight():
     """The harness compares for real: a fast env with another collision weight diverges once a CAV crashes."""
-    from shieldpis.envs import fast_parity
+    from shieldpis import bench_parity as fast_parity
 
     original = fast_parity._reference_episode
 
@@ -404,7 +404,7 @@ def test_bench_sim_reports_the_issues_json_layout_and_both_long_runs(shield):
     env-steps/s (another shield's name in the SEM's place with ``--shield``), the speed-ups as their ratios,
     and the long runs (without a shield and with it) with their resident-set samples; the table names every
     row."""
-    from shieldpis.envs.fast_bench import bench_sim, format_sim
+    from shieldpis.bench_sim import bench_sim, format_sim
 
     figures = bench_sim(sizes=(1, 4), seconds=0.02, rounds=1, steps=64 if shield == "sem" else None, shield=shield)
     assert set(figures["reference"]) == {"none", shield} and set(figures["fast"]) == {"1", "4"}
@@ -425,7 +425,7 @@ def test_bench_sim_reports_the_issues_json_layout_and_both_long_runs(shield):
 def test_bench_sim_times_several_shields_side_by_side_with_their_ratios():
     """``bench sim --shield sem,fcl,qp``: every shield's figures from the same interleaved slices, and each
     one's env-steps/s over the first one's at every E (``ratios["4"]["fcl/sem"]``), in the table too."""
-    from shieldpis.envs.fast_bench import bench_sim, format_sim
+    from shieldpis.bench_sim import bench_sim, format_sim
 
     figures = bench_sim(sizes=(1, 4), seconds=0.03, rounds=1, shield=("sem", "fcl", "qp"))
     assert figures["shields"] == ["sem", "fcl", "qp"] and figures["shield"] == "sem"
@@ -444,7 +444,7 @@ def test_shielded_parity_compares_the_shields_decisions_and_names_a_divergence(m
     """``run_shielded_parity`` (``bench parity-sim --shield sem``): ShieldWrapper on the reference env and the
     shielded fast env agree at every decision, interventions among them; a fast env whose shield keeps the
     proposals is reported divergent, the shield's decisions named."""
-    from shieldpis.envs.fast_parity import run_shielded_parity
+    from shieldpis.bench_parity import run_shielded_parity
     from shieldpis.shields import batch
 
     report = run_shielded_parity("hard", "homogeneous", episodes=2, seed=4, steps=30)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from shieldpis.envs.fast_bench import _Fast, _one_core, _rates
+from shieldpis.bench_sim import _Fast, _one_core, _rates
 
 
 def main(argv: list[str] | None = None) -> dict:

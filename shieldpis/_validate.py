@@ -13,6 +13,8 @@ import stat
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
+
 MAX_FILE_BYTES = 32 * 2**20  # [bytes] largest scene or result file read: a scene at the vehicle limit is ~0.1 MB
 MAX_INT_DIGITS = 30  # [] an integer of more digits is refused before it is converted (no field needs 1e30)
 
@@ -343,3 +345,15 @@ def parse_road(data: Any, field: str = "road"):
             width=number(raw.get("width", 2.0), f"{f}.width", positive=True, hi=1e3),
         ))
     return as_preset(Road.from_lanes(lanes, obstacles))  # an inline copy of a preset is that preset
+
+
+def check_override_values(values, frames: int, where: str) -> np.ndarray:
+    """``values`` as ``frames`` finite accelerations [m/s2]; ValueError naming ``where`` otherwise."""
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: must be {frames} numbers (m/s2, one per simulation frame)") from None
+    if arr.shape != (frames,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{where}: must be {frames} finite numbers (m/s2, one per simulation frame), "
+                         f"got shape {arr.shape}")
+    return arr

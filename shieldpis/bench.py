@@ -324,30 +324,30 @@ def bench_sim(seconds: float = 3.0, seed: int = 0, steps: int | None = None, pro
     """``shieldpis bench sim``: env-steps/s of the reference env and of the fast simulator (E = 1, 16, 64,
     256), without and with the SEM (or ``shield``: a name or several, timed side by side with their ratios to
     the first; with ``predictions``, also under those HV prediction models), hard mode, one core; memory per
-    scene; optionally long runs (:mod:`shieldpis.envs.fast_bench`)."""
-    from shieldpis.envs import fast_bench
+    scene; optionally long runs (:mod:`shieldpis.bench_sim`)."""
+    from shieldpis import bench_sim as fast_bench
 
     return fast_bench.bench_sim(seconds=seconds, seed=seed, steps=steps, progress=progress, shield=shield,
                                 predictions=predictions)
 
 
 def format_sim(figures: dict) -> list[str]:
-    from shieldpis.envs import fast_bench
+    from shieldpis import bench_sim as fast_bench
 
     return fast_bench.format_sim(figures)
 
 
 def bench_parity_sim(episodes: int = 1000, seed: int = 0, shield: str | None = None) -> list[dict]:
     """``shieldpis bench parity-sim``: reference env vs fast simulator, episode by episode, every mode and
-    traffic mix (:func:`shieldpis.envs.fast_parity.run_parity`); with ``shield``, the reference env in
-    ShieldWrapper vs the shielded fast simulator (:func:`shieldpis.envs.fast_parity.run_shielded_parity`)."""
-    from shieldpis.envs import fast_bench
+    traffic mix (:func:`shieldpis.bench_parity.run_parity`); with ``shield``, the reference env in
+    ShieldWrapper vs the shielded fast simulator (:func:`shieldpis.bench_parity.run_shielded_parity`)."""
+    from shieldpis import bench_sim as fast_bench
 
     return fast_bench.bench_parity_sim(episodes, seed, shield=shield)
 
 
 def format_parity_sim(reports: list[dict]) -> list[str]:
-    from shieldpis.envs import fast_bench
+    from shieldpis import bench_sim as fast_bench
 
     return fast_bench.format_parity_sim(reports)
 

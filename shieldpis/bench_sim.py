@@ -268,9 +268,9 @@ def format_sim(figures: dict) -> list[str]:
 
 def bench_parity_sim(episodes: int = 1000, seed: int = 0, configs=None, steps: int = 100,
                      shield: str | None = None) -> list[dict]:
-    """``shieldpis bench parity-sim``: :func:`~shieldpis.envs.fast_parity.run_parity` per (mode, traffic), or
-    with ``shield`` :func:`~shieldpis.envs.fast_parity.run_shielded_parity`."""
-    from shieldpis.envs.fast_parity import run_parity, run_shielded_parity
+    """``shieldpis bench parity-sim``: :func:`~shieldpis.bench_parity.run_parity` per (mode, traffic), or
+    with ``shield`` :func:`~shieldpis.bench_parity.run_shielded_parity`."""
+    from shieldpis.bench_parity import run_parity, run_shielded_parity
 
     configs = configs or [("easy", "homogeneous"), ("hard", "homogeneous"), ("easy", "heterogeneous"),
                           ("hard", "heterogeneous"), ("easy", "released"), ("hard", "released")]

@@ -61,6 +61,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from shieldpis.models import Simulator, TrafficState, _ckernel, control
+from shieldpis.models.state import scene_of
 from shieldpis.road import Road
 from shieldpis.scene import CAV_TARGET_SPEEDS, LANE_CHANGE_DELAY, STYLES, Scene
 
@@ -545,22 +546,6 @@ def _row_mean(values: np.ndarray, n: np.ndarray) -> np.ndarray:
     for k in range(1, values.shape[1]):
         total = total + values[:, k]
     return np.where(n > 0, total / np.maximum(n, 1), 0.0)
-
-
-def scene_of(road: Road, state: TrafficState, index: int, n_cavs: int) -> Scene:
-    """Row ``index`` of a batch state as a Scene (its active vehicles, road order)."""
-    active = np.flatnonzero(state.active[index])
-    row = {name: getattr(state, name)[index, active] for name in state.__dataclass_fields__}
-    is_cav = row["is_cav"]
-    ids, n_hv = [], 0
-    for cav in is_cav:
-        ids.append(f"cav{len(ids) - n_hv}" if cav else f"hv{n_hv}")
-        n_hv += not cav
-    return Scene(road=road, ids=tuple(ids), is_cav=is_cav, x=row["x"], y=row["y"], heading=row["heading"],
-                 speed=row["speed"], length=row["length"], width=row["width"], lane=row["lane"],
-                 target_lane=row["target_lane"], target_speed=row["target_speed"], style=row["style"],
-                 crashed=row["crashed"], lane_change_timer=np.where(is_cav, np.nan, row["timer"]),
-                 delta=np.where(is_cav, np.nan, row["delta"]), impact_x=row["impact_x"], impact_y=row["impact_y"])
 
 
 def observe(road: Road, st: TrafficState, c: int, agents_mask: np.ndarray, perception: float,

@@ -24,23 +24,13 @@ from contextlib import contextmanager
 
 import numpy as np
 
+from shieldpis._validate import check_override_values
+
 
 def frames_per_decision(env) -> int:
     """Simulation frames per env step of a highway-env env (``simulation_frequency // policy_frequency``)."""
     config = env.config
     return int(config["simulation_frequency"] // config["policy_frequency"])
-
-
-def check_override_values(values, frames: int, where: str) -> np.ndarray:
-    """``values`` as ``frames`` finite accelerations [m/s2]; ValueError naming ``where`` otherwise."""
-    try:
-        arr = np.asarray(values, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{where}: must be {frames} numbers (m/s2, one per simulation frame)") from None
-    if arr.shape != (frames,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{where}: must be {frames} finite numbers (m/s2, one per simulation frame), "
-                         f"got shape {arr.shape}")
-    return arr
 
 
 @contextmanager

@@ -143,7 +143,7 @@ def correct_state(shield, road: Road, state: TrafficState, n_cavs: np.ndarray, c
     """The shield's decision for a batch state whose CAVs are the first ``n_cavs[e]`` vehicles of scene e,
     proposing ``codes (E, C)`` (entries beyond n_cavs ignored). Batched for the SEM (under ``bounded``:
     :mod:`shieldpis.shields.batch_bounded`); any other shield is asked scene by scene (through
-    :func:`~shieldpis.envs.fast_merge.scene_of`)."""
+    :func:`~shieldpis.models.state.scene_of`)."""
     e, c = codes.shape
     valid = np.arange(c)[None, :] < np.asarray(n_cavs)[:, None]
     codes = np.where(valid, codes, control.IDLE).astype(np.int64)
@@ -162,7 +162,7 @@ def correct_state(shield, road: Road, state: TrafficState, n_cavs: np.ndarray, c
     batched = _batched_elsewhere(shield)
     if batched is not None:
         return batched(shield, road, state, valid, codes, sim, keep_next)
-    from shieldpis.envs.fast_merge import scene_of
+    from shieldpis.models.state import scene_of
 
     actions = codes.copy()
     certified = np.zeros((e, c), dtype=bool)

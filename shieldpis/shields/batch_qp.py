@@ -46,7 +46,7 @@ def correct_state(shield, road, state: TrafficState, valid: np.ndarray, codes: n
     """:func:`shieldpis.shields.batch.correct_state` for the QP shield (``valid (E, C)``: the real CAV slots,
     ``codes (E, C)`` the proposals, IDLE on padded slots). The next state is left to the env (None): where
     a profile overrides a CAV's speed controller the step is not the proposal's roll-out."""
-    from shieldpis.envs.fast_merge import scene_of
+    from shieldpis.models.state import scene_of
     from shieldpis.shields import batch
 
     e, c = codes.shape

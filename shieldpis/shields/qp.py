@@ -95,7 +95,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from shieldpis.envs.overrides import check_override_values
+from shieldpis._validate import check_override_values
 from shieldpis.geometry.sat import TOUCH_TOL
 from shieldpis.intent import (
     DEFAULT_HORIZON,
