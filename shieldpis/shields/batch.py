@@ -162,29 +162,38 @@ def correct_state(shield, road: Road, state: TrafficState, n_cavs: np.ndarray, c
     batched = _batched_elsewhere(shield)
     if batched is not None:
         return batched(shield, road, state, valid, codes, sim, keep_next)
-    from shieldpis.models.state import scene_of
-
     actions = codes.copy()
     certified = np.zeros((e, c), dtype=bool)
     overrides: dict[tuple[int, int], list[float]] = {}
     for k in range(e):
-        n = int(n_cavs[k])
-        scene = scene_of(road, state, k, n)
-        result = shield.correct(scene, {f"cav{i}": int(codes[k, i]) for i in range(n)})
-        for i in range(n):
-            cid = f"cav{i}"
-            actions[k, i] = result.actions[cid]
-            certified[k, i] = result.certificates[cid].certified
-            if result.accelerations and cid in result.accelerations:
-                overrides[(k, i)] = list(result.accelerations[cid])
-    acc = None
-    if overrides:
-        t = max(len(values) for values in overrides.values())
-        acc = np.full((e, c, t), np.nan)
-        for (k, i), values in overrides.items():
-            acc[k, i, : len(values)] = values
-    decision = BatchDecision(actions, codes, certified, valid, accelerations=acc)
-    return decision
+        correct_scene(shield, road, state, k, int(n_cavs[k]), codes, actions, certified, overrides)
+    return BatchDecision(actions, codes, certified, valid, accelerations=override_array(overrides, e, c))
+
+
+def correct_scene(shield, road: Road, state: TrafficState, k: int, n: int, codes: np.ndarray, actions: np.ndarray,
+                  certified: np.ndarray, overrides: dict) -> None:
+    """Scene ``k`` of a batch state (its first ``n`` vehicles the CAVs) asked of ``shield.correct`` with the
+    proposals ``codes[k]``; its actions and certificates written into row k of ``actions`` and ``certified``,
+    its acceleration overrides into ``overrides[(k, slot)]``."""
+    from shieldpis.models.state import scene_of
+
+    result = shield.correct(scene_of(road, state, k, n), {f"cav{i}": int(codes[k, i]) for i in range(n)})
+    for i in range(n):
+        cid = f"cav{i}"
+        actions[k, i] = result.actions[cid]
+        certified[k, i] = result.certificates[cid].certified
+        if result.accelerations and cid in result.accelerations:
+            overrides[(k, i)] = list(result.accelerations[cid])
+
+
+def override_array(overrides: dict, e: int, c: int) -> np.ndarray | None:
+    """``{(scene, slot): values}`` as ``(E, C, T)`` accelerations [m/s2], NaN where none; None without any."""
+    if not overrides:
+        return None
+    acc = np.full((e, c, max(len(values) for values in overrides.values())), np.nan)
+    for (k, i), values in overrides.items():
+        acc[k, i, : len(values)] = values
+    return acc
 
 
 def _batched_elsewhere(shield):

@@ -46,7 +46,6 @@ def correct_state(shield, road, state: TrafficState, valid: np.ndarray, codes: n
     """:func:`shieldpis.shields.batch.correct_state` for the QP shield (``valid (E, C)``: the real CAV slots,
     ``codes (E, C)`` the proposals, IDLE on padded slots). The next state is left to the env (None): where
     a profile overrides a CAV's speed controller the step is not the proposal's roll-out."""
-    from shieldpis.models.state import scene_of
     from shieldpis.shields import batch
 
     e, c = codes.shape
@@ -71,14 +70,7 @@ def correct_state(shield, road, state: TrafficState, valid: np.ndarray, codes: n
         if outcome is None:  # correct's fallbacks decide it, from the generator's state at this scene
             sem.rng.bit_generator.state = start
             _draw(sem, int(counts[:k].sum()))
-            n = int(counts[k])
-            result = shield.correct(scene_of(road, state, k, n), {f"cav{i}": int(codes[k, i]) for i in range(n)})
-            for i in range(n):
-                cid = f"cav{i}"
-                actions[k, i] = result.actions[cid]
-                certified[k, i] = result.certificates[cid].certified
-                if result.accelerations and cid in result.accelerations:
-                    overrides[(k, i)] = list(result.accelerations[cid])
+            batch.correct_scene(shield, road, state, k, int(counts[k]), codes, actions, certified, overrides)
             continue
         acts, profiles = outcome
         actions[k, : counts[k]] = acts
@@ -87,13 +79,8 @@ def correct_state(shield, road, state: TrafficState, valid: np.ndarray, codes: n
     if any(outcome is None for outcome in outcomes):  # the generator after every scene's draw
         sem.rng.bit_generator.state = start
         _draw(sem, int(counts.sum()))
-    acc = None
-    if overrides:
-        t = max(len(values) for values in overrides.values())
-        acc = np.full((e, c, t), np.nan)
-        for (k, i), values in overrides.items():
-            acc[k, i, : len(values)] = values
-    return batch.BatchDecision(actions, codes.copy(), certified, valid, accelerations=acc)
+    return batch.BatchDecision(actions, codes.copy(), certified, valid,
+                               accelerations=batch.override_array(overrides, e, c))
 
 
 class _Lockstep:
