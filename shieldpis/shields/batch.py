@@ -738,8 +738,27 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
         decided[at_rank, slot] = True
         snapshots.append(b.current.copy())
 
-    # the repair passes, rank by rank in priority order, on the final joint roll-outs; a scene passes again
-    # while its last pass repaired a CAV and some CAV is still in conflict (SEMShield._correct)
+    _repair_passes(b, order, counts, conflict, valid, rollouts, fallbacks, repaired, adopt, conflict_field=5)
+
+    next_state = None
+    if keep_next:
+        next_state = kept
+        if next_written:
+            next_state = TrafficState(**{f.name: next_written.get(f.name, getattr(kept, f.name)) for f in fields(kept)})
+    return _decision(shield, b, codes, valid, cav_cols, next_state, states, crashed, targets, sep, orders, counts,
+                     fallbacks, repaired, snapshots, rollouts, full_separation)
+
+
+
+def _repair_passes(b, order: np.ndarray, counts: np.ndarray, conflict: np.ndarray, valid: np.ndarray,
+                   rollouts: np.ndarray, fallbacks: dict, repaired: dict, adopt, conflict_field: int) -> None:
+    """The SEM's repair passes for a batch (``SEMShield._correct``), rank by rank in priority order on the final
+    joint roll-outs: a CAV in conflict tries its other available actions, and takes the best that leaves it and
+    every conflict-free CAV so; a scene passes again while its last pass repaired a CAV and some CAV is still in
+    conflict. ``b``: the batch (``available``, ``current``, ``cav_cols``, ``rollouts``, ``margins``);
+    ``conflict (E, C)`` is updated in place by ``adopt(scenes, picks, rb)``, which makes roll-outs of ``rb``
+    the scenes' current ones; ``rb[conflict_field]`` is a roll-out batch's ``(K, C)`` conflicts."""
+    e, c = conflict.shape
     sweeping = conflict.any(axis=1)
     while sweeping.any():
         repaired_now = np.zeros(e, dtype=bool)
@@ -751,17 +770,17 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
             pairs_row, pairs_cand, owner, bounds = _candidate_pairs(b.available, b.current, scenes, slots, True)
             if not len(pairs_row):
                 continue
+            n = len(pairs_row)
             sets = b.current[pairs_row].copy()
-            sets[np.arange(len(pairs_row)), slots[owner]] = pairs_cand
+            sets[np.arange(n), slots[owner]] = pairs_cand
             rb = b.rollouts(pairs_row, sets)
-            b_conflict = rb[5]
+            b_conflict = rb[conflict_field]
             clear = ~conflict & valid  # (E, C)
-            acceptable = ~b_conflict[np.arange(len(pairs_row)), slots[owner]] & ~(
-                b_conflict & clear[pairs_row]).any(axis=1)
+            acceptable = ~b_conflict[np.arange(n), slots[owner]] & ~(b_conflict & clear[pairs_row]).any(axis=1)
             rollouts[scenes] += np.diff(bounds)
             if not acceptable.any():
                 continue
-            ego = cav_cols[pairs_row, slots[owner]]
+            ego = b.cav_cols[pairs_row, slots[owner]]
             margins = b.margins(pairs_row, ego, pairs_cand, rb[0], rb[2])
             picks = _first_best(acceptable, margins, owner, len(scenes))
             fixed = np.flatnonzero(picks >= 0)
@@ -773,15 +792,6 @@ def _sem_batch(shield, road: Road, state: TrafficState, cav_cols: np.ndarray, va
             repaired_now[scenes] = True
             adopt(scenes, picks, rb)
         sweeping = sweeping & repaired_now & conflict.any(axis=1)
-
-    next_state = None
-    if keep_next:
-        next_state = kept
-        if next_written:
-            next_state = TrafficState(**{f.name: next_written.get(f.name, getattr(kept, f.name)) for f in fields(kept)})
-    return _decision(shield, b, codes, valid, cav_cols, next_state, states, crashed, targets, sep, orders, counts,
-                     fallbacks, repaired, snapshots, rollouts, full_separation)
-
 
 def _decision(shield, b: _Batch, codes, valid, cav_cols, next_state, states, crashed, targets, sep, orders, counts,
               fallbacks, repaired, snapshots, rollouts, full_separation: bool) -> BatchDecision:

@@ -380,40 +380,7 @@ def bounded_sem_state(shield, road: Road, state: TrafficState, n_cavs: np.ndarra
         decided[at_rank, slot] = True
         rank[scenes] += 1
 
-    sweeping = conflict.any(axis=1)
-    while sweeping.any():
-        repaired_now = np.zeros(e, dtype=bool)
-        for r in range(c):
-            at_rank = np.flatnonzero((counts > r) & sweeping)
-            slot = order[at_rank, r]
-            need = conflict[at_rank, slot]
-            scenes, slots = at_rank[need], slot[need]
-            pairs_row, pairs_cand, owner, bounds = _batch._candidate_pairs(b.available, b.current, scenes, slots,
-                                                                           True)
-            if not len(pairs_row):
-                continue
-            n = len(pairs_row)
-            pair_slot = slots[owner]
-            sets = b.current[pairs_row].copy()
-            sets[np.arange(n), pair_slot] = pairs_cand
-            rb = b.rollouts(pairs_row, sets)
-            clear = ~conflict & valid
-            acceptable = ~rb[3][np.arange(n), pair_slot] & ~(rb[3] & clear[pairs_row]).any(axis=1)
-            rollouts[scenes] += np.diff(bounds)
-            if not acceptable.any():
-                continue
-            ego = b.cav_cols[pairs_row, pair_slot]
-            margins = b.margins(pairs_row, ego, pairs_cand, rb[0], rb[2])
-            picks = _batch._first_best(acceptable, margins, owner, len(scenes))
-            fixed = np.flatnonzero(picks >= 0)
-            scenes, slots, picks = scenes[fixed], slots[fixed], picks[fixed]
-            b.current[scenes, slots] = pairs_cand[picks]
-            for k, i in zip(scenes.tolist(), slots.tolist()):
-                fallbacks.get(k, {}).pop(i, None)
-                repaired.setdefault(k, []).append(i)
-            repaired_now[scenes] = True
-            adopt(scenes, picks, rb)
-        sweeping = sweeping & repaired_now & conflict.any(axis=1)
+    _batch._repair_passes(b, order, counts, conflict, valid, rollouts, fallbacks, repaired, adopt, conflict_field=3)
 
     return BatchDecision(b.current, proposed, ~uncertified & valid, valid, None, None, crashed, None, None,
                          _batch._Orders(order, counts), _batch._Sparse(counts, fallbacks, dict),
